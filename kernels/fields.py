@@ -1,0 +1,137 @@
+"""Field containers, one per concern, allocated for a capacity ``cap >= n``.
+
+Containers are pooled per capacity: a new simulation of the same capacity
+class reuses the fields of a finished one, so kernels (which compile once
+per set of template fields) are not compiled again.
+
+Node layout: the level-1..L nodes of the layer graph share flat arrays;
+level m occupies ``level_off[m] : level_off[m+1]`` (``level_off[1] = 0``).
+For a level-1 node, children ``clo:chi`` are UAV slots; for a level-m node
+(m >= 2) they are flat node indices of level m-1.
+"""
+
+from __future__ import annotations
+
+import taichi as ti
+
+MAX_LEVELS = 64
+MAX_DISCS = 256
+
+
+def capacity_for(n: int) -> int:
+    """Power of two >= max(n, 1024): the capacity class of a swarm of n UAVs."""
+    cap = 1024
+    while cap < n:
+        cap *= 2
+    return cap
+
+
+class SwarmFields:
+    """Per-UAV state in hierarchy order: cap rows, the first n in use.
+
+    x, v: (cap,) vec2 [m], [m/s]; psi: (cap,) yaw [rad]; f1: layer-1 force;
+    f: total formation force of the last evaluation; sub: level-1 node of the
+    UAV (-1 for a frozen UAV, which stays in place as an obstacle);
+    ke, w_obs, dmin, near: per-UAV metric terms of the last metrics pass.
+    """
+
+    def __init__(self, cap: int):
+        self.cap = cap
+        vec = ti.types.vector(2, float)
+        self.x = ti.field(vec, cap)
+        self.v = ti.field(vec, cap)
+        self.psi = ti.field(float, cap)
+        self.f1 = ti.field(vec, cap)
+        self.f = ti.field(vec, cap)
+        self.sub = ti.field(ti.i32, cap)
+        self.ke = ti.field(float, cap)
+        self.w_obs = ti.field(float, cap)
+        self.dmin = ti.field(float, cap)
+        self.near = ti.field(ti.i32, cap)
+        self.dev = ti.field(float, cap)     # yaw deviation from the active target [rad]
+        self.scalars = ti.field(float, 8)   # guard: [max speed, non-finite count, max yaw dev]
+
+
+class GraphFields:
+    """Per-node data of the layer graph (levels 1..L, flat), capacity cap."""
+
+    def __init__(self, cap: int):
+        self.cap = cap
+        vec = ti.types.vector(2, float)
+        self.X = ti.field(vec, cap)          # centroid [m]
+        self.size = ti.field(float, cap)     # UAVs below the node
+        self.clo = ti.field(ti.i32, cap)
+        self.chi = ti.field(ti.i32, cap)
+        self.parent = ti.field(ti.i32, cap)  # flat index of the parent, -1 for the root
+        self.r = ti.field(float, cap)        # desired distance among this node's children [m]
+        self.F = ti.field(vec, cap)          # layer force on this node from its siblings
+        self.Facc = ti.field(vec, cap)       # sum of F over the node and its ancestors
+        self.S = ti.field(vec, cap)          # (sum sin, sum cos) of the yaws of its UAVs
+        self.Y = ti.field(float, cap)        # node yaw: circular mean of its UAVs
+        self.MM = ti.field(float, cap)       # mean of means (concurrent schedule)
+        self.mu = ti.field(float, cap)       # consensus target of this group [rad]
+        self.err_max = ti.field(float, cap)  # over pairs of this node's children: max |D - r|
+        self.err_sum = ti.field(float, cap)
+        self.energy = ti.field(float, cap)   # sum of weighted pair potentials
+
+
+class GridFields:
+    """Hashed uniform grid: T = cap buckets (power of two), counting sort by bucket."""
+
+    BLOCK = 1024
+
+    def __init__(self, cap: int):
+        self.T = cap
+        self.count = ti.field(ti.i32, cap)
+        self.start = ti.field(ti.i32, cap + 1)
+        self.bsum = ti.field(ti.i32, cap // self.BLOCK)
+        self.key = ti.field(ti.i32, cap)
+        self.slot = ti.field(ti.i32, cap)
+        self.sorted = ti.field(ti.i32, cap)
+
+
+class ObstacleFields:
+    """Static discs: (cx, cy, radius) rows."""
+
+    def __init__(self) -> None:
+        self.disc = ti.field(ti.types.vector(3, float), MAX_DISCS)
+
+
+class FieldSet:
+    """All containers of one simulation."""
+
+    def __init__(self, cap: int):
+        self.cap = cap
+        self.swarm = SwarmFields(cap)
+        self.graph = GraphFields(cap)
+        self.grid = GridFields(cap)
+        self.obstacles = ObstacleFields()
+        self.in_use = False
+
+
+_pool: dict[tuple[int, int], list[FieldSet]] = {}
+
+
+def acquire(n: int) -> FieldSet:
+    """A free FieldSet of capacity class ``capacity_for(n)`` (new if none is free)."""
+    from taichi_swarm.backend import current_backend
+
+    cap = capacity_for(n)
+    key = (cap, id(current_backend()))
+    for fs in _pool.setdefault(key, []):
+        if not fs.in_use:
+            fs.in_use = True
+            return fs
+    fs = FieldSet(cap)
+    fs.in_use = True
+    _pool[key].append(fs)
+    return fs
+
+
+def release(fs: FieldSet) -> None:
+    fs.in_use = False
+
+
+def reset_pool() -> None:
+    """Forget pooled fields (call after ti.reset)."""
+    _pool.clear()

@@ -1,0 +1,320 @@
+"""Formation kernels: centroids, layer forces, obstacle repulsion, integration.
+
+Every kernel is a gather: each thread writes only the entries it owns, and
+sums run in a fixed order, so results are bitwise repeatable for any thread
+count. Distances in forces are clamped to ``d >= dmin``; coincident points get
+a deterministic, antisymmetric separating direction (:func:`pair_dir`).
+"""
+
+
+import taichi as ti
+
+TWO_PI = 6.283185307179586
+HASH_A = 0x9E3779B1
+HASH_B = 0x85EBCA77
+
+
+@ti.func
+def separating_dir(ia: ti.i32, ib: ti.i32):
+    """Unit vector 'from a to b' for coincident a, b: fixed per pair, antisymmetric."""
+    lo = ti.cast(ti.min(ia, ib), ti.u32)
+    hi = ti.cast(ti.max(ia, ib), ti.u32)
+    h = (lo * ti.u32(HASH_A)) ^ (hi * ti.u32(HASH_B))
+    h ^= h >> ti.u32(15)
+    h *= ti.u32(0x2C1B3C6D)
+    h ^= h >> ti.u32(12)
+    ang = ti.cast(h >> ti.u32(8), float) * (TWO_PI / 16777216.0)
+    s = 1.0 if ia < ib else -1.0
+    return ti.Vector([ti.cos(ang), ti.sin(ang)]) * s
+
+
+@ti.func
+def pair_dir(diff, dist, ia: ti.i32, ib: ti.i32):
+    """Unit vector from a to b; ``diff`` = X_b - X_a, ``dist`` = |diff|."""
+    res = ti.Vector([0.0, 0.0])
+    if dist > 0:
+        res = diff / dist
+    else:
+        res = separating_dir(ia, ib)
+    return res
+
+
+@ti.func
+def layer_pair(Xa, Xb, ia: ti.i32, ib: ti.i32, r: float, zeta: float, dmin: float):
+    """Layer potential between siblings a and b (MODEL.md section 3).
+
+    Returns (force on a (vec2), |D - r|, V(D) = zeta (D ln(D/r) - D + r)),
+    with D clamped to >= dmin.
+    """
+    diff = Xb - Xa
+    dist = diff.norm()
+    u = pair_dir(diff, dist, ia, ib)
+    dc = ti.max(dist, dmin)
+    lg = ti.log(dc / r)
+    return zeta * lg * u, ti.abs(dist - r), zeta * (dc * lg - dc + r)
+
+
+@ti.kernel
+def centroids_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
+    """Centroid of every level-1 node (subgroup) from its UAVs."""
+    for k in range(n_sub):
+        acc = ti.Vector([0.0, 0.0])
+        for i in range(gr.clo[k], gr.chi[k]):
+            acc += sw.x[i]
+        gr.X[k] = acc / gr.size[k]
+
+
+@ti.kernel
+def centroids_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32):
+    """Centroid of level-m nodes ``lo:hi`` from their (already computed) children."""
+    for k in range(lo, hi):
+        acc = ti.Vector([0.0, 0.0])
+        for c in range(gr.clo[k], gr.chi[k]):
+            acc += gr.size[c] * gr.X[c]
+        gr.X[k] = acc / gr.size[k]
+
+
+@ti.kernel
+def layer1_forces(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, zeta: float,
+                  dmin: float):
+    """Layer-1 force on every UAV from its subgroup siblings, into ``sw.f1``.
+
+    One thread per subgroup computes each pair once. Also writes the
+    subgroup's err_max, err_sum and pair energy.
+    """
+    for k in range(n_sub):
+        lo, hi = gr.clo[k], gr.chi[k]
+        r = gr.r[k]
+        for i in range(lo, hi):
+            sw.f1[i] = ti.Vector([0.0, 0.0])
+        emax = 0.0
+        esum = 0.0
+        en = 0.0
+        for a in range(lo, hi):
+            for b in range(a + 1, hi):
+                f, err, pot = layer_pair(sw.x[a], sw.x[b], a, b, r, zeta, dmin)
+                sw.f1[a] += f
+                sw.f1[b] -= f
+                emax = ti.max(emax, err)
+                esum += err
+                en += pot
+        gr.err_max[k] = emax
+        gr.err_sum[k] = esum
+        gr.energy[k] = en
+
+
+@ti.kernel
+def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, dmin: float):
+    """Layer-m force (m >= 2) on every child of the groups ``lo:hi``, into ``gr.F``.
+
+    Pair energies are weighted by the mean size of the two nodes.
+    """
+    for k in range(lo, hi):
+        clo, chi = gr.clo[k], gr.chi[k]
+        r = gr.r[k]
+        for c in range(clo, chi):
+            gr.F[c] = ti.Vector([0.0, 0.0])
+        emax = 0.0
+        esum = 0.0
+        en = 0.0
+        for a in range(clo, chi):
+            for b in range(a + 1, chi):
+                f, err, pot = layer_pair(gr.X[a], gr.X[b], a, b, r, zeta, dmin)
+                gr.F[a] += f
+                gr.F[b] -= f
+                emax = ti.max(emax, err)
+                esum += err
+                en += 0.5 * (gr.size[a] + gr.size[b]) * pot
+        gr.err_max[k] = emax
+        gr.err_sum[k] = esum
+        gr.energy[k] = en
+
+
+@ti.kernel
+def push_down(gr: ti.template(), lo: ti.i32, hi: ti.i32, top: ti.i32):
+    """Facc = F + Facc(parent) for level nodes ``lo:hi``; ``top``=1 at level L-1."""
+    for k in range(lo, hi):
+        acc = gr.F[k]
+        if top == 0:
+            acc += gr.Facc[gr.parent[k]]
+        gr.Facc[k] = acc
+
+
+@ti.func
+def cell_of(p, inv_cell: float):
+    c = ti.floor(p * inv_cell)
+    c = ti.min(ti.max(c, -1.0e9), 1.0e9)
+    return ti.cast(c, ti.i32)
+
+
+@ti.func
+def bucket_of(cx: ti.i32, cy: ti.i32, T: ti.i32) -> ti.i32:
+    h = (ti.cast(cx, ti.u32) * ti.u32(73856093)) ^ (ti.cast(cy, ti.u32) * ti.u32(19349663))
+    return ti.cast(h & ti.cast(T - 1, ti.u32), ti.i32)
+
+
+@ti.kernel
+def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, inv_cell: float):
+    """Counting sort of UAV slots into hashed cells; each bucket ordered by slot."""
+    T = gd.T
+    B = gd.BLOCK
+    nb = T // B
+    for c in range(T):
+        gd.count[c] = 0
+    for i in range(n):
+        cc = cell_of(sw.x[i], inv_cell)
+        key = bucket_of(cc[0], cc[1], T)
+        gd.key[i] = key
+        gd.slot[i] = ti.atomic_add(gd.count[key], 1)
+    for b in range(nb):
+        s = 0
+        for j in range(B):
+            s += gd.count[b * B + j]
+        gd.bsum[b] = s
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        acc = 0
+        for b in range(nb):
+            t = gd.bsum[b]
+            gd.bsum[b] = acc
+            acc += t
+        gd.start[T] = acc
+    for b in range(nb):
+        acc = gd.bsum[b]
+        for j in range(B):
+            gd.start[b * B + j] = acc
+            acc += gd.count[b * B + j]
+    for i in range(n):
+        gd.sorted[gd.start[gd.key[i]] + gd.slot[i]] = i
+    for c in range(T):
+        lo, hi = gd.start[c], gd.start[c + 1]
+        for a in range(lo + 1, hi):
+            val = gd.sorted[a]
+            j = a - 1
+            while j >= lo and gd.sorted[j] > val:
+                gd.sorted[j + 1] = gd.sorted[j]
+                j -= 1
+            gd.sorted[j + 1] = val
+
+
+@ti.func
+def disc_repulsion(p, od: ti.template(), n_discs: ti.i32, eta: float, r0: float, dmin: float):
+    """Force [m/s^2] and energy of the static discs on a UAV at p."""
+    f = ti.Vector([0.0, 0.0])
+    w = 0.0
+    for q in range(n_discs):
+        d3 = od.disc[q]
+        diff = p - ti.Vector([d3[0], d3[1]])
+        dc = diff.norm()
+        surf = dc - d3[2]
+        if surf < r0:
+            u = ti.Vector([1.0, 0.0])
+            if dc > 0:
+                u = diff / dc
+            s = ti.max(surf, dmin)
+            f += eta * r0 / s * u
+            w += -eta * r0 * ti.log(s / r0)
+    return f, w
+
+
+@ti.kernel
+def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
+                     od: ti.template(), n: ti.i32, n_layers: ti.i32, n_discs: ti.i32,
+                     inv_cell: float, eta: float, r0: float, dmin: float, safety: float,
+                     with_metrics: ti.template()):
+    """Formation force per UAV (no damping) into ``sw.f``.
+
+    Gathers, per UAV, the collision avoidance of every non-sibling UAV closer
+    than r0 through the grid (3x3 cells of side >= r0), the static discs and
+    the layer forces (``sw.f1`` + ``gr.Facc`` of its subgroup). With metrics:
+    per-UAV kinetic energy, obstacle energy (each pair once), minimum distance
+    to any UAV within r0 (r0 if none) and near-miss count (pairs once).
+    """
+    T = gd.T
+    for i in range(n):
+        xi = sw.x[i]
+        si = sw.sub[i]
+        cc = cell_of(xi, inv_cell)
+        fo = ti.Vector([0.0, 0.0])
+        w = 0.0
+        dmn = r0
+        near = 0
+        for dx, dy in ti.static(ti.ndrange((-1, 2), (-1, 2))):
+            cx = cc[0] + dx
+            cy = cc[1] + dy
+            key = bucket_of(cx, cy, T)
+            for e in range(gd.start[key], gd.start[key + 1]):
+                j = gd.sorted[e]
+                xj = sw.x[j]
+                cj = cell_of(xj, inv_cell)
+                if j != i and cj[0] == cx and cj[1] == cy:
+                    diff = xj - xi
+                    dist = diff.norm()
+                    if dist < r0:
+                        if ti.static(with_metrics):
+                            dmn = ti.min(dmn, dist)
+                            if j > i and dist < safety:
+                                near += 1
+                        if si < 0 or sw.sub[j] != si:
+                            u = pair_dir(diff, dist, i, j)
+                            dc = ti.max(dist, dmin)
+                            fo -= eta * r0 / dc * u
+                            if ti.static(with_metrics):
+                                if j > i:
+                                    w += -eta * r0 * ti.log(dc / r0)
+        fd, wd = disc_repulsion(xi, od, n_discs, eta, r0, dmin)
+        f = fo + fd
+        if si >= 0 and n_layers >= 1:
+            f += sw.f1[i]
+            if n_layers >= 2:
+                f += gr.Facc[si]
+        sw.f[i] = f
+        if ti.static(with_metrics):
+            sw.ke[i] = 0.5 * sw.v[i].norm_sqr()
+            sw.w_obs[i] = w + wd
+            sw.dmin[i] = dmn
+            sw.near[i] = near
+
+
+@ti.kernel
+def integrate(sw: ti.template(), n: ti.i32, k1: float, dt: float, v_cruise: float,
+              a_max: float, v_max: float):
+    """Semi-implicit Euler for every active UAV (frozen ones, sub < 0, stay put).
+
+    u = f - k1 (v - v_cruise (cos psi, sin psi)), |u| <= a_max and |v| <= v_max
+    when those are > 0; then v += dt u, x += dt v.
+    """
+    for i in range(n):
+        if sw.sub[i] >= 0:
+            vi = sw.v[i]
+            th = sw.psi[i]
+            u = sw.f[i] - k1 * (vi - v_cruise * ti.Vector([ti.cos(th), ti.sin(th)]))
+            if a_max > 0:
+                un = u.norm()
+                if un > a_max:
+                    u *= a_max / un
+            vi += dt * u
+            if v_max > 0:
+                vn = vi.norm()
+                if vn > v_max:
+                    vi *= v_max / vn
+            sw.v[i] = vi
+            sw.x[i] += dt * vi
+
+
+@ti.kernel
+def guard_check(sw: ti.template(), n: ti.i32):
+    """scalars[0] = max speed, scalars[1] = number of UAVs with a non-finite x or v."""
+    sw.scalars[0] = 0.0
+    sw.scalars[1] = 0.0
+    for i in range(n):
+        xi = sw.x[i]
+        vi = sw.v[i]
+        bad = 0
+        for d in ti.static(range(2)):
+            if not (ti.abs(xi[d]) < 1e30) or not (ti.abs(vi[d]) < 1e30):
+                bad = 1
+        if bad == 1:
+            ti.atomic_add(sw.scalars[1], 1.0)
+        else:
+            ti.atomic_max(sw.scalars[0], vi.norm())

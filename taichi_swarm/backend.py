@@ -1,0 +1,69 @@
+"""The one place that initialises Taichi.
+
+Nothing in the package calls ``ti.init`` at import time; the CLI, the Python
+API and the test fixture call :func:`init_backend` once per process.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+ARCHES = ("cpu", "gpu", "cuda", "vulkan", "metal", "opengl")
+
+
+@dataclass(frozen=True)
+class Backend:
+    """What :func:`init_backend` set up."""
+
+    arch: str
+    threads: int
+    precision: str
+    debug: bool
+
+
+_current: Backend | None = None
+
+
+def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
+                 debug: bool = False, seed: int = 0) -> Backend:
+    """Initialise Taichi (idempotent for identical arguments).
+
+    arch: 'cpu' (default), 'gpu', 'cuda', 'vulkan', 'metal' or 'opengl'.
+    threads: CPU threads; 0 = all cores.
+    precision: 'f32' or 'f64' default float type of kernels.
+    seed: Taichi's own RNG seed (the engine draws its random numbers from a
+        counter-based hash, so this only affects ``ti.random``, which it does not use).
+    Re-initialising with other arguments resets Taichi: fields allocated
+    before are invalid afterwards.
+    """
+    global _current
+    if arch not in ARCHES:
+        raise ValueError(f"--arch: must be one of {', '.join(ARCHES)}, got {arch!r}")
+    if precision not in ("f32", "f64"):
+        raise ValueError(f"precision: must be 'f32' or 'f64', got {precision!r}")
+    threads = int(threads) if threads else (os.cpu_count() or 1)
+    want = Backend(arch, threads, precision, debug)
+    if _current == want:
+        return _current
+    import taichi as ti
+
+    ti_arch = {"cpu": ti.cpu, "gpu": ti.gpu, "cuda": ti.cuda, "vulkan": ti.vulkan,
+               "metal": ti.metal, "opengl": ti.opengl}[arch]
+    if _current is not None:
+        from taichi_swarm.kernels import fields as kf
+
+        ti.reset()
+        kf.reset_pool()
+    ti.init(arch=ti_arch, default_fp=ti.f32 if precision == "f32" else ti.f64,
+            default_ip=ti.i32, cpu_max_num_threads=threads, random_seed=seed,
+            debug=debug, log_level=ti.WARN, offline_cache=True)
+    actual = ti.lang.impl.current_cfg().arch
+    if arch in ("cuda", "vulkan", "metal", "opengl") and actual == ti.cpu:
+        raise RuntimeError(f"--arch {arch}: backend not available on this machine")
+    _current = want
+    return want
+
+
+def current_backend() -> Backend | None:
+    return _current

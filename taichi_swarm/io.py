@@ -1,0 +1,153 @@
+"""Files of a run: atomic writes, the incremental CSV log, state and topology files.
+
+Every file that is written whole (state, topology, manifest, config) goes to a
+temporary file in the same folder first and is renamed into place, so a crash
+never leaves a truncated file. CSV logs are appended one complete row per
+``write`` and flushed, so an interrupted run leaves a parseable CSV.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from .simulation import InitialState, check_state_arrays
+
+STATE_KEYS = ("x", "v", "psi", "step")
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file and a rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def write_json(path: Path, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
+def save_npz(path: Path, **arrays: Any) -> None:
+    """np.savez to ``path`` atomically."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def save_state(path: Path, state: InitialState, **extra: Any) -> None:
+    """State file: x (n,2), v (n,2), psi (n,) float64 by UAV id, step (int), plus extras."""
+    save_npz(path, x=state.x, v=state.v, psi=state.psi, step=np.int64(state.step), **extra)
+
+
+def load_state(path: str | Path, n: int | None = None) -> InitialState:
+    """Read a state file; x is required, v and psi default to 0, step to 0.
+
+    Raises ValueError with a one-line message on a missing, corrupt or
+    mismatched file.
+    """
+    path = Path(path)
+    what = f"init: {path}"
+    if not path.is_file():
+        raise ValueError(f"{what}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: np.asarray(z[k]) for k in z.files}
+    except Exception as exc:  # zipfile.BadZipFile, ValueError, OSError, ...
+        raise ValueError(f"{what}: not a readable .npz state file ({type(exc).__name__})") from None
+    if "x" not in data:
+        raise ValueError(f"{what}: no array 'x' (n, 2) in the file")
+    x = data["x"].astype(np.float64)
+    if x.ndim != 2 or x.shape[1] != 2:
+        raise ValueError(f"{what}: x must have shape (n, 2), got {x.shape}")
+    v = data.get("v", np.zeros_like(x)).astype(np.float64)
+    psi = data.get("psi", np.zeros(x.shape[0])).astype(np.float64)
+    check_state_arrays(x, v, psi, what)
+    if n is not None and x.shape[0] != n:
+        raise ValueError(f"{what}: file has {x.shape[0]} UAVs but n = {n} (set n = {x.shape[0]})")
+    step = int(data["step"]) if "step" in data else 0
+    return InitialState(x, v, psi, step)
+
+
+class CsvLog:
+    """Append-only CSV with a fixed header; each row is written whole and flushed."""
+
+    def __init__(self, path: Path, columns: list[str]):
+        self.path = Path(path)
+        self.columns = list(columns)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self._fh = open(self.path, "a", newline="")
+        if new:
+            self._write_line(self.columns)
+
+    def _write_line(self, values: Iterable[Any]) -> None:
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerow(values)
+        self._fh.write(buf.getvalue())
+        self._fh.flush()
+
+    def write(self, row: dict[str, Any]) -> None:
+        self._write_line(_fmt(row[c]) for c in self.columns)
+
+    def write_values(self, values: Iterable[Any]) -> None:
+        self._write_line(_fmt(v) for v in values)
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+            self._fh.close()
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, np.floating):
+        return repr(float(v))
+    return str(v)
+
+
+def read_csv(path: str | Path) -> dict[str, np.ndarray]:
+    """A CSV log as columns: numeric columns as float64 arrays, others as str arrays."""
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows:
+        return {}
+    head, body = rows[0], [r for r in rows[1:] if len(r) == len(rows[0])]
+    out: dict[str, np.ndarray] = {}
+    for j, name in enumerate(head):
+        col = [r[j] for r in body]
+        try:
+            out[name] = np.asarray(col, dtype=np.float64)
+        except ValueError:
+            out[name] = np.asarray(col, dtype=str)
+    return out

@@ -1,0 +1,148 @@
+"""What a run measures (MODEL.md section 6): pure reductions of the state.
+
+The kernels leave per-UAV and per-group terms in fields; this module reduces
+them in float64 numpy (a fixed order, so rows are bitwise repeatable) into one
+CSV row. Column names are declared by :func:`columns`.
+
+Angles: circular statistics throughout; a spread is the largest circular
+distance from the circular mean, in degrees.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .topology import Topology
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .simulation import Simulation
+
+PHASES = ("formation", "consensus", "migration", "done")
+
+
+def columns(n_layers: int) -> list[str]:
+    """The metrics.csv header for a graph of ``n_layers`` layers."""
+    cols = ["step", "time", "phase", "consensus_layer"]
+    for m in range(1, n_layers + 1):
+        cols += [f"err_max_l{m}", f"err_mean_l{m}"]
+    cols += ["min_dist", "near_miss", "kinetic", "potential", "energy", "max_speed",
+             "vel_disagreement", "yaw_spread_deg", "polarization"]
+    return cols
+
+
+# -- circular statistics -----------------------------------------------------
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to (-pi, pi]."""
+    w = np.mod(np.asarray(a, np.float64) + np.pi, 2 * np.pi) - np.pi
+    return np.where(w <= -np.pi, w + 2 * np.pi, w)
+
+
+def circular_mean(a: np.ndarray) -> float:
+    """atan2 of the summed sines and cosines [rad]."""
+    a = np.asarray(a, np.float64)
+    return float(np.arctan2(np.sin(a).sum(), np.cos(a).sum()))
+
+
+def yaw_spread_deg(a: np.ndarray) -> float:
+    """Largest circular distance of a yaw from the circular mean [deg]."""
+    a = np.asarray(a, np.float64)
+    if a.size == 0:
+        return 0.0
+    return float(np.degrees(np.abs(wrap_angle(a - circular_mean(a))).max()))
+
+
+def polarization(a: np.ndarray) -> float:
+    """|mean of exp(i psi)| in [0, 1]."""
+    a = np.asarray(a, np.float64)
+    if a.size == 0:
+        return 1.0
+    return float(np.hypot(np.cos(a).mean(), np.sin(a).mean()))
+
+
+# -- reductions of the kernels' terms ----------------------------------------
+
+def reduce_fields(sim: "Simulation") -> dict[str, float]:
+    """One metrics row (without step/time/phase) from the last metrics pass."""
+    sw, gr = sim.fields.swarm, sim.fields.graph
+    n, L, off = sim.n, sim.L, sim.level_off
+    active = sw.sub.to_numpy()[:n] >= 0
+    row: dict[str, float] = {}
+    pot = 0.0
+    if L:
+        emax = gr.err_max.to_numpy()[: off[L + 1]].astype(np.float64)
+        esum = gr.err_sum.to_numpy()[: off[L + 1]].astype(np.float64)
+        en = gr.energy.to_numpy()[: off[L + 1]].astype(np.float64)
+        for m in range(1, L + 1):
+            sl = slice(off[m], off[m + 1])
+            row[f"err_max_l{m}"] = float(emax[sl].max())
+            row[f"err_mean_l{m}"] = float(esum[sl].sum() / max(sim.pairs_per_level[m - 1], 1))
+        pot += float(en.sum())
+    ke = sw.ke.to_numpy()[:n].astype(np.float64)
+    wo = sw.w_obs.to_numpy()[:n].astype(np.float64)
+    dmin = sw.dmin.to_numpy()[:n].astype(np.float64)
+    near = sw.near.to_numpy()[:n]
+    v = sw.v.to_numpy()[:n].astype(np.float64)[active]
+    psi = sw.psi.to_numpy()[:n].astype(np.float64)[active]
+    pot += float(wo.sum())
+    kin = float(ke.sum())
+    row["min_dist"] = float(dmin.min())
+    row["near_miss"] = int(near.sum())
+    row["kinetic"] = kin
+    row["potential"] = pot
+    row["energy"] = kin + pot
+    row["max_speed"] = float(np.sqrt(2.0 * ke.max()))
+    if v.shape[0]:
+        row["vel_disagreement"] = float(np.linalg.norm(v - v.mean(axis=0), axis=1).max())
+    else:
+        row["vel_disagreement"] = 0.0
+    row["yaw_spread_deg"] = yaw_spread_deg(psi)
+    row["polarization"] = polarization(psi)
+    return row
+
+
+# -- per-pair data for small runs (figure 2) ---------------------------------
+
+def sibling_pairs(topo: Topology) -> list[np.ndarray]:
+    """For each layer m, an (P_m, 2) array of sibling pairs (level-(m-1) labels)."""
+    out = []
+    for m in range(1, topo.n_layers + 1):
+        cp = topo.child_ptr[m - 1]
+        pairs = []
+        for k in range(cp.shape[0] - 1):
+            kids = np.arange(cp[k], cp[k + 1])
+            for a in range(kids.size):
+                for b in range(a + 1, kids.size):
+                    pairs.append((kids[a], kids[b]))
+        out.append(np.asarray(pairs, np.int64).reshape(-1, 2))
+    return out
+
+
+def level_centroids(topo: Topology, x_slots: np.ndarray) -> list[np.ndarray]:
+    """Centroid of every node per level (level 0 = the UAVs), from slot-ordered x."""
+    cents = [x_slots]
+    for m in range(1, topo.n_layers + 1):
+        ptr = topo.uav_ptr(m)
+        csum = np.concatenate([np.zeros((1, 2)), np.cumsum(x_slots, axis=0)])
+        cents.append((csum[ptr[1:]] - csum[ptr[:-1]]) / np.diff(ptr)[:, None])
+    return cents
+
+
+def pair_distances(topo: Topology, x_slots: np.ndarray, pairs: list[np.ndarray]) -> np.ndarray:
+    cents = level_centroids(topo, x_slots)
+    out = [np.linalg.norm(cents[m][p[:, 1]] - cents[m][p[:, 0]], axis=1)
+           for m, p in enumerate(pairs)]
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def pair_names(topo: Topology, pairs: list[np.ndarray]) -> list[str]:
+    """Column names ``l<m>:<a>-<b>``: UAV ids for layer 1, node labels above."""
+    names = []
+    for m, p in enumerate(pairs, start=1):
+        for a, b in p:
+            if m == 1:
+                a, b = sorted((int(topo.order[a]), int(topo.order[b])))
+            names.append(f"l{m}:{a}-{b}")
+    return names

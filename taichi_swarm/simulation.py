@@ -1,0 +1,232 @@
+"""The step: orchestrates the kernels over one swarm's fields.
+
+:class:`Simulation` owns the fields of one swarm (in hierarchy order), uploads
+the layer graph, and offers the operations the runner composes into phases:
+``compute_forces`` (optionally with metrics), ``integrate``, ``yaw_step``,
+``guard``. It does no file I/O, printing or timing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import metrics as metrics_mod
+from .config import Config
+from .topology import Topology, build_topology
+
+
+@dataclass
+class InitialState:
+    """A swarm state by original UAV id: x, v (n, 2) f64 [m, m/s], psi (n,) [rad]."""
+
+    x: np.ndarray
+    v: np.ndarray
+    psi: np.ndarray
+    step: int = 0
+
+
+def check_state_arrays(x: np.ndarray, v: np.ndarray, psi: np.ndarray, what: str) -> None:
+    """Raise ValueError (one line) unless shapes match and values are finite."""
+    n = x.shape[0] if x.ndim == 2 else -1
+    if x.ndim != 2 or x.shape[1] != 2 or n < 1:
+        raise ValueError(f"{what}: x must have shape (n, 2), got {x.shape}")
+    if v.shape != x.shape:
+        raise ValueError(f"{what}: v must have shape {x.shape}, got {v.shape}")
+    if psi.shape != (n,):
+        raise ValueError(f"{what}: psi must have shape ({n},), got {psi.shape}")
+    for name, arr in (("x", x), ("v", v), ("psi", psi)):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{what}: {name} has non-finite values")
+
+
+class Simulation:
+    """One swarm on the initialised Taichi backend.
+
+    cfg: the run's config; state: the initial state by UAV id. The layer
+    graph is built from ``state.x`` unless ``topology`` is given.
+    """
+
+    def __init__(self, cfg: Config, state: InitialState, topology: Topology | None = None):
+        from taichi_swarm.kernels import fields as kf
+
+        self.cfg = cfg
+        n = state.x.shape[0]
+        if n != cfg.n:
+            raise ValueError(f"n: config says {cfg.n} UAVs, state has {n}")
+        self.n = n
+        self.topology = topology if topology is not None else build_topology(state.x, cfg.N0)
+        self.L = self.topology.n_layers
+        self.r_layer = cfg.model.layer_distances(self.L)
+        self.fields = kf.acquire(n)
+        self._upload_graph()
+        self.set_state(state.x, state.v, state.psi)
+        self.step_count = state.step
+        self._pair_lists: list[np.ndarray] | None = None
+
+    # -- setup --------------------------------------------------------------
+    def _upload_graph(self) -> None:
+        topo, L, n = self.topology, self.L, self.n
+        sizes = [topo.level_size(m) for m in range(L + 1)]
+        off = [0, 0]
+        for m in range(1, L + 1):
+            off.append(off[-1] + sizes[m])
+        self.level_off = off           # level m nodes: off[m]:off[m+1]
+        n_nodes = off[L + 1] if L else 0
+        cap = self.fields.cap
+        clo = np.zeros(cap, np.int32)
+        chi = np.zeros(cap, np.int32)
+        parent = np.full(cap, -1, np.int32)
+        size = np.ones(cap, np.float64)
+        r = np.ones(cap, np.float64)
+        for m in range(1, L + 1):
+            cp = topo.child_ptr[m - 1]
+            base = off[m - 1] if m >= 2 else 0
+            sl = slice(off[m], off[m + 1])
+            clo[sl] = base + cp[:-1]
+            chi[sl] = base + cp[1:]
+            r[sl] = self.r_layer[m - 1]
+            up = topo.uav_ptr(m)
+            size[sl] = np.diff(up)
+            if m < L:
+                parent[sl] = off[m + 1] + topo.parent(m + 1)
+        g = self.fields.graph
+        g.clo.from_numpy(clo)
+        g.chi.from_numpy(chi)
+        g.parent.from_numpy(parent)
+        g.size.from_numpy(size.astype(self._np_float))
+        g.r.from_numpy(r.astype(self._np_float))
+        sub = np.zeros(cap, np.int32)
+        if L:
+            sub[:n] = topo.ancestor_of_slots(1)
+        self.fields.swarm.sub.from_numpy(sub)
+        self.n_nodes = n_nodes
+        # pairs per level, for mean errors
+        self.pairs_per_level = []
+        for m in range(1, L + 1):
+            k = np.diff(topo.child_ptr[m - 1])
+            self.pairs_per_level.append(int((k * (k - 1) // 2).sum()))
+        discs = np.zeros((kf_max_discs(), 3), np.float64)
+        d = np.asarray(self.cfg.obstacles.discs, np.float64).reshape(-1, 3)
+        discs[: d.shape[0]] = d
+        self.fields.obstacles.disc.from_numpy(discs.astype(self._np_float))
+        self.n_discs = d.shape[0]
+
+    @property
+    def _np_float(self) -> type:
+        return np.float32 if self.cfg.precision == "f32" else np.float64
+
+    def set_state(self, x: np.ndarray, v: np.ndarray, psi: np.ndarray) -> None:
+        """Upload a state given by UAV id (rows of the original input)."""
+        order, cap, n = self.topology.order, self.fields.cap, self.n
+        ft = self._np_float
+        for fld, arr, shape in ((self.fields.swarm.x, x, (cap, 2)),
+                                (self.fields.swarm.v, v, (cap, 2)),
+                                (self.fields.swarm.psi, psi, (cap,))):
+            buf = np.zeros(shape, ft)
+            buf[:n] = np.asarray(arr, np.float64)[order]
+            fld.from_numpy(buf)
+        self.fields.swarm.f1.fill(0)
+
+    def release(self) -> None:
+        """Give the fields back to the pool; the object is unusable afterwards."""
+        from taichi_swarm.kernels import fields as kf
+
+        kf.release(self.fields)
+
+    # -- the step -----------------------------------------------------------
+    def compute_forces(self, with_metrics: bool = False) -> None:
+        """Formation force of the current state into the force buffer."""
+        from taichi_swarm.kernels import forces as K
+
+        sw, gr, gd = self.fields.swarm, self.fields.graph, self.fields.grid
+        m = self.cfg.model
+        L, off = self.L, self.level_off
+        dmin = m.d_clamp
+        if L >= 1:
+            n1 = off[2]
+            K.layer1_forces(sw, gr, n1, m.zeta, dmin)
+            if L >= 2:
+                K.centroids_level1(sw, gr, n1)
+                for lev in range(2, L):
+                    K.centroids_upper(gr, off[lev], off[lev + 1])
+                K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, dmin)
+                for lev in range(L - 1, 0, -1):
+                    K.push_down(gr, off[lev], off[lev + 1], 1 if lev == L - 1 else 0)
+        inv_cell = 1.0 / m.r0
+        K.grid_build(sw, gd, self.n, inv_cell)
+        K.formation_forces(sw, gr, gd, self.fields.obstacles, self.n, L, self.n_discs, inv_cell,
+                           m.eta, m.r0, dmin, self.cfg.safety, with_metrics)
+
+    def integrate(self, v_cruise: float = 0.0) -> None:
+        """Advance x, v by one step using the last computed forces."""
+        from taichi_swarm.kernels import forces as K
+
+        m = self.cfg.model
+        K.integrate(self.fields.swarm, self.n, m.k1, m.dt, v_cruise, m.a_max, m.v_max)
+        self.step_count += 1
+
+    def yaw_step(self, layer: int) -> float:
+        """One yaw-consensus update; ``layer`` >= 1 sequential, 0 concurrent.
+
+        Returns the largest |yaw - target| before the update [rad].
+        """
+        from taichi_swarm.kernels import consensus as C
+
+        if self.L == 0:
+            return 0.0
+        sw, gr = self.fields.swarm, self.fields.graph
+        off, L = self.level_off, self.L
+        c = self.cfg.consensus
+        top = L if layer == 0 else layer
+        C.yaw_sums_level1(sw, gr, off[2])
+        for lev in range(2, top + 1):
+            C.yaw_sums_upper(gr, off[lev], off[lev + 1])
+        max_turn = math.radians(c.omega_max_deg) * self.cfg.model.dt
+        C.yaw_update(sw, gr, self.n, layer, off[L], c.kappa, max_turn)
+        return float(sw.scalars[2])
+
+    def guard(self) -> tuple[float, int]:
+        """(max speed [m/s], number of UAVs with non-finite x or v)."""
+        from taichi_swarm.kernels import forces as K
+
+        K.guard_check(self.fields.swarm, self.n)
+        s = self.fields.swarm.scalars
+        return float(s[0]), int(s[1])
+
+    # -- read-back ----------------------------------------------------------
+    def state(self) -> InitialState:
+        """Current state by UAV id, float64."""
+        sw, n, order = self.fields.swarm, self.n, self.topology.order
+        out = []
+        for fld in (sw.x, sw.v, sw.psi):
+            a = fld.to_numpy()[:n].astype(np.float64)
+            b = np.empty_like(a)
+            b[order] = a
+            out.append(b)
+        return InitialState(out[0], out[1], out[2], self.step_count)
+
+    def metrics(self) -> dict[str, float]:
+        """Reduce the metric terms of the last ``compute_forces(with_metrics=True)``."""
+        return metrics_mod.reduce_fields(self)
+
+    def pair_distances(self) -> np.ndarray:
+        """Distance of every sibling pair of every layer [m], in :meth:`pair_names` order."""
+        x = self.fields.swarm.x.to_numpy()[: self.n].astype(np.float64)
+        return metrics_mod.pair_distances(self.topology, x, self._pairs())
+
+    def pair_names(self) -> list[str]:
+        return metrics_mod.pair_names(self.topology, self._pairs())
+
+    def _pairs(self) -> list[np.ndarray]:
+        if self._pair_lists is None:
+            self._pair_lists = metrics_mod.sibling_pairs(self.topology)
+        return self._pair_lists
+
+
+def kf_max_discs() -> int:
+    from taichi_swarm.kernels.fields import MAX_DISCS
+
+    return MAX_DISCS
