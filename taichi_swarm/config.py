@@ -114,10 +114,11 @@ class ConsensusConfig:
     """'sequential' (the paper: layer by layer) or 'concurrent' (baseline)"""
     kappa: float = 0.1
     """fraction of the yaw error corrected per step (1 = the paper's eq. 23)"""
-    omega_max_deg: float = 90.0
+    omega_max_deg: float = 180.0
     """yaw-rate limit [deg/s]; 0 = no limit"""
-    tol_deg: float = 0.05
-    """a group agrees when every UAV is within this of its group mean [deg]"""
+    tol_deg: float = 0.5
+    """a layer is done when every UAV is within this of its group's mean [deg];
+    after the last layer the UAVs keep tracking it (also during migration)"""
     max_steps: int = 2000
 
     def validate(self) -> None:

@@ -129,10 +129,10 @@ class CsvLog:
 
 
 def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, np.floating):
+    if isinstance(v, (float, np.floating)):
         return repr(float(v))
+    if isinstance(v, np.integer):
+        return str(int(v))
     return str(v)
 
 

@@ -223,6 +223,8 @@ class Runner:
                 if final:
                     break
                 sim.integrate(cfg.migration.speed if phase == "migration" else 0.0)
+                if phase == "migration" and cfg.consensus.enabled:
+                    sim.yaw_step(layer)          # keep tracking the last consensus layer
                 if phase == "consensus":
                     dev = sim.yaw_step(layer)
                     if dev < math.radians(cfg.consensus.tol_deg):
