@@ -318,3 +318,29 @@ def guard_check(sw: ti.template(), n: ti.i32):
             ti.atomic_add(sw.scalars[1], 1.0)
         else:
             ti.atomic_max(sw.scalars[0], vi.norm())
+
+
+@ti.kernel
+def grid_neighbours(sw: ti.template(), gd: ti.template(), n: ti.i32, inv_cell: float,
+                    radius: float, count: ti.types.ndarray(), idsum: ti.types.ndarray()):
+    """For tests: per UAV, the number of other UAVs within ``radius`` (<= cell size)
+    found through the grid, and the sum of their (slot + 1)^2 (an order-free fingerprint)."""
+    T = gd.T
+    for i in range(n):
+        xi = sw.x[i]
+        cc = cell_of(xi, inv_cell)
+        c = 0
+        s = ti.cast(0, ti.i64)
+        for dx, dy in ti.static(ti.ndrange((-1, 2), (-1, 2))):
+            cx = cc[0] + dx
+            cy = cc[1] + dy
+            key = bucket_of(cx, cy, T)
+            for e in range(gd.start[key], gd.start[key + 1]):
+                j = gd.sorted[e]
+                cj = cell_of(sw.x[j], inv_cell)
+                if j != i and cj[0] == cx and cj[1] == cy:
+                    if (sw.x[j] - xi).norm() < radius:
+                        c += 1
+                        s += ti.cast(j + 1, ti.i64) * ti.cast(j + 1, ti.i64)
+        count[i] = c
+        idsum[i] = s

@@ -224,3 +224,27 @@ class NumpyStepper:
         u = self.forces(x) - self.k1 * v
         v = v + self.dt * u
         return x + self.dt * v, v
+
+
+def greedy_nn_grouping(x: np.ndarray, g: int) -> np.ndarray:
+    """(n,) subgroup labels: each unassigned UAV in id order takes its g-1 nearest
+    unassigned neighbours (the baseline the topology's tightness is compared with)."""
+    from scipy.spatial import cKDTree
+
+    n = x.shape[0]
+    tree = cKDTree(x)
+    label = np.full(n, -1, np.int64)
+    q = 0
+    for i in range(n):
+        if label[i] >= 0:
+            continue
+        k = min(n, 4 * g)
+        while True:
+            _, idx = tree.query(x[i], k=k)
+            free = [j for j in np.atleast_1d(idx) if label[j] < 0][:g]
+            if len(free) == g or k >= n:
+                break
+            k = min(n, 4 * k)
+        label[free] = q
+        q += 1
+    return label

@@ -1,0 +1,160 @@
+"""The command line as a user runs it: outputs, bad input, divergence, import hygiene."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "experiments" / "paper_n27.toml"
+
+
+def cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "taichi_swarm", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd, timeout=600)
+
+
+QUICK = ["--set", "formation.max_steps=60", "--set", "consensus.max_steps=40",
+         "--set", "migration.duration=0.4", "--quiet"]
+
+
+def test_run_writes_a_complete_run_directory(tmp_path):
+    out = tmp_path / "run"
+    p = cli("run", PAPER, "--out", out, "--set", "n=30", "--seed", "4", *QUICK)
+    assert p.returncode == 0, p.stderr
+    for f in ("config.toml", "manifest.json", "metrics.csv", "state_initial.npz",
+              "state_final.npz", "topology.npz", "pairs.csv", "yaws.csv"):
+        assert (out / f).is_file(), f
+    man = json.loads((out / "manifest.json").read_text())
+    for key in ("version", "taichi", "arch", "threads", "seed", "start", "end", "wall_time_s",
+                "status"):
+        assert key in man
+    assert man["status"] == "completed" and man["seed"] == 4 and man["n"] == 30
+    import tomllib
+    cfg = tomllib.loads((out / "config.toml").read_text())
+    assert cfg["n"] == 30 and cfg["seed"] == 4 and cfg["formation"]["max_steps"] == 60
+    header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
+    for col in ("step", "time", "phase", "consensus_layer", "err_max_l1", "err_mean_l1",
+                "min_dist", "near_miss", "kinetic", "potential", "energy", "max_speed",
+                "vel_disagreement", "yaw_spread_deg", "polarization"):
+        assert col in header
+    with np.load(out / "state_final.npz") as z:
+        assert z["x"].shape == (30, 2) and z["v"].shape == (30, 2) and z["psi"].shape == (30,)
+        assert int(z["step"]) == man["steps"]
+    with np.load(out / "topology.npz") as z:
+        assert z["parent_1"].shape == (30,)
+        L = int(z["n_layers"])
+        for m in range(2, L + 1):
+            assert z[f"parent_{m}"].shape[0] == int(z[f"parent_{m - 1}"].max()) + 1
+
+    # a run can start from that state
+    out2 = tmp_path / "run2"
+    p = cli("run", PAPER, "--out", out2, "--set", "n=30", "--init", out / "state_final.npz",
+            *QUICK)
+    assert p.returncode == 0, p.stderr
+    with np.load(out / "state_final.npz") as a, np.load(out2 / "state_initial.npz") as b:
+        np.testing.assert_array_equal(a["x"], b["x"])
+        np.testing.assert_array_equal(a["psi"], b["psi"])
+
+
+BAD = [
+    (["--set", "model.zta=3"], "model.zta"),
+    (["--set", "bogus=1"], "bogus"),
+    (["--set", "model.dt=\"fast\""], "model.dt"),
+    (["--set", "n=0"], "n:"),
+    (["--set", "n=2.5"], "n:"),
+    (["--set", "N0=0"], "N0"),
+    (["--set", "model.dt=0"], "model.dt"),
+    (["--set", "model.dt=-0.1"], "model.dt"),
+    (["--set", "model.r=[2.0, -4.0]"], "model.r[1]"),
+    (["--set", "model.r=[0]"], "model.r[0]"),
+    (["--set", "consensus.schedule=\"random\""], "consensus.schedule"),
+    (["--init", "/nonexistent/state.npz"], "init"),
+    (["--set", "formation.tol=0"], "formation.tol"),
+    (["--set", "obstacles.discs=[[1, 2]]"], "obstacles.discs[0]"),
+]
+
+
+@pytest.mark.parametrize("args,field", BAD)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, args, field):
+    out = tmp_path / "never"
+    p = cli("run", PAPER, "--out", out, *args)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    assert field in lines[0] and "Traceback" not in p.stderr
+    assert not out.exists()
+
+
+def test_missing_config_and_corrupt_state(tmp_path):
+    p = cli("run", tmp_path / "nope.toml", "--out", tmp_path / "x")
+    assert p.returncode == 2 and "nope.toml" in p.stderr and len(p.stderr.splitlines()) == 1
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip file")
+    p = cli("run", PAPER, "--out", tmp_path / "y", "--init", bad)
+    assert p.returncode == 2 and "init" in p.stderr and len(p.stderr.splitlines()) == 1
+    np.savez(tmp_path / "wrong_n.npz", x=np.zeros((5, 2)))
+    p = cli("run", PAPER, "--out", tmp_path / "z", "--init", tmp_path / "wrong_n.npz")
+    assert p.returncode == 2 and "n = 27" in p.stderr
+    assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
+    toml = tmp_path / "broken.toml"
+    toml.write_text("n = [1,\n")
+    p = cli("validate", toml)
+    assert p.returncode == 2 and "not valid TOML" in p.stderr
+
+
+def test_validate(tmp_path):
+    p = cli("validate", PAPER)
+    assert p.returncode == 0 and "ok" in p.stdout
+    p = cli("validate", PAPER, "--set", "model.eta=-1")
+    assert p.returncode == 2 and "model.eta" in p.stderr
+
+
+def test_divergence_is_detected_and_never_written_as_nan(tmp_path):
+    out = tmp_path / "div"
+    p = cli("run", PAPER, "--out", out, "--set", "model.dt=3.0", "--set", "output.log_every=1",
+            "--quiet")
+    assert p.returncode == 3, p.stderr
+    assert "diverged" in p.stderr
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["status"] == "diverged" and "step" in man["message"]
+    body = (out / "metrics.csv").read_text().lower()
+    assert "nan" not in body and "inf" not in body
+    assert not (out / "state_final.npz").exists()
+
+
+def test_import_does_not_initialise_taichi():
+    code = ("import sys, taichi_swarm, taichi_swarm.config, taichi_swarm.topology, "
+            "taichi_swarm.runner, taichi_swarm.cli\n"
+            "assert 'taichi' not in sys.modules, 'taichi imported'\n"
+            "import taichi_swarm.kernels.forces, taichi_swarm.kernels.consensus\n"
+            "import taichi as ti\n"
+            "assert ti.lang.impl.get_runtime().prog is None, 'initialised'\n"
+            "print('ok')")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0 and "ok" in p.stdout, p.stderr
+
+
+def test_kernels_are_inside_the_package():
+    import taichi_swarm.kernels as k
+
+    assert Path(k.__file__).parent.name == "kernels"
+    p = subprocess.run([sys.executable, "-c", "import kernels"], capture_output=True,
+                       text=True, cwd="/")
+    assert p.returncode != 0                     # no top-level module named 'kernels'
+
+
+def test_plot_writes_figures(tmp_path):
+    out = tmp_path / "run"
+    assert cli("run", PAPER, "--out", out, *QUICK).returncode == 0
+    p = cli("plot", out)
+    assert p.returncode == 0, p.stderr
+    import matplotlib.image as mpimg
+
+    for name in ("fig2_distances.png", "fig3_yaw.png", "energy.png", "formation.png"):
+        img = mpimg.imread(out / name)
+        assert img.shape[0] > 200 and img.shape[1] > 200
+        assert img[..., :3].std() > 0.02             # not a blank canvas

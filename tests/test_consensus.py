@@ -1,0 +1,137 @@
+"""Yaw consensus: circular statistics, the kernels against numpy, schedules, the paper's figure 3."""
+
+import math
+
+import numpy as np
+import pytest
+
+import taichi_swarm as ts
+from taichi_swarm import metrics as M
+from taichi_swarm import reference as ref
+from taichi_swarm.runner import initial_state
+from taichi_swarm.simulation import InitialState, Simulation
+
+from conftest import scatter, small_config
+
+
+def test_circular_mean_across_the_cut():
+    a = np.radians([179.0, -179.0])
+    assert abs(abs(M.circular_mean(a)) - math.pi) < 1e-12          # 180, not 0
+    assert M.yaw_spread_deg(a) == pytest.approx(1.0)
+    assert M.polarization(a) == pytest.approx(math.cos(math.radians(1.0)))
+    assert M.wrap_angle(np.array([math.pi, -math.pi, 3 * math.pi]))[0] == pytest.approx(math.pi)
+    assert np.all(M.wrap_angle(np.array([-math.pi, 3 * math.pi])) == pytest.approx(math.pi))
+
+
+def test_circular_stats_against_complex_reference():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        a = rng.normal(rng.uniform(-4, 4), rng.uniform(0.01, 1.5), rng.integers(1, 40))
+        z = np.exp(1j * a).mean()
+        assert M.circular_mean(a) == pytest.approx(np.angle(z), abs=1e-9)
+        assert M.polarization(a) == pytest.approx(abs(z), abs=1e-12)
+        d = np.degrees(np.abs(np.angle(np.exp(1j * (a - np.angle(z))))))
+        assert M.yaw_spread_deg(a) == pytest.approx(d.max(), abs=1e-9)
+
+
+def make(n, seed, **over):
+    cfg = small_config(n=n, seed=seed, **over)
+    st = initial_state(cfg)
+    return Simulation(cfg, st)
+
+
+@pytest.mark.parametrize("n", [9, 27, 28, 100])
+@pytest.mark.parametrize("layer", [0, 1, 2, 3])
+def test_yaw_step_matches_reference(backend, n, layer):
+    sim = make(n, 1, consensus__kappa=0.3, consensus__omega_max_deg=200.0)   # 4 deg per step
+    try:
+        if layer > sim.L:
+            pytest.skip("fewer layers")
+        psi = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
+        want, want_dev = ref.yaw_step(sim.topology, psi, layer, 0.3, math.radians(4))
+        dev = sim.yaw_step(layer)
+        got = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
+        assert np.abs(M.wrap_angle(got - want)).max() < 2e-5
+        assert dev == pytest.approx(want_dev, abs=2e-5)
+    finally:
+        sim.release()
+
+
+def test_gain_one_agrees_in_one_step(backend):
+    """The paper's eq. 23: with kappa = 1 and no rate limit, layer 1 agrees at once."""
+    sim = make(27, 2, consensus__kappa=1.0, consensus__omega_max_deg=0.0)
+    try:
+        sim.yaw_step(1)
+        psi = sim.fields.swarm.psi.to_numpy()[:27].astype(np.float64)
+        sub = sim.topology.ancestor_of_slots(1)
+        for k in range(sim.topology.level_size(1)):
+            assert M.yaw_spread_deg(psi[sub == k]) < 1e-4
+        assert M.yaw_spread_deg(psi) > 10              # but not the whole swarm yet
+    finally:
+        sim.release()
+
+
+def consensus_run(seed, tmp_path=None, **over):
+    cfg = small_config(seed=seed, **over)
+    return ts.run(cfg, tmp_path)
+
+
+def test_sequential_schedule_order_and_monotone_spread(backend, tmp_path):
+    res = consensus_run(0, tmp_path / "run", migration__enabled=False)
+    assert res.status == "completed"
+    data = ts.load_run(tmp_path / "run")
+    met, yaws = data["metrics"], data["yaws"]
+    topo = np.load(tmp_path / "run" / "topology.npz")
+    steps = met["step"].astype(int)
+    phase = met["phase"]
+    layer = met["consensus_layer"].astype(int)
+    cons = phase == "consensus"
+    assert cons.any()
+    # layers are visited in order 1, 2, 3
+    seq = [layer[i] for i in np.nonzero(cons)[0]]
+    assert seq == sorted(seq) and seq[0] == 1 and seq[-1] == 3
+    # layer m + 1 starts only once every level-m group agrees within tol
+    tol = math.radians(0.5)
+    psi_by_step = {int(s): np.array([yaws[f"yaw_{i}"][j] for i in range(27)])
+                   for j, s in enumerate(yaws["step"])}
+    group_of = {1: topo["parent_1"]}
+    group_of[2] = topo["parent_2"][topo["parent_1"]]
+    for i in np.nonzero(cons)[0][1:]:
+        if layer[i] != layer[i - 1]:
+            m = layer[i - 1]
+            psi = psi_by_step[int(steps[i])]
+            g = group_of[m]
+            for k in np.unique(g):
+                a = psi[g == k]
+                assert np.abs(M.wrap_angle(a - M.circular_mean(a))).max() < tol * 1.01
+    # the spread never grows once the yaws lie within a half circle
+    spread = met["yaw_spread_deg"][cons]
+    for a, b in zip(spread[:-1], spread[1:]):
+        if a < 90:
+            assert b <= a + 1e-4
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_paper_case_consensus_and_migration(backend, seed):
+    res = consensus_run(seed, output__log_every=5)
+    assert res.status == "completed"
+    cs = res.summary["consensus_steps"]
+    assert 100 <= cs["yaw_spread_3deg"] <= 250, cs
+    assert cs["yaw_spread_0.1deg"] <= 500, cs
+    met = res.metrics
+    mig = met["phase"] == "migration"
+    assert mig.sum() * 5 >= 20.0 / 0.02 - 5
+    r = [2.0, 4.0, 8.0]
+    for m in (1, 2, 3):
+        assert met[f"err_max_l{m}"][mig].max() < 0.01 * r[m - 1]
+    assert met["vel_disagreement"][-1] < 0.01 * 2.0
+    # the swarm really flies: the final speed is the cruise speed
+    assert met["max_speed"][-1] == pytest.approx(2.0, rel=0.01)
+
+
+def test_concurrent_schedule_converges(backend):
+    res = consensus_run(1, consensus__schedule="concurrent", migration__duration=2.0)
+    assert res.status == "completed"
+    assert res.summary["first_step"]["yaw_spread_3deg"] is not None
+    assert res.summary["first_step"]["yaw_spread_0.1deg"] is not None
+    assert set(res.metrics["consensus_layer"][res.metrics["phase"] == "consensus"]) == {0}

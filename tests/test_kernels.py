@@ -1,0 +1,200 @@
+"""Kernels against float64 numpy brute force (taichi_swarm.reference)."""
+
+import numpy as np
+import pytest
+
+from taichi_swarm import reference as ref
+from taichi_swarm.simulation import InitialState, Simulation
+
+from conftest import scatter, small_config
+
+F32_RTOL = 3e-4
+
+
+def make_sim(x, N0=2, **over):
+    n = x.shape[0]
+    cfg = small_config(n=n, N0=N0, **over)
+    st = InitialState(np.asarray(x, float), np.zeros((n, 2)), np.zeros(n))
+    return Simulation(cfg, st)
+
+
+def slots(sim, fld):
+    return fld.to_numpy()[: sim.n].astype(np.float64)
+
+
+def check_forces(sim, discs=None):
+    cfg = sim.cfg
+    m = cfg.model
+    sim.compute_forces(with_metrics=True)
+    x = slots(sim, sim.fields.swarm.x)           # the f32 positions the kernels saw
+    got = slots(sim, sim.fields.swarm.f)
+    want = ref.layer_forces(sim.topology, x, sim.r_layer, m.zeta, m.d_clamp)
+    want += ref.obstacle_repulsion(sim.topology, x, m.eta, m.r0, m.d_clamp, discs)
+    scale = max(1.0, np.abs(want).max())
+    np.testing.assert_allclose(got, want, rtol=F32_RTOL, atol=F32_RTOL * scale)
+    return x
+
+
+@pytest.mark.parametrize("n", [2, 5, 10, 27, 28, 50, 82, 200])
+@pytest.mark.parametrize("N0", [1, 2, 4])
+def test_total_force_matches_reference(backend, n, N0):
+    x = scatter(n, 25.0 * np.sqrt(n / 27), seed=100 + n)
+    sim = make_sim(x, N0)
+    try:
+        check_forces(sim)
+    finally:
+        sim.release()
+
+
+def test_tight_cluster_has_obstacle_forces(backend):
+    # many non-siblings within r0 of each other: the obstacle term dominates
+    x = scatter(60, 3.0, seed=4)
+    sim = make_sim(x)
+    try:
+        check_forces(sim)
+        m = sim.cfg.model
+        obs = ref.obstacle_repulsion(sim.topology, slots(sim, sim.fields.swarm.x), m.eta,
+                                     m.r0, m.d_clamp)
+        assert np.abs(obs).max() > 10.0            # the case really exercises the grid
+    finally:
+        sim.release()
+
+
+def test_static_discs(backend):
+    discs = [[5.0, 5.0, 2.0], [12.0, 3.0, 1.0]]
+    x = scatter(40, 15.0, seed=8)
+    sim = make_sim(x, obstacles__discs=discs)
+    try:
+        check_forces(sim, np.array(discs))
+    finally:
+        sim.release()
+
+
+def test_coincident_uavs_give_finite_antisymmetric_forces(backend):
+    x = scatter(30, 8.0, seed=2)
+    x[5:9] = x[5]                    # four UAVs on one spot
+    x[20] = x[21]
+    sim = make_sim(x)
+    try:
+        check_forces(sim)
+        f = slots(sim, sim.fields.swarm.f)
+        assert np.all(np.isfinite(f))
+        sim.integrate()
+        st = sim.state()
+        assert np.all(np.isfinite(st.x)) and np.all(np.isfinite(st.v))
+    finally:
+        sim.release()
+
+
+def border_outlier_cloud():
+    r0 = 2.0
+    lattice = np.stack(np.meshgrid(np.arange(6), np.arange(6)), -1).reshape(-1, 2) * (r0 / 2)
+    x = np.concatenate([lattice, scatter(60, 12.0, 9), [[1e5, -3e4], [-7e4, 2e4]],
+                        [[3.0, 3.0]] * 3, [[-0.0, 4.0], [4.0, -1e-7]]])
+    return x
+
+
+def brute_neighbours(x, radius):
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    near = d < radius
+    ids = (np.arange(x.shape[0]) + 1) ** 2
+    return near.sum(1), (near * ids[None]).sum(1), d
+
+
+@pytest.mark.parametrize("case", ["borders_outliers_coincident", "random"])
+def test_grid_neighbour_sets_equal_brute_force(backend, case):
+    from taichi_swarm.kernels import forces as K
+
+    x = border_outlier_cloud() if case != "random" else scatter(400, 30.0, 21)
+    sim = make_sim(x)
+    try:
+        sim.compute_forces(with_metrics=True)
+        r0 = sim.cfg.model.r0
+        xs = slots(sim, sim.fields.swarm.x)
+        for radius in (r0, 0.7 * r0):
+            cnt = np.zeros(sim.n, np.int32)
+            ids = np.zeros(sim.n, np.int64)
+            K.grid_neighbours(sim.fields.swarm, sim.fields.grid, sim.n, 1.0 / r0, radius, cnt, ids)
+            want_cnt, want_ids, d = brute_neighbours(xs, radius)
+            np.testing.assert_array_equal(cnt, want_cnt)
+            np.testing.assert_array_equal(ids, want_ids)
+        # the metrics pass: nearest UAV within r0 and near-miss pairs
+        dmin = slots(sim, sim.fields.swarm.dmin)
+        np.testing.assert_allclose(dmin, np.minimum(d.min(1), r0), rtol=1e-6, atol=1e-6)
+        safety = sim.cfg.safety
+        assert int(sim.fields.swarm.near.to_numpy()[: sim.n].sum()) == int(np.triu(d < safety).sum())
+    finally:
+        sim.release()
+
+
+def test_integrator_matches_semi_implicit_euler(backend):
+    n = 27
+    x = scatter(n, 25.0, 3)
+    v = np.random.default_rng(1).normal(0, 1, (n, 2))
+    cfg = small_config(n=n)
+    sim = Simulation(cfg, InitialState(x, v, np.random.default_rng(2).uniform(-3, 3, n)))
+    try:
+        m = cfg.model
+        xs, vs = slots(sim, sim.fields.swarm.x), slots(sim, sim.fields.swarm.v)
+        psi = slots(sim, sim.fields.swarm.psi)
+        sim.compute_forces()
+        f = slots(sim, sim.fields.swarm.f)
+        vc = 1.5
+        sim.integrate(v_cruise=vc)
+        head = np.stack([np.cos(psi), np.sin(psi)], 1)
+        v1 = vs + m.dt * (f - m.k1 * (vs - vc * head))
+        x1 = xs + m.dt * v1
+        np.testing.assert_allclose(slots(sim, sim.fields.swarm.v), v1, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(slots(sim, sim.fields.swarm.x), x1, rtol=1e-6, atol=1e-5)
+    finally:
+        sim.release()
+
+
+def test_actuator_limits(backend):
+    n = 27
+    x = scatter(n, 25.0, 4)
+    cfg = small_config(n=n, model__a_max=1.0, model__v_max=0.01)
+    sim = Simulation(cfg, InitialState(x, np.zeros((n, 2)), np.zeros(n)))
+    try:
+        for _ in range(5):
+            sim.compute_forces()
+            sim.integrate()
+        speed = np.linalg.norm(slots(sim, sim.fields.swarm.v), axis=1)
+        assert speed.max() <= 0.01 * (1 + 1e-5)
+    finally:
+        sim.release()
+
+
+def test_energy_terms_match_reference(backend):
+    x = scatter(81, 10.0, 6)           # dense: obstacle pairs present
+    n = x.shape[0]
+    v = np.random.default_rng(3).normal(0, 0.5, (n, 2))
+    cfg = small_config(n=n)
+    sim = Simulation(cfg, InitialState(x, v, np.zeros(n)))
+    try:
+        sim.compute_forces(with_metrics=True)
+        row = sim.metrics()
+        m = cfg.model
+        e = ref.energy(sim.topology, slots(sim, sim.fields.swarm.x), slots(sim, sim.fields.swarm.v),
+                       sim.r_layer, m.zeta, m.eta, m.r0, m.d_clamp)
+        for k in ("kinetic", "potential", "energy"):
+            assert row[k] == pytest.approx(e[k], rel=2e-5)
+    finally:
+        sim.release()
+
+
+def test_numpy_stepper_agrees_with_kernels(backend):
+    n = 243
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 12)
+    sim = make_sim(x)
+    try:
+        m = sim.cfg.model
+        st = ref.NumpyStepper(sim.topology, sim.r_layer, m.zeta, m.eta, m.r0, m.k1, m.dt, m.d_clamp)
+        xs = slots(sim, sim.fields.swarm.x)
+        sim.compute_forces()
+        got = slots(sim, sim.fields.swarm.f)
+        want = st.forces(xs)
+        np.testing.assert_allclose(got, want, rtol=F32_RTOL, atol=F32_RTOL * np.abs(want).max())
+    finally:
+        sim.release()
