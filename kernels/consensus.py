@@ -37,50 +37,61 @@ def yaw_sums_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
 
 
 @ti.kernel
-def yaw_sums_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32):
-    """Per level-m node (m >= 2): S from its children, Y = atan2(S) (mean of its UAVs),
-    MM = circular mean of the children's MM, mu = circular mean of the children's Y."""
+def yaw_sums_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32, concurrent: ti.template()):
+    """Per level-m node (m >= 2), from its children.
+
+    Sequential: S = sum of the children's S, Y = atan2(S) (circular mean of its
+    UAVs), mu = circular mean of the children's Y (the group's target).
+    Concurrent: MM = circular mean of the children's MM (mean of means).
+    """
     for k in range(lo, hi):
-        S = ti.Vector([0.0, 0.0])
-        ms = 0.0
-        mc = 0.0
-        ys = 0.0
-        yc = 0.0
-        for c in range(gr.clo[k], gr.chi[k]):
-            S += gr.S[c]
-            ms += ti.sin(gr.MM[c])
-            mc += ti.cos(gr.MM[c])
-            ys += ti.sin(gr.Y[c])
-            yc += ti.cos(gr.Y[c])
-        gr.S[k] = S
-        gr.Y[k] = ti.atan2(S[0], S[1])
-        gr.MM[k] = ti.atan2(ms, mc)
-        gr.mu[k] = ti.atan2(ys, yc)
+        if ti.static(concurrent):
+            ms = 0.0
+            mc = 0.0
+            for c in range(gr.clo[k], gr.chi[k]):
+                ms += ti.sin(gr.MM[c])
+                mc += ti.cos(gr.MM[c])
+            gr.MM[k] = ti.atan2(ms, mc)
+        else:
+            S = ti.Vector([0.0, 0.0])
+            ys = 0.0
+            yc = 0.0
+            for c in range(gr.clo[k], gr.chi[k]):
+                S += gr.S[c]
+                ys += ti.sin(gr.Y[c])
+                yc += ti.cos(gr.Y[c])
+            gr.S[k] = S
+            gr.Y[k] = ti.atan2(S[0], S[1])
+            gr.mu[k] = ti.atan2(ys, yc)
 
 
 @ti.kernel
-def yaw_update(sw: ti.template(), gr: ti.template(), n: ti.i32, layer: ti.i32,
+def target_down(gr: ti.template(), lo: ti.i32, hi: ti.i32, top: ti.i32):
+    """tgt of level nodes ``lo:hi``: their own mu (top = 1) or their parent's tgt."""
+    for k in range(lo, hi):
+        if top == 1:
+            gr.tgt[k] = gr.mu[k]
+        else:
+            gr.tgt[k] = gr.tgt[gr.parent[k]]
+
+
+@ti.kernel
+def yaw_update(sw: ti.template(), gr: ti.template(), n: ti.i32, concurrent: ti.i32,
                root: ti.i32, kappa: float, max_turn: float):
     """One consensus step for every active UAV.
 
-    layer >= 1 (sequential): target = mu of the UAV's level-``layer`` group.
-    layer == 0 (concurrent): target = MM of the root (mean of means).
+    Sequential: target = tgt of the UAV's subgroup (pushed down by :func:`target_down`).
+    Concurrent: target = MM of the root (mean of means).
     psi <- wrap(psi + clip(kappa * wrap(target - psi), +-max_turn)); max_turn <= 0: no limit.
-    scalars[2] = max |wrap(target - psi)| before the update (the agreement test).
+    max_yaw_dev = max |wrap(target - psi)| before the update (the agreement test).
     """
-    sw.scalars[2] = 0.0
+    sw.max_yaw_dev[None] = 0.0
     for i in range(n):
         a = sw.sub[i]
         if a >= 0:
-            target = 0.0
-            if layer == 0:
-                target = gr.MM[root]
-            else:
-                for _ in range(layer - 1):
-                    a = gr.parent[a]
-                target = gr.mu[a]
+            target = gr.MM[root] if concurrent == 1 else gr.tgt[a]
             err = wrap(target - sw.psi[i])
-            ti.atomic_max(sw.scalars[2], ti.abs(err))
+            ti.atomic_max(sw.max_yaw_dev[None], ti.abs(err))
             step = kappa * err
             if max_turn > 0:
                 step = ti.min(ti.max(step, -max_turn), max_turn)

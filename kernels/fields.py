@@ -48,8 +48,10 @@ class SwarmFields:
         self.w_obs = ti.field(float, cap)
         self.dmin = ti.field(float, cap)
         self.near = ti.field(ti.i32, cap)
-        self.dev = ti.field(float, cap)     # yaw deviation from the active target [rad]
-        self.scalars = ti.field(float, 8)   # guard: [max speed, non-finite count, max yaw dev]
+        # 0-d reduction targets (0-d fields get thread-local reduction on the CPU)
+        self.max_speed = ti.field(float, ())
+        self.n_nonfinite = ti.field(ti.i32, ())
+        self.max_yaw_dev = ti.field(float, ())
 
 
 class GraphFields:
@@ -70,13 +72,14 @@ class GraphFields:
         self.Y = ti.field(float, cap)        # node yaw: circular mean of its UAVs
         self.MM = ti.field(float, cap)       # mean of means (concurrent schedule)
         self.mu = ti.field(float, cap)       # consensus target of this group [rad]
+        self.tgt = ti.field(float, cap)      # target of the active layer, pushed down [rad]
         self.err_max = ti.field(float, cap)  # over pairs of this node's children: max |D - r|
         self.err_sum = ti.field(float, cap)
         self.energy = ti.field(float, cap)   # sum of weighted pair potentials
 
 
 class GridFields:
-    """Hashed uniform grid: T = cap buckets (power of two), counting sort by bucket."""
+    """Neighbour grid (see kernels/grid.py): T = cap buckets (a power of two)."""
 
     BLOCK = 1024
 
@@ -88,6 +91,21 @@ class GridFields:
         self.key = ti.field(ti.i32, cap)
         self.slot = ti.field(ti.i32, cap)
         self.sorted = ti.field(ti.i32, cap)
+        self.meta = ti.field(ti.i32, 8)   # [dense?, cx0, cy0, nx, ny, -, -, -]
+        self.fmeta = ti.field(float, 2)   # [1 / cell side]
+        self.box = ti.field(ti.types.vector(4, float), cap // self.BLOCK + 1)
+
+
+class MetricFields:
+    """Block partials of the metric reductions (see kernels/metrics.py)."""
+
+    def __init__(self, cap: int, block: int):
+        from .metrics import N_UAV_COLS
+
+        self.BLOCK = block
+        nb = cap // block + 1
+        self.uav = ti.field(ti.f64, (nb, N_UAV_COLS))
+        self.node = ti.field(ti.f64, (MAX_LEVELS, nb, 3))
 
 
 class ObstacleFields:
@@ -106,7 +124,12 @@ class FieldSet:
         self.graph = GraphFields(cap)
         self.grid = GridFields(cap)
         self.obstacles = ObstacleFields()
+        self.metrics = MetricFields(cap, 4096 if _on_cpu() else 256)
         self.in_use = False
+
+
+def _on_cpu() -> bool:
+    return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
 
 
 _pool: dict[tuple[int, int], list[FieldSet]] = {}

@@ -9,6 +9,8 @@ a deterministic, antisymmetric separating direction (:func:`pair_dir`).
 
 import taichi as ti
 
+from .grid import cell_of, in_cell, segment
+
 TWO_PI = 6.283185307179586
 HASH_A = 0x9E3779B1
 HASH_B = 0x85EBCA77
@@ -141,63 +143,6 @@ def push_down(gr: ti.template(), lo: ti.i32, hi: ti.i32, top: ti.i32):
 
 
 @ti.func
-def cell_of(p, inv_cell: float):
-    c = ti.floor(p * inv_cell)
-    c = ti.min(ti.max(c, -1.0e9), 1.0e9)
-    return ti.cast(c, ti.i32)
-
-
-@ti.func
-def bucket_of(cx: ti.i32, cy: ti.i32, T: ti.i32) -> ti.i32:
-    h = (ti.cast(cx, ti.u32) * ti.u32(73856093)) ^ (ti.cast(cy, ti.u32) * ti.u32(19349663))
-    return ti.cast(h & ti.cast(T - 1, ti.u32), ti.i32)
-
-
-@ti.kernel
-def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, inv_cell: float):
-    """Counting sort of UAV slots into hashed cells; each bucket ordered by slot."""
-    T = gd.T
-    B = gd.BLOCK
-    nb = T // B
-    for c in range(T):
-        gd.count[c] = 0
-    for i in range(n):
-        cc = cell_of(sw.x[i], inv_cell)
-        key = bucket_of(cc[0], cc[1], T)
-        gd.key[i] = key
-        gd.slot[i] = ti.atomic_add(gd.count[key], 1)
-    for b in range(nb):
-        s = 0
-        for j in range(B):
-            s += gd.count[b * B + j]
-        gd.bsum[b] = s
-    ti.loop_config(serialize=True)
-    for _ in range(1):
-        acc = 0
-        for b in range(nb):
-            t = gd.bsum[b]
-            gd.bsum[b] = acc
-            acc += t
-        gd.start[T] = acc
-    for b in range(nb):
-        acc = gd.bsum[b]
-        for j in range(B):
-            gd.start[b * B + j] = acc
-            acc += gd.count[b * B + j]
-    for i in range(n):
-        gd.sorted[gd.start[gd.key[i]] + gd.slot[i]] = i
-    for c in range(T):
-        lo, hi = gd.start[c], gd.start[c + 1]
-        for a in range(lo + 1, hi):
-            val = gd.sorted[a]
-            j = a - 1
-            while j >= lo and gd.sorted[j] > val:
-                gd.sorted[j + 1] = gd.sorted[j]
-                j -= 1
-            gd.sorted[j + 1] = val
-
-
-@ti.func
 def disc_repulsion(p, od: ti.template(), n_discs: ti.i32, eta: float, r0: float, dmin: float):
     """Force [m/s^2] and energy of the static discs on a UAV at p."""
     f = ti.Vector([0.0, 0.0])
@@ -220,7 +165,7 @@ def disc_repulsion(p, od: ti.template(), n_discs: ti.i32, eta: float, r0: float,
 @ti.kernel
 def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                      od: ti.template(), n: ti.i32, n_layers: ti.i32, n_discs: ti.i32,
-                     inv_cell: float, eta: float, r0: float, dmin: float, safety: float,
+                     eta: float, r0: float, dmin: float, safety: float,
                      with_metrics: ti.template()):
     """Formation force per UAV (no damping) into ``sw.f``.
 
@@ -230,7 +175,7 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     per-UAV kinetic energy, obstacle energy (each pair once), minimum distance
     to any UAV within r0 (r0 if none) and near-miss count (pairs once).
     """
-    T = gd.T
+    inv_cell = gd.fmeta[0]
     for i in range(n):
         xi = sw.x[i]
         si = sw.sub[i]
@@ -239,18 +184,17 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
         w = 0.0
         dmn = r0
         near = 0
-        for dx, dy in ti.static(ti.ndrange((-1, 2), (-1, 2))):
-            cx = cc[0] + dx
-            cy = cc[1] + dy
-            key = bucket_of(cx, cy, T)
-            for e in range(gd.start[key], gd.start[key + 1]):
-                j = gd.sorted[e]
-                xj = sw.x[j]
-                cj = cell_of(xj, inv_cell)
-                if j != i and cj[0] == cx and cj[1] == cy:
+        r0sq = r0 * r0
+        for dy in ti.static(range(-1, 2)):
+            for p in ti.static(range(3)):
+                lo, hi = segment(gd, cc, dy, p)
+                for e in range(lo, hi):
+                    j = gd.sorted[e]
+                    xj = sw.x[j]
                     diff = xj - xi
-                    dist = diff.norm()
-                    if dist < r0:
+                    d2 = diff.norm_sqr()
+                    if d2 < r0sq and j != i and in_cell(gd, xj, inv_cell, cc, dy, p):
+                        dist = ti.sqrt(d2)
                         if ti.static(with_metrics):
                             dmn = ti.min(dmn, dist)
                             if j > i and dist < safety:
@@ -287,8 +231,10 @@ def integrate(sw: ti.template(), n: ti.i32, k1: float, dt: float, v_cruise: floa
     for i in range(n):
         if sw.sub[i] >= 0:
             vi = sw.v[i]
-            th = sw.psi[i]
-            u = sw.f[i] - k1 * (vi - v_cruise * ti.Vector([ti.cos(th), ti.sin(th)]))
+            u = sw.f[i] - k1 * vi
+            if v_cruise != 0:
+                th = sw.psi[i]
+                u += (k1 * v_cruise) * ti.Vector([ti.cos(th), ti.sin(th)])
             if a_max > 0:
                 un = u.norm()
                 if un > a_max:
@@ -304,9 +250,9 @@ def integrate(sw: ti.template(), n: ti.i32, k1: float, dt: float, v_cruise: floa
 
 @ti.kernel
 def guard_check(sw: ti.template(), n: ti.i32):
-    """scalars[0] = max speed, scalars[1] = number of UAVs with a non-finite x or v."""
-    sw.scalars[0] = 0.0
-    sw.scalars[1] = 0.0
+    """max_speed = largest |v|; n_nonfinite = UAVs with a non-finite (or > 1e30) x or v."""
+    sw.max_speed[None] = 0.0
+    sw.n_nonfinite[None] = 0
     for i in range(n):
         xi = sw.x[i]
         vi = sw.v[i]
@@ -315,32 +261,6 @@ def guard_check(sw: ti.template(), n: ti.i32):
             if not (ti.abs(xi[d]) < 1e30) or not (ti.abs(vi[d]) < 1e30):
                 bad = 1
         if bad == 1:
-            ti.atomic_add(sw.scalars[1], 1.0)
+            sw.n_nonfinite[None] += 1
         else:
-            ti.atomic_max(sw.scalars[0], vi.norm())
-
-
-@ti.kernel
-def grid_neighbours(sw: ti.template(), gd: ti.template(), n: ti.i32, inv_cell: float,
-                    radius: float, count: ti.types.ndarray(), idsum: ti.types.ndarray()):
-    """For tests: per UAV, the number of other UAVs within ``radius`` (<= cell size)
-    found through the grid, and the sum of their (slot + 1)^2 (an order-free fingerprint)."""
-    T = gd.T
-    for i in range(n):
-        xi = sw.x[i]
-        cc = cell_of(xi, inv_cell)
-        c = 0
-        s = ti.cast(0, ti.i64)
-        for dx, dy in ti.static(ti.ndrange((-1, 2), (-1, 2))):
-            cx = cc[0] + dx
-            cy = cc[1] + dy
-            key = bucket_of(cx, cy, T)
-            for e in range(gd.start[key], gd.start[key + 1]):
-                j = gd.sorted[e]
-                cj = cell_of(sw.x[j], inv_cell)
-                if j != i and cj[0] == cx and cj[1] == cy:
-                    if (sw.x[j] - xi).norm() < radius:
-                        c += 1
-                        s += ti.cast(j + 1, ti.i64) * ti.cast(j + 1, ti.i64)
-        count[i] = c
-        idsum[i] = s
+            ti.atomic_max(sw.max_speed[None], vi.norm())

@@ -65,41 +65,48 @@ def polarization(a: np.ndarray) -> float:
 # -- reductions of the kernels' terms ----------------------------------------
 
 def reduce_fields(sim: "Simulation") -> dict[str, float]:
-    """One metrics row (without step/time/phase) from the last metrics pass."""
-    sw, gr = sim.fields.swarm, sim.fields.graph
+    """One metrics row (without step/time/phase) from the last metrics pass.
+
+    The kernels reduce fixed blocks in float64 (kernels/metrics.py); the few
+    block rows are combined here in order, so rows repeat bitwise.
+    """
+    from taichi_swarm.kernels import metrics as KM
+
+    sw, gr, mp = sim.fields.swarm, sim.fields.graph, sim.fields.metrics
     n, L, off = sim.n, sim.L, sim.level_off
-    active = sw.sub.to_numpy()[:n] >= 0
+    B = mp.BLOCK
+    nb = (n + B - 1) // B
+    KM.uav_partials(sw, mp, n, B)
+    part = mp.uav.to_numpy()[:nb]
+    act = part[:, KM.ACTIVE].sum()
+    vm = part[:, [KM.VX, KM.VY]].sum(0) / max(act, 1.0)
+    mean_yaw = float(np.arctan2(part[:, KM.SIN].sum(), part[:, KM.COS].sum()))
+    KM.uav_deviation_partials(sw, mp, n, B, float(vm[0]), float(vm[1]), mean_yaw)
+    part = mp.uav.to_numpy()[:nb]
     row: dict[str, float] = {}
     pot = 0.0
     if L:
-        emax = gr.err_max.to_numpy()[: off[L + 1]].astype(np.float64)
-        esum = gr.err_sum.to_numpy()[: off[L + 1]].astype(np.float64)
-        en = gr.energy.to_numpy()[: off[L + 1]].astype(np.float64)
         for m in range(1, L + 1):
-            sl = slice(off[m], off[m + 1])
-            row[f"err_max_l{m}"] = float(emax[sl].max())
-            row[f"err_mean_l{m}"] = float(esum[sl].sum() / max(sim.pairs_per_level[m - 1], 1))
-        pot += float(en.sum())
-    ke = sw.ke.to_numpy()[:n].astype(np.float64)
-    wo = sw.w_obs.to_numpy()[:n].astype(np.float64)
-    dmin = sw.dmin.to_numpy()[:n].astype(np.float64)
-    near = sw.near.to_numpy()[:n]
-    v = sw.v.to_numpy()[:n].astype(np.float64)[active]
-    psi = sw.psi.to_numpy()[:n].astype(np.float64)[active]
-    pot += float(wo.sum())
-    kin = float(ke.sum())
-    row["min_dist"] = float(dmin.min())
-    row["near_miss"] = int(near.sum())
+            KM.node_partials(gr, mp, off[m], off[m + 1], B, m - 1)
+        node = mp.node.to_numpy()[:L]
+        for m in range(1, L + 1):
+            nbm = (off[m + 1] - off[m] + B - 1) // B
+            blk = node[m - 1, :nbm]
+            row[f"err_max_l{m}"] = float(blk[:, KM.EMAX].max())
+            row[f"err_mean_l{m}"] = float(blk[:, KM.ESUM].sum() / max(sim.pairs_per_level[m - 1], 1))
+            pot += float(blk[:, KM.ENERGY].sum())
+    kin = float(part[:, KM.KE].sum())
+    pot += float(part[:, KM.W].sum())
+    row["min_dist"] = float(part[:, KM.DMIN].min())
+    row["near_miss"] = int(part[:, KM.NEAR].sum())
     row["kinetic"] = kin
     row["potential"] = pot
     row["energy"] = kin + pot
-    row["max_speed"] = float(np.sqrt(2.0 * ke.max()))
-    if v.shape[0]:
-        row["vel_disagreement"] = float(np.linalg.norm(v - v.mean(axis=0), axis=1).max())
-    else:
-        row["vel_disagreement"] = 0.0
-    row["yaw_spread_deg"] = yaw_spread_deg(psi)
-    row["polarization"] = polarization(psi)
+    row["max_speed"] = float(np.sqrt(2.0 * part[:, KM.KEMAX].max()))
+    row["vel_disagreement"] = float(part[:, KM.VDEV].max()) if act else 0.0
+    row["yaw_spread_deg"] = float(np.degrees(part[:, KM.YDEV].max())) if act else 0.0
+    row["polarization"] = (float(np.hypot(part[:, KM.SIN].sum(), part[:, KM.COS].sum()) / act)
+                           if act else 1.0)
     return row
 
 

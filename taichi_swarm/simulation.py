@@ -140,6 +140,7 @@ class Simulation:
     def compute_forces(self, with_metrics: bool = False) -> None:
         """Formation force of the current state into the force buffer."""
         from taichi_swarm.kernels import forces as K
+        from taichi_swarm.kernels import grid as G
 
         sw, gr, gd = self.fields.swarm, self.fields.graph, self.fields.grid
         m = self.cfg.model
@@ -155,10 +156,8 @@ class Simulation:
                 K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, dmin)
                 for lev in range(L - 1, 0, -1):
                     K.push_down(gr, off[lev], off[lev + 1], 1 if lev == L - 1 else 0)
-        inv_cell = 1.0 / m.r0
-        K.grid_build(sw, gd, self.n, inv_cell)
-        K.formation_forces(sw, gr, gd, self.fields.obstacles, self.n, L, self.n_discs, inv_cell,
-                           m.eta, m.r0, dmin, self.cfg.safety, with_metrics)
+        G.grid_build(sw, gd, self.n, m.r0)
+        K.formation_forces(sw, gr, gd, self.fields.obstacles, self.n, L, self.n_discs, m.eta, m.r0, dmin, self.cfg.safety, with_metrics)
 
     def integrate(self, v_cruise: float = 0.0) -> None:
         """Advance x, v by one step using the last computed forces."""
@@ -180,21 +179,25 @@ class Simulation:
         sw, gr = self.fields.swarm, self.fields.graph
         off, L = self.level_off, self.L
         c = self.cfg.consensus
-        top = L if layer == 0 else layer
+        concurrent = layer == 0
+        top = L if concurrent else layer
         C.yaw_sums_level1(sw, gr, off[2])
         for lev in range(2, top + 1):
-            C.yaw_sums_upper(gr, off[lev], off[lev + 1])
+            C.yaw_sums_upper(gr, off[lev], off[lev + 1], concurrent)
+        if not concurrent:
+            for lev in range(layer, 0, -1):
+                C.target_down(gr, off[lev], off[lev + 1], 1 if lev == layer else 0)
         max_turn = math.radians(c.omega_max_deg) * self.cfg.model.dt
-        C.yaw_update(sw, gr, self.n, layer, off[L], c.kappa, max_turn)
-        return float(sw.scalars[2])
+        C.yaw_update(sw, gr, self.n, 1 if concurrent else 0, off[L], c.kappa, max_turn)
+        return float(sw.max_yaw_dev[None])
 
     def guard(self) -> tuple[float, int]:
         """(max speed [m/s], number of UAVs with non-finite x or v)."""
         from taichi_swarm.kernels import forces as K
 
         K.guard_check(self.fields.swarm, self.n)
-        s = self.fields.swarm.scalars
-        return float(s[0]), int(s[1])
+        sw = self.fields.swarm
+        return float(sw.max_speed[None]), int(sw.n_nonfinite[None])
 
     # -- read-back ----------------------------------------------------------
     def state(self) -> InitialState:

@@ -104,7 +104,7 @@ def brute_neighbours(x, radius):
 
 @pytest.mark.parametrize("case", ["borders_outliers_coincident", "random"])
 def test_grid_neighbour_sets_equal_brute_force(backend, case):
-    from taichi_swarm.kernels import forces as K
+    from taichi_swarm.kernels import grid as G
 
     x = border_outlier_cloud() if case != "random" else scatter(400, 30.0, 21)
     sim = make_sim(x)
@@ -115,7 +115,7 @@ def test_grid_neighbour_sets_equal_brute_force(backend, case):
         for radius in (r0, 0.7 * r0):
             cnt = np.zeros(sim.n, np.int32)
             ids = np.zeros(sim.n, np.int64)
-            K.grid_neighbours(sim.fields.swarm, sim.fields.grid, sim.n, 1.0 / r0, radius, cnt, ids)
+            G.grid_neighbours(sim.fields.swarm, sim.fields.grid, sim.n, radius, cnt, ids)
             want_cnt, want_ids, d = brute_neighbours(xs, radius)
             np.testing.assert_array_equal(cnt, want_cnt)
             np.testing.assert_array_equal(ids, want_ids)

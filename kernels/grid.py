@@ -1,0 +1,191 @@
+"""Uniform neighbour grid: counting sort of UAV slots by cell, rebuilt every step.
+
+Cells are squares whose side is at least the interaction radius. The grid
+adapts to the swarm's extent: normally it is a dense row-major grid over the
+swarm's bounding box with at most ``T`` cells (coarser cells for a sparse
+swarm; a 3x3 neighbourhood is three contiguous ranges); when that would make
+cells too coarse (a far outlier, a huge area) cells of the minimum side are
+hashed into ``T`` buckets and a query keeps only members of the wanted cell.
+Memory is O(T) either way. Members of a bucket are sorted by slot, so every
+gather over neighbours runs in the same order for any thread count.
+"""
+
+import taichi as ti
+
+HASH_X = 73856093
+HASH_Y = 19349663
+CELL_CLAMP = 1.0e9
+MAX_COARSEN = 8.0
+
+
+@ti.func
+def cell_of(p, inv_cell: float):
+    c = ti.floor(p * inv_cell)
+    c = ti.min(ti.max(c, -CELL_CLAMP), CELL_CLAMP)
+    return ti.cast(c, ti.i32)
+
+
+@ti.func
+def hash_bucket(cx: ti.i32, cy: ti.i32, T: ti.i32) -> ti.i32:
+    h = (ti.cast(cx, ti.u32) * ti.u32(HASH_X)) ^ (ti.cast(cy, ti.u32) * ti.u32(HASH_Y))
+    return ti.cast(h & ti.cast(T - 1, ti.u32), ti.i32)
+
+
+@ti.func
+def bucket_of(gd: ti.template(), cx: ti.i32, cy: ti.i32) -> ti.i32:
+    key = 0
+    if gd.meta[0] == 1:
+        key = (cy - gd.meta[2]) * gd.meta[3] + (cx - gd.meta[1])
+    else:
+        key = hash_bucket(cx, cy, gd.T)
+    return key
+
+
+@ti.func
+def segment(gd: ti.template(), cc, dy: ti.template(), s: ti.template()):
+    """Bucket range [lo, hi) of piece ``s`` (0..2) of row ``cy + dy`` of the 3x3 block.
+
+    Dense grid: piece 0 is the whole row (clipped to the grid), pieces 1-2 empty.
+    Hashed grid: piece s is the bucket of cell (cx - 1 + s, cy + dy).
+    """
+    lo = 0
+    hi = 0
+    cy = cc[1] + dy
+    if gd.meta[0] == 1:
+        if ti.static(s == 0):
+            cx0 = gd.meta[1]
+            nx = gd.meta[3]
+            if cy >= gd.meta[2] and cy < gd.meta[2] + gd.meta[4]:
+                a = ti.max(cc[0] - 1, cx0)
+                b = ti.min(cc[0] + 1, cx0 + nx - 1)
+                if a <= b:
+                    row = (cy - gd.meta[2]) * nx - cx0
+                    lo = gd.start[row + a]
+                    hi = gd.start[row + b + 1]
+    else:
+        key = hash_bucket(cc[0] - 1 + s, cy, gd.T)
+        lo = gd.start[key]
+        hi = gd.start[key + 1]
+    return lo, hi
+
+
+@ti.func
+def in_cell(gd: ti.template(), p, inv_cell: float, cc, dy: ti.template(), s: ti.template()):
+    """True unless the grid is hashed and ``p`` is not in cell (cx - 1 + s, cy + dy)."""
+    ok = True
+    if gd.meta[0] == 0:
+        cp = cell_of(p, inv_cell)
+        ok = cp[0] == cc[0] - 1 + s and cp[1] == cc[1] + dy
+    return ok
+
+
+@ti.kernel
+def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float):
+    """Sort UAV slots 0..n-1 into cells; afterwards bucket b holds
+    ``sorted[start[b]:start[b+1]]`` in increasing slot order.
+
+    The cell side is ``max(min_cell, sqrt(box area / T))`` for a dense grid
+    over the swarm's bounding box; if that would exceed ``MAX_COARSEN *
+    min_cell`` (a very sparse swarm or a far outlier) the grid is hashed with
+    side ``min_cell``. ``fmeta[0]`` is 1 / side.
+    """
+    T = gd.T
+    B = gd.BLOCK
+    nb = T // B
+    nbn = (n + B - 1) // B
+    for b in range(nbn):                      # bounding box, block partials (no atomics)
+        lo = ti.Vector([1e30, 1e30])
+        hi = ti.Vector([-1e30, -1e30])
+        for j in range(b * B, ti.min(n, (b + 1) * B)):
+            p = sw.x[j]
+            lo = ti.min(lo, p)
+            hi = ti.max(hi, p)
+        gd.box[b] = ti.Vector([lo[0], lo[1], hi[0], hi[1]])
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        bx = gd.box[0]
+        for b in range(1, nbn):
+            q = gd.box[b]
+            bx = ti.Vector([ti.min(bx[0], q[0]), ti.min(bx[1], q[1]),
+                            ti.max(bx[2], q[2]), ti.max(bx[3], q[3])])
+        w = ti.max(bx[2] - bx[0], 0.0)
+        h = ti.max(bx[3] - bx[1], 0.0)
+        side = ti.max(min_cell, ti.sqrt(w * h / T) * 1.01)
+        side = ti.max(side, (ti.max(w, h) + min_cell) / (T // 2))
+        gd.meta[0] = 0
+        inv = 1.0 / min_cell
+        if side <= MAX_COARSEN * min_cell:
+            inv = 1.0 / side
+            c0 = cell_of(ti.Vector([bx[0], bx[1]]), inv)
+            c1 = cell_of(ti.Vector([bx[2], bx[3]]), inv)
+            nx = ti.cast(c1[0], ti.i64) - c0[0] + 1
+            ny = ti.cast(c1[1], ti.i64) - c0[1] + 1
+            if nx * ny <= T:
+                gd.meta[0] = 1
+                gd.meta[1] = c0[0]
+                gd.meta[2] = c0[1]
+                gd.meta[3] = ti.cast(nx, ti.i32)
+                gd.meta[4] = ti.cast(ny, ti.i32)
+            else:
+                inv = 1.0 / min_cell
+        gd.fmeta[0] = inv
+    for c in range(T):
+        gd.count[c] = 0
+    for i in range(n):
+        cc = cell_of(sw.x[i], gd.fmeta[0])
+        key = bucket_of(gd, cc[0], cc[1])
+        gd.key[i] = key
+        gd.slot[i] = ti.atomic_add(gd.count[key], 1)
+    for b in range(nb):
+        s = 0
+        for j in range(B):
+            s += gd.count[b * B + j]
+        gd.bsum[b] = s
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        acc = 0
+        for b in range(nb):
+            t = gd.bsum[b]
+            gd.bsum[b] = acc
+            acc += t
+        gd.start[T] = acc
+    for b in range(nb):
+        acc = gd.bsum[b]
+        for j in range(B):
+            gd.start[b * B + j] = acc
+            acc += gd.count[b * B + j]
+    for i in range(n):
+        gd.sorted[gd.start[gd.key[i]] + gd.slot[i]] = i
+    for c in range(T):
+        lo, hi = gd.start[c], gd.start[c + 1]
+        for a in range(lo + 1, hi):
+            val = gd.sorted[a]
+            j = a - 1
+            while j >= lo and gd.sorted[j] > val:
+                gd.sorted[j + 1] = gd.sorted[j]
+                j -= 1
+            gd.sorted[j + 1] = val
+
+
+@ti.kernel
+def grid_neighbours(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: float, count: ti.types.ndarray(), idsum: ti.types.ndarray()):
+    """For tests: per UAV, the number of other UAVs within ``radius`` (<= cell size)
+    found through the grid, and the sum of their (slot + 1)^2 (an order-free fingerprint)."""
+    inv_cell = gd.fmeta[0]
+    for i in range(n):
+        xi = sw.x[i]
+        cc = cell_of(xi, inv_cell)
+        c = 0
+        s = ti.cast(0, ti.i64)
+        for dy in ti.static(range(-1, 2)):
+            for p in ti.static(range(3)):
+                lo, hi = segment(gd, cc, dy, p)
+                for e in range(lo, hi):
+                    j = gd.sorted[e]
+                    xj = sw.x[j]
+                    if j != i and in_cell(gd, xj, inv_cell, cc, dy, p):
+                        if (xj - xi).norm() < radius:
+                            c += 1
+                            s += ti.cast(j + 1, ti.i64) * ti.cast(j + 1, ti.i64)
+        count[i] = c
+        idsum[i] = s
