@@ -10,6 +10,17 @@ Importing the package does not import or initialise Taichi; :func:`run`
 
 __version__ = "0.1.0"
 
+import os as _os
+
+# In a source checkout the kernels live in ../kernels; installed (pip install .)
+# they are the subpackage taichi_swarm/kernels. Let a checkout import them as
+# taichi_swarm.kernels too.
+_here = _os.path.dirname(_os.path.abspath(__file__))
+if not _os.path.isdir(_os.path.join(_here, "kernels")):
+    _src = _os.path.dirname(_here)
+    if _os.path.isfile(_os.path.join(_src, "kernels", "forces.py")) and _src not in __path__:
+        __path__.append(_src)
+
 from .config import Config, ConfigError, config_from_dict, load_config  # noqa: E402
 
 __all__ = ["Config", "ConfigError", "config_from_dict", "load_config", "run", "load_run",
