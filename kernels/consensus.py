@@ -76,23 +76,33 @@ def target_down(gr: ti.template(), lo: ti.i32, hi: ti.i32, top: ti.i32):
 
 
 @ti.kernel
-def yaw_update(sw: ti.template(), gr: ti.template(), n: ti.i32, concurrent: ti.i32,
+def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: ti.i32,
                root: ti.i32, kappa: float, max_turn: float):
-    """One consensus step for every active UAV.
+    """One consensus step for the UAVs of every subgroup, which also refreshes the
+    subgroups' S, Y, MM, mu from the new yaws (ready for the next step).
 
-    Sequential: target = tgt of the UAV's subgroup (pushed down by :func:`target_down`).
+    Sequential: target = tgt of the subgroup (pushed down by :func:`target_down`).
     Concurrent: target = MM of the root (mean of means).
     psi <- wrap(psi + clip(kappa * wrap(target - psi), +-max_turn)); max_turn <= 0: no limit.
     max_yaw_dev = max |wrap(target - psi)| before the update (the agreement test).
     """
     sw.max_yaw_dev[None] = 0.0
-    for i in range(n):
-        a = sw.sub[i]
-        if a >= 0:
-            target = gr.MM[root] if concurrent == 1 else gr.tgt[a]
+    for k in range(n_sub):
+        target = gr.MM[root] if concurrent == 1 else gr.tgt[k]
+        s = 0.0
+        c = 0.0
+        for i in range(gr.clo[k], gr.chi[k]):
             err = wrap(target - sw.psi[i])
             ti.atomic_max(sw.max_yaw_dev[None], ti.abs(err))
             step = kappa * err
             if max_turn > 0:
                 step = ti.min(ti.max(step, -max_turn), max_turn)
-            sw.psi[i] = wrap(sw.psi[i] + step)
+            p = wrap(sw.psi[i] + step)
+            sw.psi[i] = p
+            s += ti.sin(p)
+            c += ti.cos(p)
+        gr.S[k] = ti.Vector([s, c])
+        y = ti.atan2(s, c)
+        gr.Y[k] = y
+        gr.MM[k] = y
+        gr.mu[k] = y

@@ -79,15 +79,16 @@ class GraphFields:
 
 
 class GridFields:
-    """Neighbour grid (see kernels/grid.py): T = cap buckets (a power of two)."""
+    """Neighbour grid (see kernels/grid.py): T = BUCKETS_PER_UAV * cap buckets."""
 
     BLOCK = 1024
+    BUCKETS_PER_UAV = 1
 
     def __init__(self, cap: int):
-        self.T = cap
-        self.count = ti.field(ti.i32, cap)
-        self.start = ti.field(ti.i32, cap + 1)
-        self.bsum = ti.field(ti.i32, cap // self.BLOCK)
+        T = self.T = self.BUCKETS_PER_UAV * cap
+        self.count = ti.field(ti.i32, T)
+        self.start = ti.field(ti.i32, T + 1)
+        self.bsum = ti.field(ti.i32, T // self.BLOCK)
         self.key = ti.field(ti.i32, cap)
         self.slot = ti.field(ti.i32, cap)
         self.sorted = ti.field(ti.i32, cap)

@@ -57,16 +57,6 @@ def layer_pair(Xa, Xb, ia: ti.i32, ib: ti.i32, r: float, zeta: float, dmin: floa
 
 
 @ti.kernel
-def centroids_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
-    """Centroid of every level-1 node (subgroup) from its UAVs."""
-    for k in range(n_sub):
-        acc = ti.Vector([0.0, 0.0])
-        for i in range(gr.clo[k], gr.chi[k]):
-            acc += sw.x[i]
-        gr.X[k] = acc / gr.size[k]
-
-
-@ti.kernel
 def centroids_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32):
     """Centroid of level-m nodes ``lo:hi`` from their (already computed) children."""
     for k in range(lo, hi):
@@ -78,38 +68,48 @@ def centroids_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32):
 
 @ti.kernel
 def layer1_forces(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, zeta: float,
-                  dmin: float):
-    """Layer-1 force on every UAV from its subgroup siblings, into ``sw.f1``.
+                  dmin: float, with_metrics: ti.template()):
+    """Layer-1 force on every UAV from its subgroup siblings, into ``sw.f1``, and the
+    subgroup centroids ``gr.X``.
 
-    One thread per subgroup computes each pair once. Also writes the
+    One thread per subgroup computes each pair once. With metrics, also the
     subgroup's err_max, err_sum and pair energy.
     """
     for k in range(n_sub):
         lo, hi = gr.clo[k], gr.chi[k]
         r = gr.r[k]
+        acc = ti.Vector([0.0, 0.0])
         for i in range(lo, hi):
             sw.f1[i] = ti.Vector([0.0, 0.0])
+            acc += sw.x[i]
+        gr.X[k] = acc / gr.size[k]
         emax = 0.0
         esum = 0.0
         en = 0.0
         for a in range(lo, hi):
+            xa = sw.x[a]
+            fa = ti.Vector([0.0, 0.0])
             for b in range(a + 1, hi):
-                f, err, pot = layer_pair(sw.x[a], sw.x[b], a, b, r, zeta, dmin)
-                sw.f1[a] += f
+                f, err, pot = layer_pair(xa, sw.x[b], a, b, r, zeta, dmin)
+                fa += f
                 sw.f1[b] -= f
-                emax = ti.max(emax, err)
-                esum += err
-                en += pot
-        gr.err_max[k] = emax
-        gr.err_sum[k] = esum
-        gr.energy[k] = en
+                if ti.static(with_metrics):
+                    emax = ti.max(emax, err)
+                    esum += err
+                    en += pot
+            sw.f1[a] += fa
+        if ti.static(with_metrics):
+            gr.err_max[k] = emax
+            gr.err_sum[k] = esum
+            gr.energy[k] = en
 
 
 @ti.kernel
-def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, dmin: float):
+def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, dmin: float,
+                       with_metrics: ti.template()):
     """Layer-m force (m >= 2) on every child of the groups ``lo:hi``, into ``gr.F``.
 
-    Pair energies are weighted by the mean size of the two nodes.
+    With metrics, pair energies are weighted by the mean size of the two nodes.
     """
     for k in range(lo, hi):
         clo, chi = gr.clo[k], gr.chi[k]
@@ -120,16 +120,21 @@ def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, d
         esum = 0.0
         en = 0.0
         for a in range(clo, chi):
+            xa = gr.X[a]
+            fa = ti.Vector([0.0, 0.0])
             for b in range(a + 1, chi):
-                f, err, pot = layer_pair(gr.X[a], gr.X[b], a, b, r, zeta, dmin)
-                gr.F[a] += f
+                f, err, pot = layer_pair(xa, gr.X[b], a, b, r, zeta, dmin)
+                fa += f
                 gr.F[b] -= f
-                emax = ti.max(emax, err)
-                esum += err
-                en += 0.5 * (gr.size[a] + gr.size[b]) * pot
-        gr.err_max[k] = emax
-        gr.err_sum[k] = esum
-        gr.energy[k] = en
+                if ti.static(with_metrics):
+                    emax = ti.max(emax, err)
+                    esum += err
+                    en += 0.5 * (gr.size[a] + gr.size[b]) * pot
+            gr.F[a] += fa
+        if ti.static(with_metrics):
+            gr.err_max[k] = emax
+            gr.err_sum[k] = esum
+            gr.energy[k] = en
 
 
 @ti.kernel

@@ -129,6 +129,7 @@ class Simulation:
             buf[:n] = np.asarray(arr, np.float64)[order]
             fld.from_numpy(buf)
         self.fields.swarm.f1.fill(0)
+        self._yaw_sums_valid = False
 
     def release(self) -> None:
         """Give the fields back to the pool; the object is unusable afterwards."""
@@ -148,12 +149,11 @@ class Simulation:
         dmin = m.d_clamp
         if L >= 1:
             n1 = off[2]
-            K.layer1_forces(sw, gr, n1, m.zeta, dmin)
+            K.layer1_forces(sw, gr, n1, m.zeta, dmin, with_metrics)
             if L >= 2:
-                K.centroids_level1(sw, gr, n1)
                 for lev in range(2, L):
                     K.centroids_upper(gr, off[lev], off[lev + 1])
-                K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, dmin)
+                K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, dmin, with_metrics)
                 for lev in range(L - 1, 0, -1):
                     K.push_down(gr, off[lev], off[lev + 1], 1 if lev == L - 1 else 0)
         G.grid_build(sw, gd, self.n, m.r0)
@@ -181,14 +181,16 @@ class Simulation:
         c = self.cfg.consensus
         concurrent = layer == 0
         top = L if concurrent else layer
-        C.yaw_sums_level1(sw, gr, off[2])
+        if not self._yaw_sums_valid:
+            C.yaw_sums_level1(sw, gr, off[2])
         for lev in range(2, top + 1):
             C.yaw_sums_upper(gr, off[lev], off[lev + 1], concurrent)
         if not concurrent:
             for lev in range(layer, 0, -1):
                 C.target_down(gr, off[lev], off[lev + 1], 1 if lev == layer else 0)
         max_turn = math.radians(c.omega_max_deg) * self.cfg.model.dt
-        C.yaw_update(sw, gr, self.n, 1 if concurrent else 0, off[L], c.kappa, max_turn)
+        C.yaw_update(sw, gr, off[2], 1 if concurrent else 0, off[L], c.kappa, max_turn)
+        self._yaw_sums_valid = True         # the update refreshed the level-1 sums
         return float(sw.max_yaw_dev[None])
 
     def guard(self) -> tuple[float, int]:

@@ -1,0 +1,225 @@
+"""Benchmark: time per controller step against n, and against a numpy + cKDTree step.
+
+    python experiments/benchmark.py                       # n = 1e4, 1e5, 1e6 on the CPU
+    python experiments/benchmark.py --n 1e4 1e5 --threads 2 --arch cpu
+    python experiments/benchmark.py --arch cuda --n 1e6 1e7 --no-reference
+
+Each n runs in its own process (so peak memory is that of the whole process)
+and reports:
+
+- ``ms_step``: one full step (grid rebuild, every layer, obstacles,
+  integration, yaw consensus at the top layer) plus the metrics of a logged
+  step amortised over ``--log-every`` steps, after warm-up;
+- ``ref_ms_step``: the same step in vectorised numpy + scipy cKDTree
+  (``taichi_swarm.reference.NumpyStepper`` and ``reference.yaw_step``);
+- ``topology_s``: building the multi-layer graph; ``tightness`` and
+  ``greedy_tightness``: mean distance to the subgroup centroid of our grouping
+  and of greedy nearest-neighbour grouping (n <= 1e5);
+- ``first_step_s``: the first step including kernel compilation, with Taichi's
+  offline cache cold (an empty cache folder) and warm;
+- ``peak_rss_mb``: peak resident memory of the process.
+
+Writes ``benchmark.csv`` and ``benchmark.png`` (log-log) into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+FIELDS = ["n", "layers", "ms_step", "uav_steps_per_s", "ref_ms_step", "speedup", "topology_s",
+          "tightness", "greedy_tightness", "first_step_cold_s", "first_step_warm_s",
+          "peak_rss_mb", "arch", "threads"]
+
+
+def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: bool) -> dict:
+    """Measure one n in this process; returns a row of FIELDS."""
+    import taichi as ti
+
+    from taichi_swarm import reference as ref
+    from taichi_swarm.backend import init_backend
+    from taichi_swarm.config import config_from_dict
+    from taichi_swarm.runner import initial_state
+    from taichi_swarm.simulation import Simulation
+    from taichi_swarm.topology import build_topology, subgroup_tightness
+
+    be = init_backend(arch, threads)
+    cfg = config_from_dict({"n": n})
+    st = initial_state(cfg)
+    t = time.perf_counter()
+    topo = build_topology(st.x, cfg.N0)
+    topo_s = time.perf_counter() - t
+    row: dict = {"n": n, "layers": topo.n_layers, "topology_s": round(topo_s, 3),
+                 "arch": arch, "threads": be.threads}
+    row["tightness"] = round(subgroup_tightness(st.x, topo.subgroup_of_ids()), 4)
+    if greedy and n <= 100_000:
+        row["greedy_tightness"] = round(subgroup_tightness(st.x, ref.greedy_nn_grouping(st.x, 3)), 4)
+    sim = Simulation(cfg, st, topology=topo)
+    L = sim.L
+
+    def step(with_metrics: bool) -> None:
+        sim.compute_forces(with_metrics=with_metrics)
+        if with_metrics:
+            sim.metrics()
+        sim.integrate()
+        sim.yaw_step(L)
+
+    t = time.perf_counter()
+    step(True)
+    ti.sync()
+    row["first_step_s"] = round(time.perf_counter() - t, 3)
+    for _ in range(3):
+        step(False)
+    ti.sync()
+    t = time.perf_counter()
+    for k in range(reps):
+        step(k % log_every == 0)
+    ti.sync()
+    ms = (time.perf_counter() - t) / reps * 1e3
+    row["ms_step"] = round(ms, 3)
+    row["uav_steps_per_s"] = round(n / ms * 1e3)
+    sim.release()
+    row["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    return row
+
+
+def reference_worker(n: int, log_every: int) -> dict:
+    """The same step in numpy + cKDTree (its own process, so the engine's memory is its own)."""
+    from taichi_swarm import reference as ref
+    from taichi_swarm.config import config_from_dict
+    from taichi_swarm.metrics import level_centroids
+    from taichi_swarm.runner import initial_state
+    from taichi_swarm.topology import build_topology
+
+    cfg = config_from_dict({"n": n})
+    st = initial_state(cfg)
+    topo = build_topology(st.x, cfg.N0)
+    L = topo.n_layers
+    m = cfg.model
+    r = m.layer_distances(L)
+    stp = ref.NumpyStepper(topo, r, m.zeta, m.eta, m.r0, m.k1, m.dt, m.d_clamp)
+    x = st.x[topo.order].copy()
+    v = np.zeros_like(x)
+    psi = st.psi[topo.order].copy()
+    reps = 3 if n <= 100_000 else 1
+    x, v = stp.step(x, v)
+    t = time.perf_counter()
+    for _ in range(reps):
+        x, v = stp.step(x, v)
+        psi, _ = ref.yaw_step(topo, psi, L, cfg.consensus.kappa, np.radians(3.6))
+    step_s = (time.perf_counter() - t) / reps
+    # the metrics of a logged step, amortised: centroids, errors, speeds, yaw statistics
+    t = time.perf_counter()
+    level_centroids(topo, x)
+    np.linalg.norm(v - v.mean(0), axis=1).max()
+    np.arctan2(np.sin(psi).sum(), np.cos(psi).sum())
+    metrics_s = time.perf_counter() - t
+    return {"ref_ms_step": round((step_s + metrics_s / log_every) * 1e3, 3)}
+def run_worker(n: int, args: argparse.Namespace, cache: str | None, mode: str = "engine") -> dict:
+    env = dict(os.environ)
+    if cache is not None:
+        env["TI_OFFLINE_CACHE_FILE_PATH"] = cache
+    cmd = [sys.executable, __file__, "--worker", str(n), "--arch", args.arch, "--threads",
+           str(args.threads), "--log-every", str(args.log_every), "--reps", str(args.reps),
+           "--mode", mode]
+    if args.no_greedy:
+        cmd.append("--no-greedy")
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        raise RuntimeError(f"benchmark worker n={n} failed:\n{p.stderr[-2000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="taichi_swarm benchmark")
+    ap.add_argument("--n", nargs="+", type=float, default=[1e4, 1e5, 1e6])
+    ap.add_argument("--arch", default="cpu")
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--no-reference", action="store_true")
+    ap.add_argument("--no-greedy", action="store_true")
+    ap.add_argument("--out", default="runs/benchmark")
+    ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--mode", default="engine", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker is not None:
+        if args.mode == "reference":
+            row = reference_worker(args.worker, args.log_every)
+        else:
+            row = worker(args.worker, args.arch, args.threads, args.log_every, args.reps,
+                         not args.no_greedy)
+        print(json.dumps(row))
+        return 0
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    with tempfile.TemporaryDirectory() as cache:
+        for k, nf in enumerate(args.n):
+            n = int(nf)
+            if k == 0:
+                cold = run_worker(n, args, cache)    # empty cache folder: cold compile
+            row = run_worker(n, args, cache)         # warm cache
+            if not args.no_reference:
+                row.update(run_worker(n, args, None, mode="reference"))
+                row["speedup"] = round(row["ref_ms_step"] / row["ms_step"], 2)
+            row["first_step_cold_s"] = cold["first_step_s"] if k == 0 else ""
+            row["first_step_warm_s"] = row.pop("first_step_s")
+            rows.append(row)
+            print(_fmt_row(row), flush=True)
+    with open(out / "benchmark.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=FIELDS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in FIELDS})
+    if len(rows) >= 2:
+        for a, b in zip(rows[:-1], rows[1:]):
+            ratio = (b["ms_step"] / b["n"]) / (a["ms_step"] / a["n"])
+            print(f"time per UAV, n={b['n']:.0e} vs n={a['n']:.0e}: x{ratio:.2f}")
+    _plot(rows, out / "benchmark.png")
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cpus; wrote {out}/benchmark.csv, .png")
+    return 0
+
+
+def _fmt_row(r: dict) -> str:
+    ref = f"{r['ref_ms_step']:.1f} ms (x{r['speedup']:.1f})" if "ref_ms_step" in r else "-"
+    return (f"n={r['n']:>9} L={r['layers']:>2} {r['ms_step']:8.2f} ms/step "
+            f"{r['uav_steps_per_s'] / 1e6:7.2f} M UAV-steps/s  ref {ref}  topo {r['topology_s']:.2f} s"
+            f"  tight {r['tightness']}/{r.get('greedy_tightness', '-')}  rss {r['peak_rss_mb']} MB"
+            f"  first step {r.get('first_step_cold_s', '')}/{r.get('first_step_warm_s', '')} s")
+
+
+def _plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = np.array([r["n"] for r in rows], float)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.loglog(n, [r["ms_step"] for r in rows], "o-", label="taichi_swarm")
+    if all("ref_ms_step" in r for r in rows):
+        ax.loglog(n, [r["ref_ms_step"] for r in rows], "s--", label="numpy + cKDTree")
+    ax.loglog(n, rows[0]["ms_step"] * n / n[0], ":", color="0.6", label="linear in n")
+    ax.set_xlabel("n (UAVs)")
+    ax.set_ylabel("ms per step")
+    ax.legend()
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
