@@ -15,7 +15,7 @@ from __future__ import annotations
 import taichi as ti
 
 MAX_LEVELS = 64
-MAX_DISCS = 256
+from taichi_swarm.config import MAX_DISCS  # noqa: E402  (one limit, checked by the config)
 
 
 def capacity_for(n: int) -> int:

@@ -253,6 +253,13 @@ def integrate(sw: ti.template(), n: ti.i32, k1: float, dt: float, v_cruise: floa
             sw.x[i] += dt * vi
 
 
+@ti.func
+def is_finite(v) -> ti.i32:
+    """Bit test (robust under fast math): exponent bits not all ones."""
+    bits = ti.bit_cast(ti.cast(v, ti.f64), ti.i64)
+    return ti.cast(((bits >> 52) & 0x7FF) != 0x7FF, ti.i32)
+
+
 @ti.kernel
 def guard_check(sw: ti.template(), n: ti.i32):
     """max_speed = largest |v|; n_nonfinite = UAVs with a non-finite (or > 1e30) x or v."""
@@ -263,7 +270,7 @@ def guard_check(sw: ti.template(), n: ti.i32):
         vi = sw.v[i]
         bad = 0
         for d in ti.static(range(2)):
-            if not (ti.abs(xi[d]) < 1e30) or not (ti.abs(vi[d]) < 1e30):
+            if is_finite(xi[d]) == 0 or is_finite(vi[d]) == 0 or ti.abs(xi[d]) > 1e30:
                 bad = 1
         if bad == 1:
             sw.n_nonfinite[None] += 1

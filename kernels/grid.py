@@ -33,9 +33,11 @@ def hash_bucket(cx: ti.i32, cy: ti.i32, T: ti.i32) -> ti.i32:
 
 @ti.func
 def bucket_of(gd: ti.template(), cx: ti.i32, cy: ti.i32) -> ti.i32:
+    """Bucket of a UAV's cell; always in [0, T), also for a non-finite position."""
     key = 0
     if gd.meta[0] == 1:
         key = (cy - gd.meta[2]) * gd.meta[3] + (cx - gd.meta[1])
+        key = ti.min(ti.max(key, 0), gd.T - 1)
     else:
         key = hash_bucket(cx, cy, gd.T)
     return key

@@ -1,4 +1,4 @@
-"""Command line: ``taichi-swarm run|validate|plot ...`` (also ``python -m taichi_swarm``).
+"""Command line: ``taichi-swarm run|resume|validate|plot ...`` (also ``python -m taichi_swarm``).
 
 Exit status: 0 done, 2 bad input (one line on stderr naming the field),
 3 the simulation diverged, 130 interrupted.
@@ -40,6 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a config field, e.g. --set n=1000 --set model.k1=3")
     r.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     r.add_argument("--debug", action="store_true", help="Taichi debug mode (bounds checks)")
+    rs = sub.add_parser("resume", help="continue an interrupted run from its checkpoint")
+    rs.add_argument("run_dir")
+    rs.add_argument("--threads", type=int, default=None, help="CPU threads (default: the run's)")
+    rs.add_argument("--quiet", action="store_true")
     v = sub.add_parser("validate", help="check a config without running it")
     v.add_argument("config")
     v.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -60,7 +64,7 @@ def _load(args: argparse.Namespace):
 def cmd_run(args: argparse.Namespace) -> int:
     from datetime import datetime
 
-    from .runner import EXIT_DIVERGED, EXIT_INTERRUPTED, run
+    from .runner import run
 
     cfg = _load(args)
     if args.threads < 0:
@@ -69,7 +73,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{Path(args.config).stem}-{datetime.now().strftime('%Y%m%d-%H%M%S')}")
     res = run(cfg, out, arch=args.arch, threads=args.threads,
               progress=False if args.quiet else None, debug=args.debug)
-    if not args.quiet:
+    return _finish(res, args.quiet)
+
+
+def cmd_resume(args: argparse.Namespace) -> int:
+    from .runner import resume
+
+    res = resume(args.run_dir, threads=args.threads, progress=False if args.quiet else None)
+    return _finish(res, args.quiet)
+
+
+def _finish(res, quiet: bool) -> int:
+    from .runner import EXIT_DIVERGED, EXIT_INTERRUPTED
+
+    if not quiet:
         _print_summary(res)
     if res.status == "diverged":
         print(f"{PROG}: diverged: {res.message}", file=sys.stderr)
@@ -89,8 +106,12 @@ def _print_summary(res) -> None:
           "yaw spread < 3 deg: {} (consensus step {}), < 0.1 deg: {} (consensus step {})".format(
               fs["layer1_err_2pct"], fs["all_layers_err_2pct"], fs["yaw_spread_3deg"],
               cs["yaw_spread_3deg"], fs["yaw_spread_0.1deg"], cs["yaw_spread_0.1deg"]))
+    for f in s.get("faults", []):
+        print(f"fault at step {f['step']}: {f['action']} {f['uavs']} UAVs -> recovered after "
+              f"{f['steps_to_recover']} steps, min distance {f['min_dist_during_recovery']}")
     fin = s.get("final", {})
-    errs = ", ".join(f"{k}={v:.3g}" for k, v in fin.items() if k.startswith("err_max_l"))
+    errs = ", ".join(f"{k}={v:.3g}" for k, v in fin.items()
+                     if k.startswith("err_max_l") and isinstance(v, float))
     if fin:
         print(f"final: {errs}, min_dist={fin['min_dist']:.3g} m, "
               f"yaw_spread={fin['yaw_spread_deg']:.3g} deg")
@@ -113,7 +134,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"run": cmd_run, "validate": cmd_validate, "plot": cmd_plot}[args.cmd](args)
+        cmds = {"run": cmd_run, "resume": cmd_resume, "validate": cmd_validate, "plot": cmd_plot}
+        return cmds[args.cmd](args)
     except (ConfigError, ValueError) as exc:
         return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
     except RuntimeError as exc:

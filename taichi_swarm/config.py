@@ -23,6 +23,7 @@ from typing import Any
 #: density of the paper's case: 27 UAVs over a 25 m square
 PAPER_SIDE = 25.0
 PAPER_N = 27
+MAX_DISCS = 256
 
 
 class ConfigError(ValueError):
@@ -162,6 +163,33 @@ class ObstacleConfig:
 
 
 @dataclass(frozen=True)
+class FaultConfig:
+    """One fault injected at a step: remove UAVs, or freeze them in place."""
+
+    step: int = 1
+    """the fault happens before this step's forces"""
+    action: str = "remove"
+    """'remove' (the UAVs vanish) or 'freeze' (they stop and stay as obstacles)"""
+    count: int = 0
+    """how many active UAVs, chosen at random from the seed ..."""
+    ids: tuple[int, ...] = ()
+    """... or exactly these UAV ids"""
+
+    def validate(self, k: int, n: int) -> None:
+        name = f"faults[{k}]"
+        _check(self.step >= 1, f"{name}.step", ">= 1", self.step)
+        _check(self.action in ("remove", "freeze"), f"{name}.action", "'remove' or 'freeze'",
+               self.action)
+        _check(self.count >= 0, f"{name}.count", ">= 0", self.count)
+        _check((self.count > 0) != bool(self.ids), f"{name}",
+               "given either count > 0 or a non-empty ids list", {"count": self.count,
+                                                                    "ids": list(self.ids)})
+        for i in self.ids:
+            _check(0 <= i < n, f"{name}.ids", f"UAV ids in [0, {n})", i)
+        _check(len(set(self.ids)) == len(self.ids), f"{name}.ids", "distinct ids", list(self.ids))
+
+
+@dataclass(frozen=True)
 class OutputConfig:
     """What is logged and how often."""
 
@@ -175,6 +203,8 @@ class OutputConfig:
     """steps between divergence checks"""
     guard_speed: float = 1e4
     """a UAV faster than this [m/s] is a divergence"""
+    checkpoint_every: int = 1000
+    """steps between checkpoints (0 = only on interrupt)"""
 
     def validate(self) -> None:
         _check(self.log_every >= 1, "output.log_every", ">= 1", self.log_every)
@@ -183,6 +213,8 @@ class OutputConfig:
                "'auto', 'yes' or 'no'", self.log_pairs)
         _check(self.guard_every >= 1, "output.guard_every", ">= 1", self.guard_every)
         _check(self.guard_speed > 0, "output.guard_speed", "> 0", self.guard_speed)
+        _check(self.checkpoint_every >= 0, "output.checkpoint_every", ">= 0 (0 = off)",
+               self.checkpoint_every)
 
 
 @dataclass(frozen=True)
@@ -206,6 +238,8 @@ class Config:
     migration: MigrationConfig = field(default_factory=MigrationConfig)
     obstacles: ObstacleConfig = field(default_factory=ObstacleConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    faults: tuple[FaultConfig, ...] = ()
+    """[[faults]] tables, in step order"""
 
     def validate(self) -> None:
         _check(1 <= self.n <= 100_000_000, "n", "an integer in [1, 1e8]", self.n)
@@ -220,8 +254,42 @@ class Config:
             getattr(self, sec).validate()
         _check(self.formation.min_steps <= self.formation.max_steps, "formation.min_steps",
                f"<= formation.max_steps = {self.formation.max_steps}", self.formation.min_steps)
-
+        _check(len(self.obstacles.discs) <= MAX_DISCS, "obstacles.discs",
+               f"at most {MAX_DISCS} discs", len(self.obstacles.discs))
+        if self.output.safety_distance:
+            _check(self.output.safety_distance <= self.model.r0, "output.safety_distance",
+                   f"<= r[0] = {self.model.r0} (the grid's reach)", self.output.safety_distance)
+        if not self.init:
+            side = self.scatter_side
+            for k, (cx, cy, rad) in enumerate(self.obstacles.discs):
+                far = max(math.hypot(px - cx, py - cy) for px in (0.0, side) for py in (0.0, side))
+                _check(far > rad, f"obstacles.discs[{k}]",
+                       f"a disc that does not cover the whole initial square of side {side:g} m",
+                       [cx, cy, rad])
+        last = 0
+        removed = 0
+        for k, f in enumerate(self.faults):
+            f.validate(k, self.n)
+            _check(f.step >= last, f"faults[{k}].step", f">= the previous fault's step {last}",
+                   f.step)
+            _check(f.step <= self.max_total_steps, f"faults[{k}].step",
+                   f"<= the run's last step {self.max_total_steps}", f.step)
+            last = f.step
+            removed += f.count or len(f.ids)
+            _check(removed < self.n, f"faults[{k}]",
+                   f"leaving at least one active UAV of n = {self.n} (faults so far take {removed})",
+                   f.count or list(f.ids))
     # -- derived values ---------------------------------------------------
+    @property
+    def max_total_steps(self) -> int:
+        """Upper bound on the run's length in steps (every phase at its limit)."""
+        tot = self.formation.max_steps
+        if self.consensus.enabled:
+            tot += self.consensus.max_steps
+        if self.migration.enabled:
+            tot += int(round(self.migration.duration / self.model.dt))
+        return tot
+
     @property
     def g(self) -> int:
         return self.N0 + 1
@@ -300,7 +368,11 @@ def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
         if key not in names:
             raise ConfigError(f"{full}: unknown key (allowed: {', '.join(names)})")
         tp = hints[key]
-        if key in _SECTIONS and cls is Config:
+        if key == "faults" and cls is Config:
+            if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+                raise ConfigError(f"{full}: must be a list of [[faults]] tables, got {value!r}")
+            kwargs[key] = tuple(_build(FaultConfig, v, f"faults[{i}].") for i, v in enumerate(value))
+        elif key in _SECTIONS and cls is Config:
             if not isinstance(value, dict):
                 raise ConfigError(f"{full}: must be a table/section, got {value!r}")
             kwargs[key] = _build(tp, value, f"{full}.")
@@ -365,6 +437,7 @@ def config_to_toml(cfg: Config) -> str:
     plain = cfg.to_dict()
     lines: list[str] = []
     tables: list[tuple[str, dict[str, Any]]] = []
+    faults = plain.pop("faults", [])
     for key, value in plain.items():
         if isinstance(value, dict):
             tables.append((key, value))
@@ -374,6 +447,11 @@ def config_to_toml(cfg: Config) -> str:
         lines.append("")
         lines.append(f"[{name}]")
         for key, value in table.items():
+            lines.append(f"{key} = {_toml_value(value)}")
+    for fault in faults:
+        lines.append("")
+        lines.append("[[faults]]")
+        for key, value in fault.items():
             lines.append(f"{key} = {_toml_value(value)}")
     return "\n".join(lines) + "\n"
 

@@ -121,6 +121,16 @@ class CsvLog:
     def write_values(self, values: Iterable[Any]) -> None:
         self._write_line(_fmt(v) for v in values)
 
+    def flush(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+
+    def size(self) -> int:
+        """Bytes written so far (complete rows only)."""
+        self._fh.flush()
+        return self._fh.tell()
+
     def close(self) -> None:
         if not self._fh.closed:
             self._fh.flush()

@@ -1,26 +1,28 @@
-"""The runner: phases, logging, run directory, summary.
+"""The runner: phases, faults, logging, checkpoints, run directory, summary.
 
 ``run(cfg)`` is the Python API behind ``taichi-swarm run``: it initialises
 the backend, builds the swarm, runs formation -> consensus -> migration and
 returns a :class:`RunResult` (metrics as columns, final state, summary). With
-``out_dir`` it also writes the run directory:
+``out_dir`` it also writes the run directory (see the README):
 
-- ``config.toml``: the resolved config; ``manifest.json``: versions, backend,
-  times, status, summary;
-- ``metrics.csv``: one row per logged step (columns: :func:`metrics.columns`);
-- ``pairs.csv`` / ``yaws.csv`` for small runs: every sibling-pair distance
-  and every UAV's yaw per logged step;
-- ``state_initial.npz``, ``state_final.npz``: x (n,2), v (n,2), psi (n,), step;
-- ``topology.npz``: order and ``parent_m`` per level.
+- ``config.toml``, ``manifest.json`` (versions, backend, times, status, summary);
+- ``metrics.csv`` (one row per logged step), and for small runs ``pairs.csv``
+  and ``yaws.csv``;
+- ``state_initial.npz``, ``state_final.npz``: x (n,2), v (n,2), psi (n,), step,
+  id (n,) UAV ids, frozen (n,) bool;
+- ``topology.npz``: the layer graph in force (rebuilt after faults);
+- ``checkpoint.npz`` every ``output.checkpoint_every`` steps and on interrupt,
+  from which ``resume(run_dir)`` continues bit for bit.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import platform
 import signal
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -29,19 +31,17 @@ import numpy as np
 
 from . import __version__, rng
 from .backend import init_backend
-from .config import Config, ConfigError, config_to_toml
+from .config import Config, ConfigError, FaultConfig, config_to_toml, load_config
 from .io import CsvLog, load_state, read_csv, save_npz, save_state, write_json
 from .metrics import columns
 from .simulation import InitialState, Simulation
+from .topology import Topology
 
 EXIT_OK = 0
 EXIT_INPUT = 2
 EXIT_DIVERGED = 3
 EXIT_INTERRUPTED = 130
-
-
-class Interrupted(Exception):
-    """SIGINT or SIGTERM arrived during a run."""
+CHECKPOINT_VERSION = 1
 
 
 def initial_state(cfg: Config) -> InitialState:
@@ -71,56 +71,61 @@ class RunResult:
     summary: dict[str, Any]
     run_dir: Path | None = None
     message: str = ""
+    ids: np.ndarray | None = None
 
 
 @dataclass
-class _Summary:
-    """First steps at which the paper's criteria held (on logged steps)."""
+class LoopState:
+    """Everything the loop carries from step to step besides the swarm (checkpointed)."""
 
-    r: list[float]
+    phase: str = "formation"
+    layer: int = 1
+    in_phase: int = 0
     phase_start: dict[str, int] = field(default_factory=dict)
     first: dict[str, int | None] = field(default_factory=dict)
-    min_dist: float = math.inf
+    min_dist: float | None = None
+    faults_applied: int = 0
+    recovery: list[dict[str, Any]] = field(default_factory=list)
+    resumed_at: list[int] = field(default_factory=list)
 
-    def update(self, row: dict[str, Any], phase: str) -> None:
-        step = int(row["step"])
-        self.min_dist = min(self.min_dist, float(row["min_dist"]))
-        L = len(self.r)
-        tests = {}
-        if L:
-            tests["layer1_err_2pct"] = row["err_max_l1"] < 0.02 * self.r[0]
-            tests["all_layers_err_2pct"] = all(
-                row[f"err_max_l{m}"] < 0.02 * self.r[m - 1] for m in range(1, L + 1))
-        if phase in ("consensus", "migration", "done") and "consensus" in self.phase_start:
-            tests["yaw_spread_3deg"] = row["yaw_spread_deg"] < 3.0
-            tests["yaw_spread_0.1deg"] = row["yaw_spread_deg"] < 0.1
-        for k, ok in tests.items():
-            if ok and self.first.get(k) is None:
-                self.first[k] = step
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
 
-    def as_dict(self, last: dict[str, Any] | None) -> dict[str, Any]:
-        out: dict[str, Any] = {"first_step": {k: self.first.get(k) for k in (
-            "layer1_err_2pct", "all_layers_err_2pct", "yaw_spread_3deg", "yaw_spread_0.1deg")}}
-        c0 = self.phase_start.get("consensus")
-        out["consensus_steps"] = {k: (self.first[k] - c0 if self.first.get(k) is not None
-                                      and c0 is not None else None)
-                                  for k in ("yaw_spread_3deg", "yaw_spread_0.1deg")}
-        out["phase_start"] = dict(self.phase_start)
-        out["min_dist_over_run"] = None if math.isinf(self.min_dist) else self.min_dist
-        if last:
-            out["final"] = {k: v for k, v in last.items() if k not in ("phase",)}
-        return out
+    @classmethod
+    def from_json(cls, text: str) -> "LoopState":
+        return cls(**json.loads(text))
 
 
-def _row_finite(row: dict[str, Any]) -> str | None:
-    for k, v in row.items():
-        if isinstance(v, float) and not math.isfinite(v):
-            return k
-    return None
+CRITERIA = ("layer1_err_2pct", "all_layers_err_2pct", "yaw_spread_3deg", "yaw_spread_0.1deg")
+
+
+def _formation_ok(row: dict[str, Any], r: list[float], frac: float = 0.02) -> tuple[bool, bool]:
+    """(layer-1 error under frac r_1, every layer under frac of its r)."""
+    if not r:
+        return True, True
+    errs = [row.get(f"err_max_l{m}") for m in range(1, len(r) + 1)]
+    l1 = errs[0] < frac * r[0]
+    return l1, all(e < frac * rm for e, rm in zip(errs, r))
+
+
+def _summary(ls: LoopState, last: dict[str, Any] | None, steps: int) -> dict[str, Any]:
+    out: dict[str, Any] = {"first_step": {k: ls.first.get(k) for k in CRITERIA}}
+    c0 = ls.phase_start.get("consensus")
+    out["consensus_steps"] = {k: (ls.first[k] - c0 if ls.first.get(k) is not None
+                                  and c0 is not None else None)
+                              for k in ("yaw_spread_3deg", "yaw_spread_0.1deg")}
+    out["phase_start"] = dict(ls.phase_start)
+    out["min_dist_over_run"] = ls.min_dist
+    if ls.recovery:
+        out["faults"] = ls.recovery
+    out["steps"] = steps
+    if last:
+        out["final"] = {k: v for k, v in last.items() if k != "phase"}
+    return out
 
 
 class Runner:
-    """Runs one simulation through its phases; see :func:`run`."""
+    """Runs one simulation through its phases; see :func:`run` and :func:`resume`."""
 
     def __init__(self, cfg: Config, out_dir: Path | None, arch: str = "cpu", threads: int = 0,
                  progress: bool | None = None, debug: bool = False):
@@ -128,8 +133,10 @@ class Runner:
         self.out = Path(out_dir) if out_dir is not None else None
         self.arch, self.threads, self.debug = arch, threads, debug
         self.progress = progress
+        self._stop: str | None = None
+        self.logs: dict[str, CsvLog] = {}
 
-    # -- files --------------------------------------------------------------
+    # -- set-up ---------------------------------------------------------------
     def _prepare_dir(self) -> None:
         out = self.out
         assert out is not None
@@ -145,137 +152,308 @@ class Runner:
             "taichi": ".".join(map(str, ti.__version__)), "python": platform.python_version(),
             "numpy": np.__version__, "arch": self.arch, "threads": self.backend.threads,
             "precision": self.cfg.precision, "seed": self.cfg.seed, "n": self.cfg.n,
-            "n_layers": self.sim.L if hasattr(self, "sim") else None,
-            "host": platform.node(), "start": self.t_start_iso, "status": status,
+            "n_layers": self.n_layers0, "host": platform.node(), "start": self.t_start_iso,
+            "status": status,
         }
         man.update(extra)
         return man
 
-    # -- the loop -----------------------------------------------------------
-    def run(self) -> RunResult:
+    def _open_logs(self, small: bool) -> None:
+        if self.out is None:
+            return
+        self.logs["metrics"] = CsvLog(self.out / "metrics.csv", self.cols)
+        if small:
+            self.logs["pairs"] = CsvLog(self.out / "pairs.csv", ["step"] + self.sim.pair_names())
+            self.logs["yaws"] = CsvLog(self.out / "yaws.csv",
+                                       ["step"] + [f"yaw_{i}" for i in range(self.cfg.n)])
+
+    def start(self) -> RunResult:
+        """A new run from the config's initial state."""
         cfg = self.cfg
         state0 = initial_state(cfg)              # input errors surface before any file exists
         if self.out is not None:
             self._prepare_dir()
         self.backend = init_backend(self.arch, self.threads, cfg.precision, self.debug, cfg.seed)
         self.t_start_iso = datetime.now(timezone.utc).isoformat(timespec="seconds")
-        t0 = time.perf_counter()
-        sim = self.sim = Simulation(cfg, state0)
-        L = sim.L
-        cols = columns(L)
-        log = pairs_log = yaws_log = None
+        self.ids = np.arange(cfg.n, dtype=np.int64)
+        self.sim = Simulation(cfg, state0)
+        self.n_layers0 = self.sim.L
+        self.cols = columns(self.sim.L)
+        ls = LoopState(layer=1 if cfg.consensus.schedule == "sequential" else 0)
+        ls.phase_start["formation"] = 0
         small = cfg.output.log_pairs == "yes" or (cfg.output.log_pairs == "auto" and cfg.n <= 200)
         if self.out is not None:
             (self.out / "config.toml").write_text(config_to_toml(cfg))
             write_json(self.out / "manifest.json", self._manifest("running", {}))
-            save_state(self.out / "state_initial.npz", state0)
-            save_npz(self.out / "topology.npz", **sim.topology.to_npz_dict())
-            log = CsvLog(self.out / "metrics.csv", cols)
-            if small:
-                pairs_log = CsvLog(self.out / "pairs.csv", ["step"] + sim.pair_names())
-                yaws_log = CsvLog(self.out / "yaws.csv", ["step"] + [f"yaw_{i}" for i in range(cfg.n)])
+            self._save_state("state_initial.npz")
+            self._save_topology()
+        self._open_logs(small)
+        return self._loop(ls, wall0=0.0)
+
+    @classmethod
+    def resume(cls, run_dir: str | Path, arch: str | None = None, threads: int | None = None,
+               progress: bool | None = None) -> RunResult:
+        """Continue a stopped run from its checkpoint (same arch/threads unless given)."""
+        run_dir = Path(run_dir)
+        man_path, ck_path = run_dir / "manifest.json", run_dir / "checkpoint.npz"
+        if not man_path.is_file():
+            raise ValueError(f"resume: {run_dir} is not a run directory (no manifest.json)")
+        man = json.loads(man_path.read_text())
+        if man.get("status") == "completed":
+            raise ValueError(f"resume: {run_dir} is already completed")
+        if not ck_path.is_file():
+            raise ValueError(f"resume: {run_dir} has no checkpoint.npz to resume from")
+        cfg = load_config(run_dir / "config.toml")
+        self = cls(cfg, run_dir, arch or man.get("arch", "cpu"),
+                   threads if threads is not None else int(man.get("threads", 0)), progress)
+        ck = _load_checkpoint(ck_path, cfg)
+        self.backend = init_backend(self.arch, self.threads, cfg.precision, False, cfg.seed)
+        self.t_start_iso = man.get("start", "")
+        self.n_layers0 = int(man.get("n_layers") or 0)
+        self.cols = columns(self.n_layers0)
+        self.ids = ck["id"]
+        topo = Topology(order=ck["order"], child_ptr=tuple(ck["child_ptr"]), g=cfg.g)
+        state = InitialState(ck["x"], ck["v"], ck["psi"], int(ck["step"]))
+        self.sim = Simulation(cfg, state, topology=topo, frozen=ck["frozen"])
+        ls = LoopState.from_json(str(ck["loop"]))
+        ls.resumed_at.append(int(ck["step"]))
+        # drop log rows written after the checkpoint, then append
+        for name, size in json.loads(str(ck["log_sizes"])).items():
+            p = run_dir / f"{name}.csv"
+            if p.is_file():
+                with open(p, "r+b") as fh:
+                    fh.truncate(size)
+        small = (run_dir / "pairs.csv").is_file()
+        self._open_logs(small)
+        if "pairs" in self.logs and ls.faults_applied:
+            self.logs.pop("pairs").close()
+        return self._loop(ls, wall0=float(man.get("wall_time_s", 0.0)))
+
+    # -- files ----------------------------------------------------------------
+    def _save_state(self, name: str) -> None:
+        if self.out is None:
+            return
+        st = self.sim.state()
+        save_state(self.out / name, st, id=self.ids, frozen=self.sim.frozen)
+
+    def _save_topology(self) -> None:
+        if self.out is None:
+            return
+        d = self.sim.topology.to_npz_dict()
+        active_ids = self.ids[~self.sim.frozen]
+        d["order"] = active_ids[d["order"]]             # slot -> UAV id
+        if "parent_1" in d:                             # by UAV id, -1 for removed/frozen
+            p1 = np.full(self.cfg.n, -1, np.int64)
+            p1[active_ids] = d["parent_1"]
+            d["parent_1"] = p1
+        save_npz(self.out / "topology.npz", **d)
+
+    def _checkpoint(self, ls: LoopState) -> None:
+        if self.out is None:
+            return
+        for lg in self.logs.values():
+            lg.flush()
+        st = self.sim.state()
+        topo = self.sim.topology
+        arrays: dict[str, Any] = {
+            "version": np.int64(CHECKPOINT_VERSION), "n_uavs": np.int64(self.cfg.n),
+            "seed": np.int64(self.cfg.seed), "x": st.x, "v": st.v, "psi": st.psi,
+            "step": np.int64(st.step), "id": self.ids, "frozen": self.sim.frozen,
+            "order": topo.order, "n_levels": np.int64(topo.n_layers),
+            "loop": np.asarray(ls.to_json()),
+            "log_sizes": np.asarray(json.dumps({k: lg.size() for k, lg in self.logs.items()})),
+        }
+        for m, cp in enumerate(topo.child_ptr, start=1):
+            arrays[f"child_ptr_{m}"] = cp
+        save_npz(self.out / "checkpoint.npz", **arrays)
+
+    # -- faults ---------------------------------------------------------------
+    def _apply_fault(self, k: int, f: FaultConfig, ls: LoopState) -> None:
+        sim = self.sim
+        st = sim.state()
+        active_rows = np.nonzero(~sim.frozen)[0]
+        if f.ids:
+            pos = {int(u): r for r, u in enumerate(self.ids)}
+            rows = []
+            for u in f.ids:
+                r = pos.get(int(u))
+                if r is None or sim.frozen[r]:
+                    raise ValueError(f"faults[{k}].ids: UAV {u} is not active at step {f.step}")
+                rows.append(r)
+            hit = np.asarray(rows, np.int64)
+        else:
+            if f.count >= active_rows.size:
+                raise ValueError(f"faults[{k}].count: {f.count} >= the {active_rows.size} "
+                                 f"active UAVs at step {f.step}")
+            keys = rng.hash64(self.cfg.seed, rng.STREAM_FAULT + 16 * k, self.ids[active_rows])
+            hit = active_rows[np.argsort(keys, kind="stable")[: f.count]]
+        keep = np.ones(sim.n, bool)
+        frozen = sim.frozen.copy()
+        v = st.v.copy()
+        if f.action == "remove":
+            keep[hit] = False
+        else:
+            frozen[hit] = True
+            v[hit] = 0.0
+        new_state = InitialState(st.x[keep], v[keep], st.psi[keep], st.step)
+        self.ids = self.ids[keep]
+        sim.release()
+        self.sim = Simulation(self.cfg, new_state, frozen=frozen[keep])
+        ls.recovery.append({"step": f.step, "action": f.action, "uavs": int(hit.size),
+                            "active_after": self.sim.n_active, "layers_after": self.sim.L,
+                            "recovered_step": None, "steps_to_recover": None,
+                            "min_dist_during_recovery": None})
+        ls.faults_applied = k + 1
+        if "pairs" in self.logs:                     # the sibling pairs changed
+            self.logs.pop("pairs").close()
+        self._save_topology()
+
+    def _track_recovery(self, ls: LoopState, row: dict[str, Any]) -> None:
+        if not ls.recovery:
+            return
+        rec = ls.recovery[-1]
+        if rec["recovered_step"] is not None or row["step"] < rec["step"]:
+            return
+        md = rec["min_dist_during_recovery"]
+        rec["min_dist_during_recovery"] = row["min_dist"] if md is None else min(md, row["min_dist"])
+        settled = _formation_ok(row, self.sim.r_layer)[1] or (
+            row["max_speed"] < self.cfg.formation.speed_tol)
+        if row["step"] > rec["step"] and settled:
+            rec["recovered_step"] = int(row["step"])
+            rec["steps_to_recover"] = int(row["step"] - rec["step"])
+
+    # -- the loop -------------------------------------------------------------
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        if self._stop is not None:                   # a second signal: stop now
+            raise KeyboardInterrupt
+        self._stop = signal.Signals(signum).name
+
+    def _loop(self, ls: LoopState, wall0: float) -> RunResult:
+        cfg = self.cfg
+        t0 = time.perf_counter()
         rows: list[dict[str, Any]] = []
-        summ = _Summary(sim.r_layer)
         status, message = "completed", ""
-        phase = "formation"
-        layer = 1 if cfg.consensus.schedule == "sequential" else 0
-        summ.phase_start["formation"] = sim.step_count
-        in_phase = 0
         dt = cfg.model.dt
         mig_steps = int(round(cfg.migration.duration / dt))
         log_every = cfg.output.log_every
         guard_every = cfg.output.guard_every
+        ck_every = cfg.output.checkpoint_every
         bar = self._progress_bar()
-        old_handlers = _install_signal_handlers()
+        old = _install_signal_handlers(self._on_signal)
         last_row: dict[str, Any] | None = None
         try:
             while True:
+                sim = self.sim
                 k = sim.step_count
-                want_log = k % log_every == 0
-                # phase transitions that need no metrics
-                phase, layer, in_phase = self._advance(phase, layer, in_phase, mig_steps, summ, k)
-                final = phase == "done"
-                with_metrics = want_log or final
+                if self._stop is not None:
+                    self._checkpoint(ls)
+                    status, message = "interrupted", f"{self._stop} at step {k}"
+                    break
+                while (ls.faults_applied < len(cfg.faults)
+                       and cfg.faults[ls.faults_applied].step == k):
+                    self._apply_fault(ls.faults_applied, cfg.faults[ls.faults_applied], ls)
+                    sim = self.sim
+                self._advance(ls, mig_steps, k)
+                final = ls.phase == "done"
+                with_metrics = k % log_every == 0 or final
                 sim.compute_forces(with_metrics=with_metrics)
                 if with_metrics:
-                    row = self._row(sim, phase, layer)
-                    if phase == "formation" and self._formation_settled(row, in_phase):
-                        phase, in_phase = self._next_phase("formation"), 0
-                        summ.phase_start[phase] = k
-                        row["phase"] = phase
-                        row["consensus_layer"] = layer if phase == "consensus" else 0
-                        final = phase == "done"
+                    row = self._row(ls)
+                    if ls.phase == "formation" and self._formation_settled(row, ls.in_phase):
+                        self._enter(ls, self._next_phase("formation"), k)
+                        row["phase"] = ls.phase
+                        row["consensus_layer"] = ls.layer if ls.phase == "consensus" else 0
+                        final = ls.phase == "done"
                     bad = _row_finite(row)
                     if bad is not None:
                         status, message = "diverged", f"step {k}: {bad} is not finite"
                         break
-                    summ.update(row, phase)
+                    self._record(ls, row)
                     rows.append(row)
                     last_row = row
-                    if log is not None:
-                        log.write(row)
-                        if pairs_log is not None:
-                            pairs_log.write_values([k] + list(sim.pair_distances()))
-                            yaws_log.write_values([k] + list(sim.state().psi))
                     if bar is not None:
-                        bar.set_postfix_str(f"{phase} err1={row.get('err_max_l1', 0):.3g} "
+                        bar.set_postfix_str(f"{ls.phase} err1={row.get('err_max_l1') or 0:.3g} "
                                             f"spread={row['yaw_spread_deg']:.3g}deg", refresh=False)
                 if final:
                     break
-                sim.integrate(cfg.migration.speed if phase == "migration" else 0.0)
-                if phase == "migration" and cfg.consensus.enabled:
-                    sim.yaw_step(layer)          # keep tracking the last consensus layer
-                if phase == "consensus":
-                    dev = sim.yaw_step(layer)
+                sim.integrate(cfg.migration.speed if ls.phase == "migration" else 0.0)
+                if ls.phase == "migration" and cfg.consensus.enabled:
+                    sim.yaw_step(min(ls.layer, sim.L))   # keep tracking the last layer
+                elif ls.phase == "consensus":
+                    dev = sim.yaw_step(min(ls.layer, sim.L))
                     if dev < math.radians(cfg.consensus.tol_deg):
-                        if layer == 0 or layer >= L:
-                            phase, in_phase = self._next_phase("consensus"), -1
-                            summ.phase_start[phase] = k + 1
+                        if ls.layer == 0 or ls.layer >= sim.L:
+                            self._enter(ls, self._next_phase("consensus"), k + 1)
+                            ls.in_phase = -1
                         else:
-                            layer += 1
-                in_phase += 1
+                            ls.layer += 1
+                ls.in_phase += 1
                 if bar is not None:
                     bar.update(1)
-                if sim.step_count % guard_every == 0:
+                step = sim.step_count
+                if step % guard_every == 0 or (ck_every and step % ck_every == 0):
                     vmax, nonfinite = sim.guard()
                     if nonfinite or vmax > cfg.output.guard_speed:
                         what = (f"{nonfinite} UAVs with non-finite state" if nonfinite
-                                else f"max speed {vmax:.3g} m/s > guard_speed")
-                        status, message = "diverged", f"step {sim.step_count}: {what}"
+                                else f"max speed {vmax:.3g} m/s > output.guard_speed")
+                        status, message = "diverged", f"step {step}: {what}"
                         break
-        except Interrupted as exc:
-            status, message = "interrupted", f"step {sim.step_count}: {exc}"
+                    if ck_every and step % ck_every == 0:
+                        self._checkpoint(ls)
+        except KeyboardInterrupt:
+            status, message = "interrupted", f"hard interrupt at step {self.sim.step_count}"
         finally:
-            _restore_signal_handlers(old_handlers)
+            _restore_signal_handlers(old)
             if bar is not None:
                 bar.close()
-            for lg in (log, pairs_log, yaws_log):
-                if lg is not None:
-                    lg.close()
-        wall = time.perf_counter() - t0
+            for lg in self.logs.values():
+                lg.close()
+        wall = wall0 + time.perf_counter() - t0
+        sim = self.sim
         final_state = sim.state()
-        summary = summ.as_dict(last_row)
-        summary["steps"] = sim.step_count
+        summary = _summary(ls, last_row, sim.step_count)
         if self.out is not None:
             if status == "completed":
-                save_state(self.out / "state_final.npz", final_state)
-            elif status == "interrupted":
-                save_state(self.out / "state_interrupted.npz", final_state)
+                self._save_state("state_final.npz")
             write_json(self.out / "manifest.json", self._manifest(status, {
                 "end": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                 "wall_time_s": round(wall, 3), "steps": sim.step_count,
-                "message": message, "summary": summary}))
+                "message": message, "resumed_at": ls.resumed_at, "summary": summary}))
+        ids = self.ids.copy()
         sim.release()
-        metrics = {c: np.asarray([r[c] for r in rows]) for c in cols}
-        return RunResult(status, metrics, final_state, summary, self.out, message)
+        metrics = {c: np.asarray([r.get(c, np.nan) for r in rows]) for c in self.cols}
+        return RunResult(status, metrics, final_state, summary, self.out, message, ids)
 
-    # -- helpers ------------------------------------------------------------
-    def _row(self, sim: Simulation, phase: str, layer: int) -> dict[str, Any]:
+    # -- helpers --------------------------------------------------------------
+    def _row(self, ls: LoopState) -> dict[str, Any]:
+        sim = self.sim
         row: dict[str, Any] = {"step": sim.step_count, "time": sim.step_count * self.cfg.model.dt,
-                               "phase": phase,
-                               "consensus_layer": layer if phase == "consensus" else 0}
+                               "phase": ls.phase,
+                               "consensus_layer": ls.layer if ls.phase == "consensus" else 0}
         row.update(sim.metrics())
         return row
+
+    def _record(self, ls: LoopState, row: dict[str, Any]) -> None:
+        """Summary criteria, recovery tracking and the log rows of one logged step."""
+        k = int(row["step"])
+        ls.min_dist = row["min_dist"] if ls.min_dist is None else min(ls.min_dist, row["min_dist"])
+        l1, all_l = _formation_ok(row, self.sim.r_layer)
+        tests = {"layer1_err_2pct": l1, "all_layers_err_2pct": all_l}
+        if "consensus" in ls.phase_start:
+            tests["yaw_spread_3deg"] = row["yaw_spread_deg"] < 3.0
+            tests["yaw_spread_0.1deg"] = row["yaw_spread_deg"] < 0.1
+        for name, ok in tests.items():
+            if ok and ls.first.get(name) is None:
+                ls.first[name] = k
+        self._track_recovery(ls, row)
+        if "metrics" in self.logs:
+            self.logs["metrics"].write({c: row.get(c, "") for c in self.cols})
+        if "pairs" in self.logs:
+            self.logs["pairs"].write_values([k] + list(self.sim.pair_distances()))
+        if "yaws" in self.logs:
+            psi = np.full(self.cfg.n, np.nan)
+            psi[self.ids] = self.sim.state().psi
+            self.logs["yaws"].write_values([k] + ["" if np.isnan(p) else p for p in psi])
 
     def _formation_settled(self, row: dict[str, Any], in_phase: int) -> bool:
         f = self.cfg.formation
@@ -287,26 +465,26 @@ class Runner:
     def _next_phase(self, phase: str) -> str:
         cfg = self.cfg
         order = ["formation", "consensus", "migration", "done"]
-        enabled = {"formation": True, "consensus": cfg.consensus.enabled,
+        enabled = {"formation": True, "consensus": cfg.consensus.enabled and self.sim.L > 0,
                    "migration": cfg.migration.enabled, "done": True}
         i = order.index(phase) + 1
         while not enabled[order[i]]:
             i += 1
         return order[i]
 
-    def _advance(self, phase: str, layer: int, in_phase: int, mig_steps: int,
-                 summ: _Summary, k: int) -> tuple[str, int, int]:
+    def _enter(self, ls: LoopState, phase: str, step: int) -> None:
+        ls.phase, ls.in_phase = phase, 0
+        ls.phase_start[phase] = step
+
+    def _advance(self, ls: LoopState, mig_steps: int, k: int) -> None:
         """Step-limit transitions, checked before the step's forces."""
         cfg = self.cfg
         while True:
             limit = {"formation": cfg.formation.max_steps, "consensus": cfg.consensus.max_steps,
-                     "migration": mig_steps}.get(phase)
-            if phase == "consensus" and self.sim.L == 0:
-                limit = 0
-            if limit is None or in_phase < limit:
-                return phase, layer, in_phase
-            phase, in_phase = self._next_phase(phase), 0
-            summ.phase_start[phase] = k
+                     "migration": mig_steps}.get(ls.phase)
+            if limit is None or ls.in_phase < limit:
+                return
+            self._enter(ls, self._next_phase(ls.phase), k)
 
     def _progress_bar(self) -> Any:
         if self.progress is False:
@@ -314,21 +492,58 @@ class Runner:
         from tqdm import tqdm
 
         c = self.cfg
-        total = (c.formation.max_steps + (c.consensus.max_steps if c.consensus.enabled else 0)
-                 + (int(round(c.migration.duration / c.model.dt)) if c.migration.enabled else 0))
-        return tqdm(total=total, unit="step", disable=None if self.progress is None else False,
-                    desc=f"n={c.n}", leave=False)
+        return tqdm(total=c.max_total_steps, unit="step", disable=None if self.progress is None
+                    else False, desc=f"n={c.n}", leave=False, initial=self.sim.step_count)
 
 
-def _raise_interrupted(signum: int, frame: Any) -> None:
-    raise Interrupted(signal.Signals(signum).name)
+def _row_finite(row: dict[str, Any]) -> str | None:
+    for k, v in row.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            return k
+    return None
 
 
-def _install_signal_handlers() -> dict[int, Any]:
+def _load_checkpoint(path: Path, cfg: Config) -> dict[str, Any]:
+    """Read and check a checkpoint; ValueError (one line) if corrupt or not this run's."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except Exception as exc:
+        raise ValueError(f"resume: {path} is not a readable checkpoint ({type(exc).__name__})") from None
+    need = ("version", "n_uavs", "seed", "x", "v", "psi", "step", "id", "frozen", "order",
+            "n_levels", "loop", "log_sizes")
+    missing = [k for k in need if k not in d]
+    if missing:
+        raise ValueError(f"resume: {path} is missing {', '.join(missing)}")
+    if int(d["version"]) != CHECKPOINT_VERSION:
+        raise ValueError(f"resume: {path} has checkpoint version {int(d['version'])}, "
+                         f"this taichi_swarm reads {CHECKPOINT_VERSION}")
+    if int(d["n_uavs"]) != cfg.n or int(d["seed"]) != cfg.seed:
+        raise ValueError(f"resume: {path} belongs to a run with n={int(d['n_uavs'])}, "
+                         f"seed={int(d['seed'])}, not this config's n={cfg.n}, seed={cfg.seed}")
+    n = d["x"].shape[0]
+    if d["x"].shape != (n, 2) or d["v"].shape != (n, 2) or d["psi"].shape != (n,) \
+            or d["id"].shape != (n,) or d["frozen"].shape != (n,):
+        raise ValueError(f"resume: {path} has inconsistent array shapes")
+    if not (np.all(np.isfinite(d["x"])) and np.all(np.isfinite(d["v"]))):
+        raise ValueError(f"resume: {path} holds a non-finite state")
+    d["child_ptr"] = [d[f"child_ptr_{m}"] for m in range(1, int(d["n_levels"]) + 1)]
+    topo = Topology(order=d["order"], child_ptr=tuple(d["child_ptr"]), g=cfg.g)
+    try:
+        topo.check()
+    except AssertionError as exc:
+        raise ValueError(f"resume: {path} holds an invalid topology ({exc})") from None
+    if topo.n != int((~d["frozen"].astype(bool)).sum()):
+        raise ValueError(f"resume: {path}: topology and active UAVs disagree")
+    d["frozen"] = d["frozen"].astype(bool)
+    return d
+
+
+def _install_signal_handlers(handler: Any) -> dict[int, Any]:
     old = {}
     try:
         for s in (signal.SIGINT, signal.SIGTERM):
-            old[s] = signal.signal(s, _raise_interrupted)
+            old[s] = signal.signal(s, handler)
     except ValueError:  # not in the main thread
         pass
     return old
@@ -343,13 +558,17 @@ def run(cfg: Config, out_dir: str | Path | None = None, *, arch: str = "cpu", th
         progress: bool | None = False, debug: bool = False) -> RunResult:
     """Run ``cfg`` through its phases; write a run directory if ``out_dir`` is given."""
     return Runner(cfg, Path(out_dir) if out_dir is not None else None, arch, threads,
-                  progress, debug).run()
+                  progress, debug).start()
+
+
+def resume(run_dir: str | Path, *, arch: str | None = None, threads: int | None = None,
+           progress: bool | None = False) -> RunResult:
+    """Continue an interrupted run from its ``checkpoint.npz``."""
+    return Runner.resume(run_dir, arch, threads, progress)
 
 
 def load_run(run_dir: str | Path) -> dict[str, Any]:
-    """A finished run directory: manifest, metrics columns, and the small-run logs if present."""
-    import json
-
+    """A run directory: manifest, metrics columns, and the small-run logs if present."""
     run_dir = Path(run_dir)
     man_path = run_dir / "manifest.json"
     if not man_path.is_file():

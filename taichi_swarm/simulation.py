@@ -49,15 +49,26 @@ class Simulation:
     graph is built from ``state.x`` unless ``topology`` is given.
     """
 
-    def __init__(self, cfg: Config, state: InitialState, topology: Topology | None = None):
+    def __init__(self, cfg: Config, state: InitialState, topology: Topology | None = None,
+                 frozen: np.ndarray | None = None):
         from taichi_swarm.kernels import fields as kf
 
         self.cfg = cfg
         n = state.x.shape[0]
-        if n != cfg.n:
-            raise ValueError(f"n: config says {cfg.n} UAVs, state has {n}")
         self.n = n
-        self.topology = topology if topology is not None else build_topology(state.x, cfg.N0)
+        self.frozen = np.zeros(n, bool) if frozen is None else np.asarray(frozen, bool)
+        active = np.nonzero(~self.frozen)[0]
+        if active.size == 0:
+            raise ValueError("swarm: no active UAV left")
+        self.n_active = int(active.size)
+        self.topology = (topology if topology is not None
+                         else build_topology(state.x[active], cfg.N0))
+        if self.topology.n != self.n_active:
+            raise ValueError(f"topology: covers {self.topology.n} UAVs, the swarm has "
+                             f"{self.n_active} active")
+        # slot -> row of the state arrays: active UAVs in hierarchy order, then frozen ones
+        self.slot_rows = np.concatenate([active[self.topology.order],
+                                         np.nonzero(self.frozen)[0]]).astype(np.int64)
         self.L = self.topology.n_layers
         self.r_layer = cfg.model.layer_distances(self.L)
         self.fields = kf.acquire(n)
@@ -100,7 +111,8 @@ class Simulation:
         g.r.from_numpy(r.astype(self._np_float))
         sub = np.zeros(cap, np.int32)
         if L:
-            sub[:n] = topo.ancestor_of_slots(1)
+            sub[: self.n_active] = topo.ancestor_of_slots(1)
+        sub[self.n_active: n] = -1
         self.fields.swarm.sub.from_numpy(sub)
         self.n_nodes = n_nodes
         # pairs per level, for mean errors
@@ -119,8 +131,8 @@ class Simulation:
         return np.float32 if self.cfg.precision == "f32" else np.float64
 
     def set_state(self, x: np.ndarray, v: np.ndarray, psi: np.ndarray) -> None:
-        """Upload a state given by UAV id (rows of the original input)."""
-        order, cap, n = self.topology.order, self.fields.cap, self.n
+        """Upload a state given by row (UAV id order of the input)."""
+        order, cap, n = self.slot_rows, self.fields.cap, self.n
         ft = self._np_float
         for fld, arr, shape in ((self.fields.swarm.x, x, (cap, 2)),
                                 (self.fields.swarm.v, v, (cap, 2)),
@@ -203,8 +215,8 @@ class Simulation:
 
     # -- read-back ----------------------------------------------------------
     def state(self) -> InitialState:
-        """Current state by UAV id, float64."""
-        sw, n, order = self.fields.swarm, self.n, self.topology.order
+        """Current state by row (the input's order), float64 (exact copies of the kernels' values)."""
+        sw, n, order = self.fields.swarm, self.n, self.slot_rows
         out = []
         for fld in (sw.x, sw.v, sw.psi):
             a = fld.to_numpy()[:n].astype(np.float64)
@@ -219,7 +231,7 @@ class Simulation:
 
     def pair_distances(self) -> np.ndarray:
         """Distance of every sibling pair of every layer [m], in :meth:`pair_names` order."""
-        x = self.fields.swarm.x.to_numpy()[: self.n].astype(np.float64)
+        x = self.fields.swarm.x.to_numpy()[: self.n_active].astype(np.float64)
         return metrics_mod.pair_distances(self.topology, x, self._pairs())
 
     def pair_names(self) -> list[str]:

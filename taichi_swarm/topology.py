@@ -7,10 +7,12 @@ then each pair of neighbouring runs is re-split if that makes both tighter.
 Levels are built until one node holds the whole swarm.
 
 Sizes when ``n`` is not a power of ``g``: a level of ``k`` nodes gets
-``q = max(1, k // g)`` groups whose sizes differ by at most one, so every
-group has between ``g`` and ``2g - 1`` members (or ``k`` when ``k < g``) and
-no node is ever alone in a layer. Hence ``L = floor(log_g n)`` layers for
-most ``n`` (``ceil`` = ``floor`` when ``n = g^L``).
+``ceil(k / g)`` groups whose sizes differ by at most one, so every group has
+at least 2 and at most ``g`` members (for g = 3: pairs and triangles, which
+can all sit at their desired distances; a level of ``k < g`` nodes is one
+group) and no node is ever alone in a layer; hence ``L = ceil(log_g n)``. For
+``N0 = 1`` (g = 2) that would leave lone nodes, so there a level gets
+``k // 2`` groups of 2 or 3.
 
 The result is stored in *hierarchy order*: UAVs are relabelled so that every
 node at every level owns a contiguous range of UAV slots, and the children of
@@ -134,7 +136,15 @@ def hilbert_keys(p: np.ndarray, bits: int = HILBERT_BITS) -> np.ndarray:
 
 
 def _group_sizes(k: int, g: int) -> np.ndarray:
-    q = max(1, k // g)
+    """Sizes of the groups of a level of k nodes: as even as possible, never 1.
+
+    ceil(k / g) groups of g - 1 or g members (for g >= 3: every group can sit at
+    its desired distances, a pair or a triangle when g = 3); for g = 2, k // 2
+    groups of 2 or 3 members, since ceil would leave lone nodes.
+    """
+    q = -(-k // g)
+    if k // q < 2:
+        q = max(1, k // g)
     sizes = np.full(q, k // q, dtype=np.int64)
     sizes[: k % q] += 1
     return sizes

@@ -20,16 +20,26 @@ def test_every_uav_in_exactly_one_group_per_level(n, N0):
     for m in range(1, topo.n_layers + 1):
         sizes = np.diff(topo.child_ptr[m - 1])
         assert sizes.sum() == below
-        if below >= g:
-            assert sizes.min() >= g and sizes.max() <= 2 * g - 1
-        else:
+        if below < g:
             assert sizes.tolist() == [below]
+        elif g == 2:
+            assert sizes.min() >= 2 and sizes.max() <= 3
+        else:
+            assert sizes.min() >= 2 and sizes.max() <= g
+            if g == 3:
+                assert sizes.min() >= 2          # pairs and triangles: all realizable
+        assert sizes.max() - sizes.min() <= 1
         below = sizes.size
     assert below == 1
     # each level-m node's UAVs are a contiguous range of slots
     for m in range(topo.n_layers + 1):
         anc = topo.ancestor_of_slots(m)
         assert np.all(np.diff(anc) >= 0)
+
+
+@pytest.mark.parametrize("n,L", [(27, 3), (28, 4), (57, 4), (81, 4), (82, 5), (1000, 7)])
+def test_layer_count_is_ceil_log_g(n, L):
+    assert build_topology(scatter(n, 30.0, 2), 2).n_layers == L
 
 
 def test_power_of_g_gives_full_tree():
