@@ -1,4 +1,5 @@
-"""Command line: ``taichi-swarm run|resume|validate|plot ...`` (also ``python -m taichi_swarm``).
+"""Command line: ``taichi-swarm run|resume|validate|plot|video|sweep ...``
+(also ``python -m taichi_swarm``).
 
 Exit status: 0 done, 2 bad input (one line on stderr naming the field),
 3 the simulation diverged, 130 interrupted.
@@ -49,6 +50,18 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     pl = sub.add_parser("plot", help="write PNG figures of a finished run")
     pl.add_argument("run_dir")
+    sw = sub.add_parser("sweep", help="run a parameter sweep (resumes: finished runs are skipped)")
+    sw.add_argument("sweep_file")
+    sw.add_argument("--executor", default="local", choices=["local", "dask", "ray"])
+    sw.add_argument("--address", default=None, help="scheduler address of a Dask or Ray cluster")
+    sw.add_argument("--workers", type=int, default=0, help="parallel runs (default: cores/threads)")
+    sw.add_argument("--threads-per-worker", type=int, default=None)
+    sw.add_argument("--out", default=None, help="sweep folder (default: the file's 'out')")
+    sw.add_argument("--arch", default="cpu")
+    vd = sub.add_parser("video", help="turn a run's frames/ into an MP4 (needs the video extra)")
+    vd.add_argument("run_dir")
+    vd.add_argument("--fps", type=float, default=30.0)
+    vd.add_argument("--out", default=None, help="MP4 path (default: RUN_DIR/video.mp4)")
     return p
 
 
@@ -131,10 +144,36 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from .sweep import run_sweep
+
+    if args.workers < 0:
+        raise ConfigError(f"--workers: must be >= 0, got {args.workers}")
+    if args.threads_per_worker is not None and args.threads_per_worker < 1:
+        raise ConfigError(f"--threads-per-worker: must be >= 1, got {args.threads_per_worker}")
+
+    def show(row: dict) -> None:
+        what = "skipped (done)" if row.get("skipped") else row.get("status")
+        print(f"{row['name']}: {what}", flush=True)
+
+    path = run_sweep(args.sweep_file, args.executor, args.address, args.workers,
+                     args.threads_per_worker, args.out, args.arch, on_row=show)
+    print(path)
+    return 0
+
+
+def cmd_video(args: argparse.Namespace) -> int:
+    from .frames import make_video
+
+    print(make_video(args.run_dir, args.fps, args.out))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        cmds = {"run": cmd_run, "resume": cmd_resume, "validate": cmd_validate, "plot": cmd_plot}
+        cmds = {"run": cmd_run, "resume": cmd_resume, "validate": cmd_validate, "plot": cmd_plot,
+                "video": cmd_video, "sweep": cmd_sweep}
         return cmds[args.cmd](args)
     except (ConfigError, ValueError) as exc:
         return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)

@@ -205,6 +205,12 @@ class OutputConfig:
     """a UAV faster than this [m/s] is a divergence"""
     checkpoint_every: int = 1000
     """steps between checkpoints (0 = only on interrupt)"""
+    frame_every: int = 0
+    """steps between PNG frames in frames/ (0 = no frames)"""
+    frame_size: int = 800
+    """frame side [px], a multiple of 16"""
+    frame_color_level: int = 1
+    """colour UAVs by their level-m group (1 = subgroup)"""
 
     def validate(self) -> None:
         _check(self.log_every >= 1, "output.log_every", ">= 1", self.log_every)
@@ -215,6 +221,11 @@ class OutputConfig:
         _check(self.guard_speed > 0, "output.guard_speed", "> 0", self.guard_speed)
         _check(self.checkpoint_every >= 0, "output.checkpoint_every", ">= 0 (0 = off)",
                self.checkpoint_every)
+        _check(self.frame_every >= 0, "output.frame_every", ">= 0 (0 = off)", self.frame_every)
+        _check(160 <= self.frame_size <= 4096 and self.frame_size % 16 == 0, "output.frame_size",
+               "a multiple of 16 in [160, 4096]", self.frame_size)
+        _check(self.frame_color_level >= 1, "output.frame_color_level", ">= 1",
+               self.frame_color_level)
 
 
 @dataclass(frozen=True)

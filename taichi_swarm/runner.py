@@ -96,7 +96,8 @@ class LoopState:
         return cls(**json.loads(text))
 
 
-CRITERIA = ("layer1_err_2pct", "all_layers_err_2pct", "yaw_spread_3deg", "yaw_spread_0.1deg")
+CRITERIA = ("layer1_err_2pct", "all_layers_err_2pct", "at_rest", "yaw_spread_3deg",
+            "yaw_spread_0.1deg")
 
 
 def _formation_ok(row: dict[str, Any], r: list[float], frac: float = 0.02) -> tuple[bool, bool]:
@@ -135,6 +136,7 @@ class Runner:
         self.progress = progress
         self._stop: str | None = None
         self.logs: dict[str, CsvLog] = {}
+        self.frames = None
 
     # -- set-up ---------------------------------------------------------------
     def _prepare_dir(self) -> None:
@@ -161,6 +163,12 @@ class Runner:
     def _open_logs(self, small: bool) -> None:
         if self.out is None:
             return
+        o = self.cfg.output
+        if o.frame_every:
+            from .frames import FrameWriter
+
+            self.frames = FrameWriter(self.out, o.frame_size, o.frame_color_level,
+                                      self.cfg.obstacles.discs)
         self.logs["metrics"] = CsvLog(self.out / "metrics.csv", self.cols)
         if small:
             self.logs["pairs"] = CsvLog(self.out / "pairs.csv", ["step"] + self.sim.pair_names())
@@ -372,8 +380,12 @@ class Runner:
                     rows.append(row)
                     last_row = row
                     if bar is not None:
+                        rate = (bar.format_dict.get("rate") or 0.0) * sim.n
                         bar.set_postfix_str(f"{ls.phase} err1={row.get('err_max_l1') or 0:.3g} "
-                                            f"spread={row['yaw_spread_deg']:.3g}deg", refresh=False)
+                                            f"spread={row['yaw_spread_deg']:.3g}deg "
+                                            f"{rate:.3g} UAV-steps/s", refresh=False)
+                if self.frames is not None and (k % cfg.output.frame_every == 0 or final):
+                    self.frames.write(sim, ls.phase, k * dt)
                 if final:
                     break
                 sim.integrate(cfg.migration.speed if ls.phase == "migration" else 0.0)
@@ -438,7 +450,8 @@ class Runner:
         k = int(row["step"])
         ls.min_dist = row["min_dist"] if ls.min_dist is None else min(ls.min_dist, row["min_dist"])
         l1, all_l = _formation_ok(row, self.sim.r_layer)
-        tests = {"layer1_err_2pct": l1, "all_layers_err_2pct": all_l}
+        tests = {"layer1_err_2pct": l1, "all_layers_err_2pct": all_l,
+                 "at_rest": k > 0 and row["max_speed"] < self.cfg.formation.speed_tol}
         if "consensus" in ls.phase_start:
             tests["yaw_spread_3deg"] = row["yaw_spread_deg"] < 3.0
             tests["yaw_spread_0.1deg"] = row["yaw_spread_deg"] < 0.1
@@ -457,7 +470,7 @@ class Runner:
 
     def _formation_settled(self, row: dict[str, Any], in_phase: int) -> bool:
         f = self.cfg.formation
-        if in_phase < f.min_steps:
+        if in_phase < max(f.min_steps, 1):      # at step 0 the UAVs are at rest, not settled
             return False
         errs = [row[c] for c in row if c.startswith("err_max_l")]
         return all(e < f.tol for e in errs) and row["max_speed"] < f.speed_tol

@@ -1,0 +1,65 @@
+"""Sweep N0 in {2, 3, 4} and n up to 10^4; plot formation convergence steps against n.
+
+    python experiments/sweep_n0.py [--executor local|dask|ray] [--workers 2]
+
+Runs ``experiments/sweep_n0.toml`` (resumable: finished runs are skipped) and
+writes ``sweep_n0.png`` next to its ``sweep.csv``: steps until the swarm is at
+rest (every UAV slower than formation.speed_tol) and, where the layer
+distances can all be met, until every layer is within 2% of its r.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+from taichi_swarm.sweep import run_sweep
+
+HERE = Path(__file__).resolve().parent
+
+
+def plot(csv_path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(csv_path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k, n0 in enumerate(sorted({r["N0"] for r in rows}, key=int)):
+        sel = sorted((r for r in rows if r["N0"] == n0), key=lambda r: int(r["n"]))
+        rest = [(int(r["n"]), int(r["at_rest"])) for r in sel if r["at_rest"]]
+        two = [(int(r["n"]), int(r["all_layers_err_2pct"])) for r in sel if r["all_layers_err_2pct"]]
+        if rest:
+            ax.semilogx(*zip(*rest), "o-", color=f"C{k}", label=f"N0={n0}: at rest")
+        if two:
+            ax.semilogx(*zip(*two), "s--", color=f"C{k}", label=f"N0={n0}: all layers < 2%")
+    ax.set_xlabel("n (UAVs)")
+    ax.set_ylabel("steps (dt = 0.02 s)")
+    ax.set_title("Formation convergence against swarm size")
+    ax.legend(fontsize=8)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    path = csv_path.with_name("sweep_n0.png")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--executor", default="local")
+    ap.add_argument("--address", default=None)
+    ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    csv_path = run_sweep(HERE / "sweep_n0.toml", args.executor, args.address, args.workers,
+                         out=args.out, on_row=lambda r: print(r["name"], r["status"], flush=True))
+    print(csv_path, plot(csv_path))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,113 @@
+"""Headless frame dumps and MP4 videos of a run.
+
+Frames are PNGs rendered with Taichi's offscreen GUI (no display, no GPU):
+UAVs coloured by their level-m group, frozen UAVs grey, headings as arrows
+for small swarms, disc obstacles, and the step, phase and time stamped in a
+corner. The view follows the swarm (its bounding box, ignoring the 0.1% most
+outlying UAVs for large swarms) and the point size adapts to n. Files are
+``frames/frame_<step>.png``, each written to a temporary name and renamed.
+
+``make_video`` turns them into an MP4 with imageio + imageio-ffmpeg (the
+optional ``video`` extra, whose wheel carries the encoder).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .simulation import Simulation
+
+# matplotlib's tab20 without its greys (grey is for frozen UAVs), as 0xRRGGBB
+PALETTE = np.array([0x1F77B4, 0xAEC7E8, 0xFF7F0E, 0xFFBB78, 0x2CA02C, 0x98DF8A, 0xD62728,
+                    0xFF9896, 0x9467BD, 0xC5B0D5, 0x8C564B, 0xC49C94, 0xE377C2, 0xF7B6D2,
+                    0xBCBD22, 0xDBDB8D, 0x17BECF, 0x9EDAE5], np.uint32)
+FROZEN = 0x555555
+HEADINGS_UP_TO = 300
+
+
+class FrameWriter:
+    """Writes one PNG per call of :meth:`write` into ``run_dir/frames``."""
+
+    def __init__(self, run_dir: Path, size: int, color_level: int, discs: tuple):
+        import taichi as ti
+
+        self.dir = Path(run_dir) / "frames"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.size = size
+        self.color_level = color_level
+        self.discs = np.asarray(discs, np.float64).reshape(-1, 3)
+        self.gui = ti.GUI("taichi_swarm", res=(size, size), show_gui=False,
+                          background_color=0xFFFFFF)
+
+    def write(self, sim: "Simulation", phase: str, time_s: float) -> Path:
+        """Render the current state; returns the PNG's path."""
+        x = sim.fields.swarm.x.to_numpy()[: sim.n].astype(np.float64)
+        na = sim.n_active
+        act = x[:na]
+        if na > 1000:
+            lo = np.percentile(act, 0.05, axis=0)
+            hi = np.percentile(act, 99.95, axis=0)
+        else:
+            lo, hi = act.min(axis=0), act.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        r0 = sim.cfg.model.r0
+        half = 0.5 * max(float(np.max(hi - lo)), 4.0 * r0) * 1.1 + 0.5 * r0
+        scale = 0.5 / half                                  # world -> [0, 1]
+        pos = ((x - centre) * scale + 0.5).astype(np.float32)
+        level = min(self.color_level, sim.L)
+        colors = np.full(sim.n, FROZEN, np.uint32)
+        if level >= 1:
+            anc = sim.topology.ancestor_of_slots(level)
+            colors[:na] = PALETTE[(anc * 7) % PALETTE.size]
+        else:
+            colors[:na] = PALETTE[0]
+        radius = float(np.clip(0.6 * self.size / np.sqrt(max(sim.n, 1)), 0.6, 6.0))
+        gui = self.gui
+        for cx, cy, rad in self.discs:
+            c = ((np.array([cx, cy]) - centre) * scale + 0.5)
+            gui.circle(tuple(c), radius=max(rad * scale * self.size, 1.0), color=0xBBBBBB)
+        gui.circles(pos, radius=radius, color=colors)
+        if sim.n <= HEADINGS_UP_TO:
+            psi = sim.fields.swarm.psi.to_numpy()[:na].astype(np.float64)
+            d = np.stack([np.cos(psi), np.sin(psi)], 1) * (0.4 * r0 * scale)
+            gui.arrows(pos[:na], d.astype(np.float32), radius=1, color=0x333333)
+        gui.text(f"step {sim.step_count}   {phase}   t = {time_s:.2f} s   n = {sim.n_active}",
+                 (0.02, 0.98), font_size=max(12, self.size // 40), color=0x000000)
+        path = self.dir / f"frame_{sim.step_count:08d}.png"
+        tmp = self.dir / f".tmp_{sim.step_count:08d}.png"
+        gui.show(str(tmp))
+        os.replace(tmp, path)
+        return path
+
+
+def list_frames(run_dir: str | Path) -> list[Path]:
+    return sorted((Path(run_dir) / "frames").glob("frame_*.png"))
+
+
+def make_video(run_dir: str | Path, fps: float = 30.0, out: str | Path | None = None) -> Path:
+    """Encode ``run_dir/frames/*.png`` into an H.264 MP4; returns its path."""
+    run_dir = Path(run_dir)
+    frames = list_frames(run_dir)
+    if not frames:
+        raise ValueError(f"video: {run_dir} has no frames (run with output.frame_every > 0)")
+    if fps <= 0:
+        raise ValueError(f"--fps: must be > 0, got {fps}")
+    try:
+        import imageio.v2 as imageio
+        import imageio_ffmpeg  # noqa: F401  (the encoder binary)
+    except ImportError:
+        raise ValueError("video: needs imageio and imageio-ffmpeg: "
+                         "pip install 'taichi_swarm[video]'") from None
+    out = Path(out) if out else run_dir / "video.mp4"
+    tmp = out.with_name(f".{out.stem}.tmp.mp4")
+    with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=8, macro_block_size=16,
+                            ffmpeg_log_level="error") as w:
+        for f in frames:
+            w.append_data(imageio.imread(f))
+    os.replace(tmp, out)
+    return out

@@ -1,0 +1,251 @@
+"""Parameter sweeps: a base config, a grid of values and seeds, many runs.
+
+A sweep file (TOML)::
+
+    base = "paper_n27.toml"        # config the runs start from (relative to this file)
+    out = "runs/my_sweep"          # default: runs/<sweep file stem>
+    seeds = [0, 1, 2]              # default: the base config's seed
+    threads_per_worker = 1         # Taichi CPU threads in each worker process
+    [set]                          # fixed overrides for every run
+    "consensus.enabled" = false
+    [grid]                         # every combination of these values
+    N0 = [2, 3, 4]
+    n = [27, 243, 2187]
+
+Each run gets its own run directory under ``out`` and one row in
+``out/sweep.csv`` (its parameters and summary), rewritten atomically after
+every finished run. Runs whose directory already holds a completed manifest
+are skipped, so a stopped sweep resumes where it was. Runs execute in
+separate processes: locally (a spawn-based process pool, the default), or on
+an existing Dask or Ray cluster (optional extras) with the same worker
+function. Taichi is initialised inside each worker, never forked.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+import json
+import os
+import re
+import shutil
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+from .config import ConfigError, apply_overrides, config_from_dict, load_config
+from .io import atomic_write_text
+
+SWEEP_KEYS = ("base", "out", "seeds", "threads_per_worker", "set", "grid")
+SUMMARY_FIELDS = ["status", "steps", "layer1_err_2pct", "all_layers_err_2pct", "at_rest",
+                  "yaw_spread_3deg", "yaw_spread_0.1deg", "consensus_steps_3deg",
+                  "consensus_steps_0.1deg", "final_err_max_l1", "final_err_max",
+                  "min_dist_over_run", "wall_time_s"]
+
+
+@dataclass
+class Sweep:
+    """A parsed sweep: the runs' configs (plain dicts) and where they go."""
+
+    out: Path
+    params: list[str]
+    runs: list[tuple[str, dict[str, Any], dict[str, Any]]]   # (name, params, config dict)
+    threads_per_worker: int
+
+
+def _safe(v: Any) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]", "", str(v).replace(" ", ""))[:40]
+
+
+def load_sweep(path: str | Path, out: str | Path | None = None) -> Sweep:
+    """Read and validate a sweep file; every run's config is validated here."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"sweep: no such file {str(path)!r}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"sweep: {path} is not valid TOML ({exc})") from None
+    for k in data:
+        if k not in SWEEP_KEYS:
+            raise ConfigError(f"sweep.{k}: unknown key (allowed: {', '.join(SWEEP_KEYS)})")
+    if "base" not in data or not isinstance(data["base"], str):
+        raise ConfigError("sweep.base: must be the path of a config file")
+    base_path = (path.parent / data["base"]) if not Path(data["base"]).is_absolute() \
+        else Path(data["base"])
+    base = load_config(base_path).to_dict()
+    fixed = data.get("set", {})
+    if not isinstance(fixed, dict):
+        raise ConfigError("sweep.set: must be a table of key = value overrides")
+    grid = data.get("grid", {})
+    if not isinstance(grid, dict):
+        raise ConfigError("sweep.grid: must be a table of key = [values]")
+    for k, vals in grid.items():
+        if not isinstance(vals, list) or not vals:
+            raise ConfigError(f"sweep.grid.{k}: must be a non-empty list of values")
+    seeds = data.get("seeds", [base["seed"]])
+    if not isinstance(seeds, list) or not seeds or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
+        raise ConfigError(f"sweep.seeds: must be a non-empty list of integers >= 0, got {seeds!r}")
+    tpw = data.get("threads_per_worker", 1)
+    if not isinstance(tpw, int) or isinstance(tpw, bool) or tpw < 1:
+        raise ConfigError(f"sweep.threads_per_worker: must be an integer >= 1, got {tpw!r}")
+    out_dir = Path(out) if out else Path(data.get("out", f"runs/{path.stem}"))
+    keys = list(grid)
+    runs = []
+    for i, combo in enumerate(itertools.product(*(grid[k] for k in keys), seeds)):
+        params = dict(zip(keys + ["seed"], combo))
+        cfg = json.loads(json.dumps(base))
+        apply_overrides(cfg, [f"{k}={_toml(v)}" for k, v in fixed.items()])
+        apply_overrides(cfg, [f"{k}={_toml(v)}" for k, v in params.items()])
+        try:
+            config_from_dict(cfg)
+        except ConfigError as exc:
+            raise ConfigError(f"sweep run {params}: {exc}") from None
+        name = f"run{i:04d}_" + "_".join(f"{_safe(k)}={_safe(v)}" for k, v in params.items())
+        runs.append((name, params, cfg))
+    return Sweep(out_dir, keys + ["seed"], runs, tpw)
+
+
+def _toml(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    return repr(v)
+
+
+def summary_row(manifest: dict[str, Any]) -> dict[str, Any]:
+    """The sweep.csv fields of one finished run, from its manifest."""
+    s = manifest.get("summary", {})
+    first = s.get("first_step", {})
+    cons = s.get("consensus_steps", {})
+    fin = s.get("final", {})
+    errs = [v for k, v in fin.items() if k.startswith("err_max_l") and isinstance(v, float)]
+    return {"status": manifest.get("status"), "steps": manifest.get("steps"),
+            "layer1_err_2pct": first.get("layer1_err_2pct"),
+            "all_layers_err_2pct": first.get("all_layers_err_2pct"),
+            "at_rest": first.get("at_rest"),
+            "yaw_spread_3deg": first.get("yaw_spread_3deg"),
+            "yaw_spread_0.1deg": first.get("yaw_spread_0.1deg"),
+            "consensus_steps_3deg": cons.get("yaw_spread_3deg"),
+            "consensus_steps_0.1deg": cons.get("yaw_spread_0.1deg"),
+            "final_err_max_l1": fin.get("err_max_l1"),
+            "final_err_max": max(errs) if errs else None,
+            "min_dist_over_run": s.get("min_dist_over_run"),
+            "wall_time_s": manifest.get("wall_time_s")}
+
+
+def run_one(task: dict[str, Any]) -> dict[str, Any]:
+    """Worker: run one config in this process (initialising Taichi here); returns its row.
+
+    A run directory that already holds a completed manifest is not run again.
+    """
+    out = Path(task["out"])
+    man_path = out / "manifest.json"
+    if man_path.is_file():
+        man = json.loads(man_path.read_text())
+        if man.get("status") == "completed":
+            return {"name": task["name"], "skipped": True, **summary_row(man)}
+    if out.exists():
+        shutil.rmtree(out)                      # an unfinished run: start it again
+    from .backend import init_backend
+    from .runner import run
+
+    init_backend(task.get("arch", "cpu"), task["threads"])
+    run(config_from_dict(task["config"]), out, arch=task.get("arch", "cpu"),
+        threads=task["threads"])
+    man = json.loads(man_path.read_text())
+    return {"name": task["name"], "skipped": False, **summary_row(man)}
+
+
+def _write_csv(path: Path, sweep: Sweep, rows: dict[str, dict[str, Any]]) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["run"] + sweep.params + SUMMARY_FIELDS)
+    for name, params, _ in sweep.runs:
+        if name in rows:
+            r = rows[name]
+            w.writerow([name] + [params[p] for p in sweep.params]
+                       + ["" if r.get(f) is None else r.get(f) for f in SUMMARY_FIELDS])
+    atomic_write_text(path, buf.getvalue())
+
+
+def _local(tasks: list[dict], workers: int) -> Iterable[dict]:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        futs = [ex.submit(run_one, t) for t in tasks]
+        for f in as_completed(futs):
+            yield f.result()
+
+
+def _dask(tasks: list[dict], workers: int, address: str | None) -> Iterable[dict]:
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise ValueError("--executor dask: needs dask[distributed]: "
+                         "pip install 'taichi_swarm[dask]'") from None
+    cluster = None
+    if address:
+        client = Client(address)
+    else:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        client = Client(cluster)
+    try:
+        futs = client.map(run_one, tasks, pure=False)
+        for f in as_completed(futs):
+            yield f.result()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _ray(tasks: list[dict], workers: int, address: str | None, threads: int) -> Iterable[dict]:
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("--executor ray: needs ray: pip install 'taichi_swarm[ray]'") from None
+    ray.init(address=address, ignore_reinit_error=True,
+             **({} if address else {"num_cpus": workers * threads}))
+    remote = ray.remote(num_cpus=threads)(run_one)
+    pending = [remote.remote(t) for t in tasks]
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(done[0])
+
+
+def run_sweep(path: str | Path, executor: str = "local", address: str | None = None,
+              workers: int = 0, threads_per_worker: int | None = None,
+              out: str | Path | None = None, arch: str = "cpu",
+              on_row: Callable[[dict], None] | None = None) -> Path:
+    """Run (or resume) a sweep; returns the path of its sweep.csv."""
+    sweep = load_sweep(path, out)
+    if executor not in ("local", "dask", "ray"):
+        raise ValueError(f"--executor: must be local, dask or ray, got {executor!r}")
+    threads = threads_per_worker or sweep.threads_per_worker
+    workers = workers or max(1, (os.cpu_count() or 1) // threads)
+    sweep.out.mkdir(parents=True, exist_ok=True)
+    tasks = [{"name": name, "out": str((sweep.out / name).resolve()), "config": cfg,
+              "threads": threads, "arch": arch} for name, _, cfg in sweep.runs]
+    csv_path = sweep.out / "sweep.csv"
+    rows: dict[str, dict[str, Any]] = {}
+    if executor == "local":
+        results = _local(tasks, workers)
+    elif executor == "dask":
+        results = _dask(tasks, workers, address)
+    else:
+        results = _ray(tasks, workers, address, threads)
+    for row in results:
+        rows[row["name"]] = row
+        _write_csv(csv_path, sweep, rows)
+        if on_row is not None:
+            on_row(row)
+    return csv_path
