@@ -19,7 +19,9 @@ from taichi_swarm.sweep import run_sweep
 HERE = Path(__file__).resolve().parent
 
 
-def plot(csv_path: Path) -> Path:
+def plot(csv_path: Path, max_steps: int = 8000) -> Path:
+    """Two panels: steps to convergence (open markers at the step limit: not converged)
+    and the final max layer error, against n, one colour per N0."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -27,20 +29,31 @@ def plot(csv_path: Path) -> Path:
 
     with open(csv_path, newline="") as fh:
         rows = list(csv.DictReader(fh))
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4))
     for k, n0 in enumerate(sorted({r["N0"] for r in rows}, key=int)):
         sel = sorted((r for r in rows if r["N0"] == n0), key=lambda r: int(r["n"]))
-        rest = [(int(r["n"]), int(r["at_rest"])) for r in sel if r["at_rest"]]
-        two = [(int(r["n"]), int(r["all_layers_err_2pct"])) for r in sel if r["all_layers_err_2pct"]]
-        if rest:
-            ax.semilogx(*zip(*rest), "o-", color=f"C{k}", label=f"N0={n0}: at rest")
-        if two:
-            ax.semilogx(*zip(*two), "s--", color=f"C{k}", label=f"N0={n0}: all layers < 2%")
+        n = [int(r["n"]) for r in sel]
+        for key, style, what in (("at_rest", "o-", "at rest"),
+                                 ("all_layers_err_2pct", "s--", "all layers < 2%")):
+            done = [(a, int(r[key])) for a, r in zip(n, sel) if r[key]]
+            if done:
+                ax.semilogx(*zip(*done), style, color=f"C{k}", label=f"N0={n0}: {what}")
+        stuck = [a for a, r in zip(n, sel) if not r["at_rest"]]
+        if stuck:
+            ax.semilogx(stuck, [max_steps + 150 * k] * len(stuck), "^", mfc="none", color=f"C{k}",
+                        label=f"N0={n0}: not at rest by step {max_steps}")
+        bx.loglog(n, [max(float(r["final_err_max"]), 1e-6) for r in sel], "o-", color=f"C{k}",
+                  label=f"N0={n0}")
     ax.set_xlabel("n (UAVs)")
     ax.set_ylabel("steps (dt = 0.02 s)")
-    ax.set_title("Formation convergence against swarm size")
-    ax.legend(fontsize=8)
-    ax.grid(True, which="both", alpha=0.3)
+    ax.set_title("Steps to convergence")
+    ax.legend(fontsize=7)
+    bx.set_xlabel("n (UAVs)")
+    bx.set_ylabel("max |D - r| over all layers at the end [m]")
+    bx.set_title("Final distance error")
+    bx.legend(fontsize=8)
+    for a in (ax, bx):
+        a.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     path = csv_path.with_name("sweep_n0.png")
     fig.savefig(path, dpi=120)
