@@ -1,0 +1,61 @@
+"""Scale-related behaviour that fits in CI: outliers, large areas, n = 1e5."""
+
+import numpy as np
+import pytest
+
+import taichi_swarm as ts
+from taichi_swarm.simulation import InitialState, Simulation
+
+from conftest import scatter, small_config
+from test_kernels import check_forces
+
+
+@pytest.mark.parametrize("far", [1e3, 1e6])
+def test_far_outlier_runs_and_matches_reference(backend, far):
+    n = 300
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 3)
+    x[17] = [far, -far]
+    cfg = small_config(n=n)
+    sim = Simulation(cfg, InitialState(x, np.zeros((n, 2)), np.zeros(n)))
+    try:
+        check_forces(sim)
+        for _ in range(20):
+            sim.compute_forces()
+            sim.integrate()
+        st = sim.state()
+        assert np.all(np.isfinite(st.x)) and np.all(np.isfinite(st.v))
+    finally:
+        sim.release()
+
+
+def test_huge_sparse_area_uses_hashed_grid(backend):
+    n = 2000
+    x = scatter(n, 5e5, 4)                       # ~1 UAV per 10^8 m^2: cells would be too coarse
+    sim = Simulation(small_config(n=n), InitialState(x, np.zeros((n, 2)), np.zeros(n)))
+    try:
+        sim.compute_forces(with_metrics=True)
+        assert int(sim.fields.grid.meta[0]) == 0     # hashed
+        assert np.all(np.isfinite(sim.fields.swarm.f.to_numpy()[:n]))
+    finally:
+        sim.release()
+
+
+def test_dense_swarm_uses_dense_grid(backend):
+    n = 2000
+    x = scatter(n, 60.0, 4)
+    sim = Simulation(small_config(n=n), InitialState(x, np.zeros((n, 2)), np.zeros(n)))
+    try:
+        sim.compute_forces()
+        assert int(sim.fields.grid.meta[0]) == 1
+    finally:
+        sim.release()
+
+
+def test_hundred_thousand_uavs_a_few_steps(backend):
+    cfg = small_config(n=100_000, formation__max_steps=5, consensus__max_steps=3,
+                       migration__duration=0.04, output__log_every=2)
+    res = ts.run(cfg)
+    assert res.status == "completed"
+    assert res.final_state.x.shape == (100_000, 2)
+    assert np.all(np.isfinite(res.final_state.x))
+    assert res.metrics["step"][-1] == 10
