@@ -178,7 +178,8 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     than r0 through the grid (3x3 cells of side >= r0), the static discs and
     the layer forces (``sw.f1`` + ``gr.Facc`` of its subgroup). With metrics:
     per-UAV kinetic energy, obstacle energy (each pair once), minimum distance
-    to any UAV within r0 (r0 if none) and near-miss count (pairs once).
+    to any UAV within r0 (r0 if none) and near-miss count (pairs once); pairs of
+    two frozen UAVs (constant) are left out of the metrics.
     """
     inv_cell = gd.fmeta[0]
     for i in range(n):
@@ -201,15 +202,16 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                     if d2 < r0sq and j != i and in_cell(gd, xj, inv_cell, cc, dy, p):
                         dist = ti.sqrt(d2)
                         if ti.static(with_metrics):
-                            dmn = ti.min(dmn, dist)
-                            if j > i and dist < safety:
-                                near += 1
+                            if si >= 0 or sw.sub[j] >= 0:     # not two frozen UAVs
+                                dmn = ti.min(dmn, dist)
+                                if j > i and dist < safety:
+                                    near += 1
                         if si < 0 or sw.sub[j] != si:
                             u = pair_dir(diff, dist, i, j)
                             dc = ti.max(dist, dmin)
                             fo -= eta * r0 / dc * u
                             if ti.static(with_metrics):
-                                if j > i:
+                                if j > i and (si >= 0 or sw.sub[j] >= 0):
                                     w += -eta * r0 * ti.log(dc / r0)
         fd, wd = disc_repulsion(xi, od, n_discs, eta, r0, dmin)
         f = fo + fd

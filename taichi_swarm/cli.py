@@ -131,7 +131,12 @@ def _print_summary(res) -> None:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
+    from .runner import initial_state, plan_faults
+
     cfg = _load(args)
+    plan_faults(cfg)
+    if cfg.init:
+        initial_state(cfg)
     print(f"{args.config}: ok (n={cfg.n}, N0={cfg.N0}, seed={cfg.seed})")
     return 0
 
@@ -177,8 +182,8 @@ def main(argv: list[str] | None = None) -> int:
         return cmds[args.cmd](args)
     except (ConfigError, ValueError) as exc:
         return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
-    except RuntimeError as exc:
-        return _fail(str(exc).splitlines()[0])
+    except (RuntimeError, OSError) as exc:
+        return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
 
 
 if __name__ == "__main__":  # pragma: no cover

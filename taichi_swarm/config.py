@@ -440,6 +440,10 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> None:
                 raise ConfigError(f"{key}: unknown section {part!r} "
                                   f"(allowed: {', '.join(_SECTIONS)})")
             node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"{part}: must be a table/section, got {node!r}")
+        if parts[-1] in _SECTIONS and len(parts) == 1:
+            raise ConfigError(f"{key}: is a section; set its fields as {key}.<field>=value")
         node[parts[-1]] = parse_value(text.strip())
 
 

@@ -69,8 +69,9 @@ def save_state(path: Path, state: InitialState, **extra: Any) -> None:
     save_npz(path, x=state.x, v=state.v, psi=state.psi, step=np.int64(state.step), **extra)
 
 
-def load_state(path: str | Path, n: int | None = None) -> InitialState:
-    """Read a state file; x is required, v and psi default to 0, step to 0.
+def load_state(path: str | Path, n: int | None = None, max_abs: float = 1e300) -> InitialState:
+    """Read a state file; x is required, v and psi default to 0. A run started from
+    a state file starts at step 0 (the file's own ``step`` is not used).
 
     Raises ValueError with a one-line message on a missing, corrupt or
     mismatched file.
@@ -94,8 +95,11 @@ def load_state(path: str | Path, n: int | None = None) -> InitialState:
     check_state_arrays(x, v, psi, what)
     if n is not None and x.shape[0] != n:
         raise ValueError(f"{what}: file has {x.shape[0]} UAVs but n = {n} (set n = {x.shape[0]})")
-    step = int(data["step"]) if "step" in data else 0
-    return InitialState(x, v, psi, step)
+    for name, arr in (("x", x), ("v", v)):
+        if np.abs(arr).max() > max_abs:
+            raise ValueError(f"{what}: {name} has values beyond {max_abs:.3g} "
+                             f"(the run's float precision)")
+    return InitialState(x, v, psi, 0)
 
 
 class CsvLog:

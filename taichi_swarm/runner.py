@@ -32,7 +32,7 @@ import numpy as np
 from . import __version__, rng
 from .backend import init_backend
 from .config import Config, ConfigError, FaultConfig, config_to_toml, load_config
-from .io import CsvLog, load_state, read_csv, save_npz, save_state, write_json
+from .io import CsvLog, atomic_write_text, load_state, read_csv, save_npz, save_state, write_json
 from .metrics import columns
 from .simulation import InitialState, Simulation
 from .topology import Topology
@@ -52,13 +52,53 @@ def initial_state(cfg: Config) -> InitialState:
     (seed, stream, UAV id).
     """
     if cfg.init:
-        return load_state(cfg.init, cfg.n)
+        return load_state(cfg.init, cfg.n, max_abs=1e30 if cfg.precision == "f32" else 1e300)
     i = np.arange(cfg.n, dtype=np.int64)
     side = cfg.scatter_side
     x = np.stack([rng.uniform(cfg.seed, rng.STREAM_X, i),
                   rng.uniform(cfg.seed, rng.STREAM_Y, i)], axis=1) * side
     psi = np.pi - 2 * np.pi * rng.uniform(cfg.seed, rng.STREAM_YAW, i)
     return InitialState(x, np.zeros_like(x), psi, 0)
+
+
+def plan_faults(cfg: Config) -> list[np.ndarray]:
+    """The UAV ids each fault hits, in order (they depend only on the config).
+
+    Raises ConfigError (one line) for a fault that names a UAV an earlier
+    fault already removed or froze, or that asks for too many.
+    """
+    ids = np.arange(cfg.n, dtype=np.int64)
+    frozen = np.zeros(cfg.n, bool)
+    plans = []
+    for k, f in enumerate(cfg.faults):
+        active = ids[~frozen]
+        if f.ids:
+            alive = set(active.tolist())
+            for u in f.ids:
+                if u not in alive:
+                    raise ConfigError(f"faults[{k}].ids: UAV {u} is no longer active at step "
+                                      f"{f.step} (an earlier fault removed or froze it)")
+            hit = np.asarray(f.ids, np.int64)
+        else:
+            if f.count >= active.size:
+                raise ConfigError(f"faults[{k}].count: must be < the {active.size} UAVs still "
+                                  f"active at step {f.step}, got {f.count}")
+            keys = rng.hash64(cfg.seed, rng.STREAM_FAULT + 16 * k, active)
+            hit = active[np.argsort(keys, kind="stable")[: f.count]]
+        gone = np.isin(ids, hit)
+        if f.action == "remove":
+            ids, frozen = ids[~gone], frozen[~gone]
+        else:
+            frozen |= gone
+        plans.append(hit)
+    return plans
+
+
+def config_digest(cfg: Config) -> str:
+    """sha256 of the resolved config (ties a checkpoint to its run)."""
+    import hashlib
+
+    return hashlib.sha256(config_to_toml(cfg).encode()).hexdigest()
 
 
 @dataclass
@@ -178,10 +218,18 @@ class Runner:
     def start(self) -> RunResult:
         """A new run from the config's initial state."""
         cfg = self.cfg
-        state0 = initial_state(cfg)              # input errors surface before any file exists
-        if self.out is not None:
-            self._prepare_dir()
-        self.backend = init_backend(self.arch, self.threads, cfg.precision, self.debug, cfg.seed)
+        self._old_handlers = _install_signal_handlers(self._on_signal)
+        try:
+            # input errors surface before any file exists
+            state0 = initial_state(cfg)
+            self.fault_plan = plan_faults(cfg)
+            self.backend = init_backend(self.arch, self.threads, cfg.precision, self.debug,
+                                        cfg.seed)
+            if self.out is not None:
+                self._prepare_dir()
+        except BaseException:
+            _restore_signal_handlers(self._old_handlers)
+            raise
         self.t_start_iso = datetime.now(timezone.utc).isoformat(timespec="seconds")
         self.ids = np.arange(cfg.n, dtype=np.int64)
         self.sim = Simulation(cfg, state0)
@@ -191,7 +239,7 @@ class Runner:
         ls.phase_start["formation"] = 0
         small = cfg.output.log_pairs == "yes" or (cfg.output.log_pairs == "auto" and cfg.n <= 200)
         if self.out is not None:
-            (self.out / "config.toml").write_text(config_to_toml(cfg))
+            atomic_write_text(self.out / "config.toml", config_to_toml(cfg))
             write_json(self.out / "manifest.json", self._manifest("running", {}))
             self._save_state("state_initial.npz")
             self._save_topology()
@@ -212,10 +260,18 @@ class Runner:
         if not ck_path.is_file():
             raise ValueError(f"resume: {run_dir} has no checkpoint.npz to resume from")
         cfg = load_config(run_dir / "config.toml")
+        if threads is not None and threads < 0:
+            raise ConfigError(f"--threads: must be >= 0, got {threads}")
         self = cls(cfg, run_dir, arch or man.get("arch", "cpu"),
                    threads if threads is not None else int(man.get("threads", 0)), progress)
-        ck = _load_checkpoint(ck_path, cfg)
-        self.backend = init_backend(self.arch, self.threads, cfg.precision, False, cfg.seed)
+        self._old_handlers = _install_signal_handlers(self._on_signal)
+        try:
+            ck = _load_checkpoint(ck_path, cfg)
+            self.fault_plan = plan_faults(cfg)
+            self.backend = init_backend(self.arch, self.threads, cfg.precision, False, cfg.seed)
+        except BaseException:
+            _restore_signal_handlers(self._old_handlers)
+            raise
         self.t_start_iso = man.get("start", "")
         self.n_layers0 = int(man.get("n_layers") or 0)
         self.cols = columns(self.n_layers0)
@@ -265,6 +321,7 @@ class Runner:
         topo = self.sim.topology
         arrays: dict[str, Any] = {
             "version": np.int64(CHECKPOINT_VERSION), "n_uavs": np.int64(self.cfg.n),
+            "config_sha256": np.asarray(config_digest(self.cfg)),
             "seed": np.int64(self.cfg.seed), "x": st.x, "v": st.v, "psi": st.psi,
             "step": np.int64(st.step), "id": self.ids, "frozen": self.sim.frozen,
             "order": topo.order, "n_levels": np.int64(topo.n_layers),
@@ -279,22 +336,7 @@ class Runner:
     def _apply_fault(self, k: int, f: FaultConfig, ls: LoopState) -> None:
         sim = self.sim
         st = sim.state()
-        active_rows = np.nonzero(~sim.frozen)[0]
-        if f.ids:
-            pos = {int(u): r for r, u in enumerate(self.ids)}
-            rows = []
-            for u in f.ids:
-                r = pos.get(int(u))
-                if r is None or sim.frozen[r]:
-                    raise ValueError(f"faults[{k}].ids: UAV {u} is not active at step {f.step}")
-                rows.append(r)
-            hit = np.asarray(rows, np.int64)
-        else:
-            if f.count >= active_rows.size:
-                raise ValueError(f"faults[{k}].count: {f.count} >= the {active_rows.size} "
-                                 f"active UAVs at step {f.step}")
-            keys = rng.hash64(self.cfg.seed, rng.STREAM_FAULT + 16 * k, self.ids[active_rows])
-            hit = active_rows[np.argsort(keys, kind="stable")[: f.count]]
+        hit = np.nonzero(np.isin(self.ids, self.fault_plan[k]))[0]      # rows
         keep = np.ones(sim.n, bool)
         frozen = sim.frozen.copy()
         v = st.v.copy()
@@ -347,7 +389,7 @@ class Runner:
         guard_every = cfg.output.guard_every
         ck_every = cfg.output.checkpoint_every
         bar = self._progress_bar()
-        old = _install_signal_handlers(self._on_signal)
+        old = self._old_handlers
         last_row: dict[str, Any] | None = None
         try:
             while True:
@@ -424,6 +466,11 @@ class Runner:
         sim = self.sim
         final_state = sim.state()
         summary = _summary(ls, last_row, sim.step_count)
+        skipped = [f.step for f in cfg.faults[ls.faults_applied:]]
+        if skipped and status == "completed":
+            summary["faults_not_applied"] = skipped
+            message = (message + "; " if message else "") + (
+                f"faults at steps {skipped} not applied: the run ended at step {sim.step_count}")
         if self.out is not None:
             if status == "completed":
                 self._save_state("state_final.npz")
@@ -519,12 +566,22 @@ def _row_finite(row: dict[str, Any]) -> str | None:
 def _load_checkpoint(path: Path, cfg: Config) -> dict[str, Any]:
     """Read and check a checkpoint; ValueError (one line) if corrupt or not this run's."""
     try:
+        return _read_checkpoint(path, cfg)
+    except ValueError:
+        raise
+    except Exception as exc:   # a damaged file: missing arrays, wrong types or shapes
+        raise ValueError(f"resume: {path} is damaged ({type(exc).__name__}: {exc})"
+                         .splitlines()[0]) from None
+
+
+def _read_checkpoint(path: Path, cfg: Config) -> dict[str, Any]:
+    try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
     except Exception as exc:
         raise ValueError(f"resume: {path} is not a readable checkpoint ({type(exc).__name__})") from None
-    need = ("version", "n_uavs", "seed", "x", "v", "psi", "step", "id", "frozen", "order",
-            "n_levels", "loop", "log_sizes")
+    need = ("version", "n_uavs", "seed", "config_sha256", "x", "v", "psi", "step", "id",
+            "frozen", "order", "n_levels", "loop", "log_sizes")
     missing = [k for k in need if k not in d]
     if missing:
         raise ValueError(f"resume: {path} is missing {', '.join(missing)}")
@@ -534,6 +591,10 @@ def _load_checkpoint(path: Path, cfg: Config) -> dict[str, Any]:
     if int(d["n_uavs"]) != cfg.n or int(d["seed"]) != cfg.seed:
         raise ValueError(f"resume: {path} belongs to a run with n={int(d['n_uavs'])}, "
                          f"seed={int(d['seed'])}, not this config's n={cfg.n}, seed={cfg.seed}")
+    if str(d["config_sha256"]) != config_digest(cfg):
+        raise ValueError(f"resume: {path} was written by a run with another config "
+                         f"than {path.parent / 'config.toml'}")
+    LoopState.from_json(str(d["loop"]))          # parses, or raises
     n = d["x"].shape[0]
     if d["x"].shape != (n, 2) or d["v"].shape != (n, 2) or d["psi"].shape != (n,) \
             or d["id"].shape != (n,) or d["frozen"].shape != (n,):

@@ -14,8 +14,9 @@ A sweep file (TOML)::
 
 Each run gets its own run directory under ``out`` and one row in
 ``out/sweep.csv`` (its parameters and summary), rewritten atomically after
-every finished run. Runs whose directory already holds a completed manifest
-are skipped, so a stopped sweep resumes where it was. Runs execute in
+every finished run. Runs whose directory already holds a completed run of the
+same config are skipped, so a stopped sweep resumes where it was (an
+unfinished run starts again from its beginning). Runs execute in
 separate processes: locally (a spawn-based process pool, the default), or on
 an existing Dask or Ray cluster (optional extras) with the same worker
 function. Taichi is initialised inside each worker, never forked.
@@ -143,13 +144,18 @@ def summary_row(manifest: dict[str, Any]) -> dict[str, Any]:
 def run_one(task: dict[str, Any]) -> dict[str, Any]:
     """Worker: run one config in this process (initialising Taichi here); returns its row.
 
-    A run directory that already holds a completed manifest is not run again.
+    A run directory that already holds a completed manifest of the same config is
+    not run again; any other content (an unfinished run, another config) is replaced.
     """
+    from .config import config_to_toml
+
     out = Path(task["out"])
     man_path = out / "manifest.json"
-    if man_path.is_file():
+    want = config_to_toml(config_from_dict(task["config"]))
+    if man_path.is_file() and (out / "config.toml").is_file():
         man = json.loads(man_path.read_text())
-        if man.get("status") == "completed":
+        same = (out / "config.toml").read_text() == want
+        if man.get("status") == "completed" and same:
             return {"name": task["name"], "skipped": True, **summary_row(man)}
     if out.exists():
         shutil.rmtree(out)                      # an unfinished run: start it again

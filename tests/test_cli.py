@@ -75,6 +75,10 @@ BAD = [
     (["--init", "/nonexistent/state.npz"], "init"),
     (["--set", "formation.tol=0"], "formation.tol"),
     (["--set", "obstacles.discs=[[1, 2]]"], "obstacles.discs[0]"),
+    (["--set", "model=3"], "model"),
+    (["--set", "model=3", "--set", "model.k1=3"], "model"),
+    (["--arch", "abacus"], "--arch"),
+    (["--threads", "-2"], "--threads"),
 ]
 
 
@@ -104,6 +108,32 @@ def test_missing_config_and_corrupt_state(tmp_path):
     toml.write_text("n = [1,\n")
     p = cli("validate", toml)
     assert p.returncode == 2 and "not valid TOML" in p.stderr
+
+
+def test_faults_planned_before_the_run(tmp_path):
+    cfg = tmp_path / "f.toml"
+    # seed 0 removes UAVs 12, 13, 21 at step 10; a later fault naming 12 is refused up front
+    cfg.write_text(PAPER.read_text() + "\n[[faults]]\nstep = 10\ncount = 3\n"
+                   "\n[[faults]]\nstep = 20\nids = [12]\n")
+    for cmd in (["validate", cfg], ["run", cfg, "--out", tmp_path / "o", "--quiet"]):
+        p = cli(*cmd)
+        assert p.returncode == 2 and "faults[1].ids" in p.stderr, p.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_out_is_a_file_and_init_starts_at_step_zero(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    p = cli("run", PAPER, "--out", f / "run")
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+    np.savez(tmp_path / "s.npz", x=np.random.default_rng(0).uniform(0, 25, (27, 2)), step=500)
+    out = tmp_path / "r"
+    assert cli("run", PAPER, "--out", out, "--init", tmp_path / "s.npz", *QUICK).returncode == 0
+    with np.load(out / "state_initial.npz") as z:
+        assert int(z["step"]) == 0
+    np.savez(tmp_path / "big.npz", x=np.full((27, 2), 1e35))
+    p = cli("run", PAPER, "--out", tmp_path / "b", "--init", tmp_path / "big.npz")
+    assert p.returncode == 2 and "precision" in p.stderr
 
 
 def test_validate(tmp_path):

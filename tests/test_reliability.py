@@ -166,6 +166,16 @@ def test_faults_rebuild_topology_and_swarm_recovers(backend, tmp_path, action):
         assert met["err_max_l1"][-1] < 0.02 * 2.0
 
 
+def test_fault_after_an_early_end_is_reported(backend):
+    # the formation settles near step 400, long before its 2000-step limit
+    cfg = small_config(formation__max_steps=2000, consensus__enabled=False,
+                       migration__enabled=False, output__log_every=10,
+                       faults=[{"step": 1500, "count": 2}])
+    res = ts.run(cfg)
+    assert res.status == "completed" and res.summary["steps"] < 1500
+    assert res.summary["faults_not_applied"] == [1500] and "not applied" in res.message
+
+
 def test_fault_by_ids_and_bad_ids(backend, tmp_path):
     cfg = small_config(formation__max_steps=30, consensus__enabled=False,
                        migration__enabled=False, faults=[{"step": 10, "ids": [0, 5, 26]}])
