@@ -20,6 +20,17 @@ def wrap(a):
     return w
 
 
+@ti.func
+def wrap_near(a):
+    """wrap() for an angle already in (-3 pi, 3 pi): one comparison instead of a floor."""
+    w = a
+    if w > PI:
+        w -= TWO_PI
+    elif w <= -PI:
+        w += TWO_PI
+    return w
+
+
 @ti.kernel
 def yaw_sums_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
     """Per subgroup: S = (sum sin, sum cos) of its UAVs' yaws, Y = MM = mu = atan2(S)."""
@@ -92,12 +103,13 @@ def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: 
         s = 0.0
         c = 0.0
         for i in range(gr.clo[k], gr.chi[k]):
-            err = wrap(target - sw.psi[i])
+            psi = sw.psi[i]
+            err = wrap_near(target - psi)          # both in (-pi, pi]
             ti.atomic_max(sw.max_yaw_dev[None], ti.abs(err))
             step = kappa * err
             if max_turn > 0:
                 step = ti.min(ti.max(step, -max_turn), max_turn)
-            p = wrap(sw.psi[i] + step)
+            p = wrap_near(psi + step)
             sw.psi[i] = p
             s += ti.sin(p)
             c += ti.cos(p)

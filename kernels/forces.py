@@ -9,7 +9,7 @@ a deterministic, antisymmetric separating direction (:func:`pair_dir`).
 
 import taichi as ti
 
-from .grid import cell_of, in_cell, segment
+from .grid import in_cell, n_segments, reach, segment
 
 TWO_PI = 6.283185307179586
 HASH_A = 0x9E3779B1
@@ -175,31 +175,30 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     """Formation force per UAV (no damping) into ``sw.f``.
 
     Gathers, per UAV, the collision avoidance of every non-sibling UAV closer
-    than r0 through the grid (3x3 cells of side >= r0), the static discs and
+    than r0 through the grid (the cells its r0-disc touches), the static discs and
     the layer forces (``sw.f1`` + ``gr.Facc`` of its subgroup). With metrics:
     per-UAV kinetic energy, obstacle energy (each pair once), minimum distance
     to any UAV within r0 (r0 if none) and near-miss count (pairs once); pairs of
     two frozen UAVs (constant) are left out of the metrics.
     """
-    inv_cell = gd.fmeta[0]
+    r0sq = r0 * r0
     for i in range(n):
         xi = sw.x[i]
         si = sw.sub[i]
-        cc = cell_of(xi, inv_cell)
+        c0, c1 = reach(gd, xi, r0)
         fo = ti.Vector([0.0, 0.0])
         w = 0.0
         dmn = r0
         near = 0
-        r0sq = r0 * r0
-        for dy in ti.static(range(-1, 2)):
-            for p in ti.static(range(3)):
-                lo, hi = segment(gd, cc, dy, p)
+        for cy in range(c0[1], c1[1] + 1):
+            for q in range(n_segments(gd, c0, c1)):
+                lo, hi = segment(gd, c0, c1, cy, q)
                 for e in range(lo, hi):
                     j = gd.sorted[e]
                     xj = sw.x[j]
                     diff = xj - xi
                     d2 = diff.norm_sqr()
-                    if d2 < r0sq and j != i and in_cell(gd, xj, inv_cell, cc, dy, p):
+                    if d2 < r0sq and j != i and in_cell(gd, xj, c0[0] + q, cy) == 1:
                         dist = ti.sqrt(d2)
                         if ti.static(with_metrics):
                             if si >= 0 or sw.sub[j] >= 0:     # not two frozen UAVs

@@ -3,7 +3,8 @@
 Cells are squares whose side is at least the interaction radius. The grid
 adapts to the swarm's extent: normally it is a dense row-major grid over the
 swarm's bounding box with at most ``T`` cells (coarser cells for a sparse
-swarm; a 3x3 neighbourhood is three contiguous ranges); when that would make
+swarm; a query visits only the cells its disc touches, at most 3 x 3, and in a
+dense grid each row of them is one contiguous range); when that would make
 cells too coarse (a far outlier, a huge area) cells of the minimum side are
 hashed into ``T`` buckets and a query keeps only members of the wanted cell.
 Memory is O(T) either way. Members of a bucket are sorted by slot, so every
@@ -44,40 +45,51 @@ def bucket_of(gd: ti.template(), cx: ti.i32, cy: ti.i32) -> ti.i32:
 
 
 @ti.func
-def segment(gd: ti.template(), cc, dy: ti.template(), s: ti.template()):
-    """Bucket range [lo, hi) of piece ``s`` (0..2) of row ``cy + dy`` of the 3x3 block.
+def reach(gd: ti.template(), p, radius: float):
+    """Cell ranges [cx0, cx1] x [cy0, cy1] that a disc of ``radius`` (<= cell side)
+    around ``p`` touches: at most 3 x 3 cells, 2 x 2 when the side is >= 2 radius."""
+    inv = gd.fmeta[0]
+    c0 = cell_of(p - radius, inv)
+    c1 = cell_of(p + radius, inv)
+    if gd.meta[0] == 1:                       # clip to the dense grid
+        c0 = ti.max(c0, ti.Vector([gd.meta[1], gd.meta[2]]))
+        c1 = ti.min(c1, ti.Vector([gd.meta[1] + gd.meta[3] - 1, gd.meta[2] + gd.meta[4] - 1]))
+    return c0, c1
 
-    Dense grid: piece 0 is the whole row (clipped to the grid), pieces 1-2 empty.
-    Hashed grid: piece s is the bucket of cell (cx - 1 + s, cy + dy).
-    """
+
+@ti.func
+def n_segments(gd: ti.template(), c0, c1) -> ti.i32:
+    """Bucket ranges per row: 1 in a dense grid (a row is contiguous), else one per cell."""
+    k = 1
+    if gd.meta[0] == 0:
+        k = c1[0] - c0[0] + 1
+    return k
+
+
+@ti.func
+def segment(gd: ti.template(), c0, c1, cy: ti.i32, q: ti.i32):
+    """Bucket range [lo, hi) of piece ``q`` of row ``cy`` of the reach ``c0..c1``."""
     lo = 0
     hi = 0
-    cy = cc[1] + dy
     if gd.meta[0] == 1:
-        if ti.static(s == 0):
-            cx0 = gd.meta[1]
-            nx = gd.meta[3]
-            if cy >= gd.meta[2] and cy < gd.meta[2] + gd.meta[4]:
-                a = ti.max(cc[0] - 1, cx0)
-                b = ti.min(cc[0] + 1, cx0 + nx - 1)
-                if a <= b:
-                    row = (cy - gd.meta[2]) * nx - cx0
-                    lo = gd.start[row + a]
-                    hi = gd.start[row + b + 1]
+        if c0[0] <= c1[0]:
+            row = (cy - gd.meta[2]) * gd.meta[3] - gd.meta[1]
+            lo = gd.start[row + c0[0]]
+            hi = gd.start[row + c1[0] + 1]
     else:
-        key = hash_bucket(cc[0] - 1 + s, cy, gd.T)
+        key = hash_bucket(c0[0] + q, cy, gd.T)
         lo = gd.start[key]
         hi = gd.start[key + 1]
     return lo, hi
 
 
 @ti.func
-def in_cell(gd: ti.template(), p, inv_cell: float, cc, dy: ti.template(), s: ti.template()):
-    """True unless the grid is hashed and ``p`` is not in cell (cx - 1 + s, cy + dy)."""
-    ok = True
+def in_cell(gd: ti.template(), p, cx: ti.i32, cy: ti.i32) -> ti.i32:
+    """True unless the grid is hashed and ``p`` is not in cell (cx, cy)."""
+    ok = 1
     if gd.meta[0] == 0:
-        cp = cell_of(p, inv_cell)
-        ok = cp[0] == cc[0] - 1 + s and cp[1] == cc[1] + dy
+        cp = cell_of(p, gd.fmeta[0])
+        ok = ti.cast(cp[0] == cx and cp[1] == cy, ti.i32)
     return ok
 
 
@@ -173,19 +185,18 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
 def grid_neighbours(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: float, count: ti.types.ndarray(), idsum: ti.types.ndarray()):
     """For tests: per UAV, the number of other UAVs within ``radius`` (<= cell size)
     found through the grid, and the sum of their (slot + 1)^2 (an order-free fingerprint)."""
-    inv_cell = gd.fmeta[0]
     for i in range(n):
         xi = sw.x[i]
-        cc = cell_of(xi, inv_cell)
+        c0, c1 = reach(gd, xi, radius)
         c = 0
         s = ti.cast(0, ti.i64)
-        for dy in ti.static(range(-1, 2)):
-            for p in ti.static(range(3)):
-                lo, hi = segment(gd, cc, dy, p)
+        for cy in range(c0[1], c1[1] + 1):
+            for q in range(n_segments(gd, c0, c1)):
+                lo, hi = segment(gd, c0, c1, cy, q)
                 for e in range(lo, hi):
                     j = gd.sorted[e]
                     xj = sw.x[j]
-                    if j != i and in_cell(gd, xj, inv_cell, cc, dy, p):
+                    if j != i and in_cell(gd, xj, c0[0] + q, cy) == 1:
                         if (xj - xi).norm() < radius:
                             c += 1
                             s += ti.cast(j + 1, ti.i64) * ti.cast(j + 1, ti.i64)

@@ -131,9 +131,14 @@ class Simulation:
         return np.float32 if self.cfg.precision == "f32" else np.float64
 
     def set_state(self, x: np.ndarray, v: np.ndarray, psi: np.ndarray) -> None:
-        """Upload a state given by row (UAV id order of the input)."""
+        """Upload a state given by row (UAV id order of the input); yaws outside
+        (-pi, pi] are wrapped (values inside are kept bit for bit)."""
         order, cap, n = self.slot_rows, self.fields.cap, self.n
         ft = self._np_float
+        psi = np.asarray(psi, np.float64)
+        outside = (psi > np.pi) | (psi <= -np.pi)
+        if np.any(outside):
+            psi = np.where(outside, metrics_mod.wrap_angle(psi), psi)
         for fld, arr, shape in ((self.fields.swarm.x, x, (cap, 2)),
                                 (self.fields.swarm.v, v, (cap, 2)),
                                 (self.fields.swarm.psi, psi, (cap,))):
