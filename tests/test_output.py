@@ -122,13 +122,14 @@ def test_local_sweep_rows_equal_single_runs_and_resume_skips(tmp_path, sweep_fil
     assert rows_of(out / "sweep.csv") == rows
 
 
-def test_dask_sweep_gives_the_same_rows(tmp_path, sweep_file):
-    pytest.importorskip("distributed", reason="dask[distributed] is not installed")
-    a, b = tmp_path / "local", tmp_path / "dask"
+@pytest.mark.parametrize("executor,module", [("dask", "distributed"), ("ray", "ray")])
+def test_cluster_sweep_gives_the_same_rows(tmp_path, sweep_file, executor, module):
+    pytest.importorskip(module, reason=f"the '{executor}' extra is not installed")
+    a, b = tmp_path / "local", tmp_path / executor
     assert cli("sweep", sweep_file, "--out", a).returncode == 0
-    p = cli("sweep", sweep_file, "--out", b, "--executor", "dask", "--workers", 2)
+    p = cli("sweep", sweep_file, "--out", b, "--executor", executor, "--workers", 2)
     assert p.returncode == 0, p.stderr
-    assert rows_of(a / "sweep.csv") == [{**r, "run": r["run"]} for r in rows_of(b / "sweep.csv")]
+    assert rows_of(a / "sweep.csv") == rows_of(b / "sweep.csv")
 
 
 def test_bad_sweeps(tmp_path):
