@@ -345,10 +345,17 @@ class Runner:
         else:
             frozen[hit] = True
             v[hit] = 0.0
+        # keep the subgroups that lost no member; regroup the rest (and the levels above)
+        sub_of_row = np.full(sim.n, -1, np.int64)
+        if sim.L:
+            sub_of_row[sim.slot_rows[: sim.n_active]] = sim.topology.ancestor_of_slots(1)
+        damaged = np.unique(sub_of_row[hit])
+        keep_sub = np.where(np.isin(sub_of_row, damaged), -1, sub_of_row)
         new_state = InitialState(st.x[keep], v[keep], st.psi[keep], st.step)
         self.ids = self.ids[keep]
         sim.release()
-        self.sim = Simulation(self.cfg, new_state, frozen=frozen[keep])
+        self.sim = Simulation(self.cfg, new_state, frozen=frozen[keep],
+                              keep_subgroups=keep_sub[keep])
         ls.recovery.append({"step": f.step, "action": f.action, "uavs": int(hit.size),
                             "active_after": self.sim.n_active, "layers_after": self.sim.L,
                             "recovered_step": None, "steps_to_recover": None,

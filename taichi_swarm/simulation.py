@@ -45,12 +45,14 @@ def check_state_arrays(x: np.ndarray, v: np.ndarray, psi: np.ndarray, what: str)
 class Simulation:
     """One swarm on the initialised Taichi backend.
 
-    cfg: the run's config; state: the initial state by UAV id. The layer
-    graph is built from ``state.x`` unless ``topology`` is given.
+    cfg: the run's config; state: the initial state by row (UAV). The layer
+    graph is built from the active UAVs' positions unless ``topology`` is
+    given; ``frozen`` (n,) bool marks UAVs that stay in place as obstacles;
+    ``keep_subgroups`` (n,) int keeps those level-1 subgroups (-1: regroup).
     """
 
     def __init__(self, cfg: Config, state: InitialState, topology: Topology | None = None,
-                 frozen: np.ndarray | None = None):
+                 frozen: np.ndarray | None = None, keep_subgroups: np.ndarray | None = None):
         from taichi_swarm.kernels import fields as kf
 
         self.cfg = cfg
@@ -61,8 +63,10 @@ class Simulation:
         if active.size == 0:
             raise ValueError("swarm: no active UAV left")
         self.n_active = int(active.size)
-        self.topology = (topology if topology is not None
-                         else build_topology(state.x[active], cfg.N0))
+        if topology is None:
+            keep = None if keep_subgroups is None else np.asarray(keep_subgroups)[active]
+            topology = build_topology(state.x[active], cfg.N0, keep_subgroups=keep)
+        self.topology = topology
         if self.topology.n != self.n_active:
             raise ValueError(f"topology: covers {self.topology.n} UAVs, the swarm has "
                              f"{self.n_active} active")

@@ -193,9 +193,56 @@ def _refine_runs(pos: np.ndarray, w: np.ndarray, seq: np.ndarray, first: np.ndar
         seq[idx[r]] = np.concatenate([members[r][m], members[r][~m]])
 
 
-def build_topology(x: np.ndarray, N0: int, refine: bool = True) -> Topology:
+def _group_level(pos: np.ndarray, weight: np.ndarray, g: int,
+                 refine: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(parent, rank) of the k nodes at ``pos``: their group and place along the curve."""
+    k = pos.shape[0]
+    seq = np.argsort(hilbert_keys(pos), kind="stable")
+    sizes = _group_sizes(k, g)
+    if refine:
+        for start in (0, 1, 0, 1):
+            _refine_pairs(pos, weight, seq, sizes, start)
+    parent = np.empty(k, dtype=np.int64)
+    parent[seq] = np.repeat(np.arange(sizes.shape[0], dtype=np.int64), sizes)
+    rank = np.empty(k, dtype=np.int64)
+    rank[seq] = np.arange(k, dtype=np.int64)
+    return parent, rank
+
+
+def _group_keeping(x: np.ndarray, keep: np.ndarray, g: int,
+                   refine: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Level-1 grouping that keeps the given subgroups: ``keep`` (n,) int labels,
+    -1 for UAVs to regroup. The UAVs to regroup are grouped among themselves by
+    proximity; a single one is regrouped together with the nearest kept subgroup."""
+    n = x.shape[0]
+    lab = keep.astype(np.int64).copy()
+    free = np.nonzero(lab < 0)[0]
+    kept = np.unique(lab[lab >= 0])
+    if free.size == 1 and kept.size:
+        cnt = np.bincount(lab[lab >= 0])
+        cx = np.stack([np.bincount(lab[lab >= 0], weights=x[lab >= 0, d]) for d in range(2)], 1)
+        cent = cx[kept] / cnt[kept][:, None]
+        nearest = kept[np.argmin(np.linalg.norm(cent - x[free[0]], axis=1))]
+        lab[lab == nearest] = -1
+        free = np.nonzero(lab < 0)[0]
+        kept = np.unique(lab[lab >= 0])
+    if free.size:
+        sub, _ = _group_level(x[free], np.ones(free.size), g, refine)
+        lab[free] = (lab.max() + 1 if kept.size else 0) + sub
+    _, parent = np.unique(lab, return_inverse=True)
+    rank = np.empty(n, dtype=np.int64)
+    rank[np.argsort(hilbert_keys(x), kind="stable")] = np.arange(n, dtype=np.int64)
+    return parent.astype(np.int64), rank
+
+
+def build_topology(x: np.ndarray, N0: int, refine: bool = True,
+                   keep_subgroups: np.ndarray | None = None) -> Topology:
     """Group UAVs at positions ``x`` (n, 2) [m] into the multi-layer graph.
 
+    keep_subgroups: optional (n,) int labels of level-1 subgroups to keep as
+    they are (-1 for UAVs to regroup): the repair after a fault, where only
+    the subgroups that lost members are rebuilt; the levels above are
+    rebuilt from the subgroups' centroids.
     Deterministic for a given input. O(n log n) time.
     """
     x = np.asarray(x, dtype=np.float64)
@@ -207,19 +254,13 @@ def build_topology(x: np.ndarray, N0: int, refine: bool = True) -> Topology:
     ranks: list[np.ndarray] = []        # per level m-1: position of each node along its level's curve
     k = n
     while k > 1:
-        keys = hilbert_keys(pos)
-        seq = np.argsort(keys, kind="stable")
-        sizes = _group_sizes(k, g)
-        if refine:
-            for start in (0, 1, 0, 1):
-                _refine_pairs(pos, weight, seq, sizes, start)
-        parent = np.empty(k, dtype=np.int64)
-        parent[seq] = np.repeat(np.arange(sizes.shape[0], dtype=np.int64), sizes)
-        rank = np.empty(k, dtype=np.int64)
-        rank[seq] = np.arange(k, dtype=np.int64)
+        if not parents and keep_subgroups is not None:
+            parent, rank = _group_keeping(pos, keep_subgroups, g, refine)
+        else:
+            parent, rank = _group_level(pos, weight, g, refine)
         parents.append(parent)
         ranks.append(rank)
-        q = sizes.shape[0]
+        q = int(parent.max()) + 1
         new_w = np.bincount(parent, weights=weight, minlength=q)
         new_pos = np.stack([np.bincount(parent, weights=weight * pos[:, d], minlength=q)
                             for d in range(2)], axis=1) / new_w[:, None]

@@ -89,3 +89,31 @@ def test_hilbert_keys_are_a_curve():
     assert sorted(k.tolist()) == list(range(64))
     path = g[np.argsort(k)]
     assert np.all(np.abs(np.diff(path, axis=0)).sum(1) == 1)
+
+
+@pytest.mark.parametrize("lost", [1, 2, 7])
+def test_repair_keeps_intact_subgroups(lost):
+    x = scatter(243, 60.0, 8)
+    topo = build_topology(x, 2)
+    sub = topo.subgroup_of_ids()
+    rng = np.random.default_rng(lost)
+    gone = rng.choice(243, lost, replace=False)
+    alive = np.setdiff1d(np.arange(243), gone)
+    damaged = np.unique(sub[gone])
+    keep = np.where(np.isin(sub[alive], damaged), -1, sub[alive])
+    new = build_topology(x[alive], 2, keep_subgroups=keep)
+    new.check()
+    new_sub = new.subgroup_of_ids()
+    kept = np.unique(keep[keep >= 0])
+    preserved = 0
+    for k in kept:
+        members = np.nonzero(keep == k)[0]
+        g = new_sub[members[0]]
+        if np.all(new_sub[members] == g) and np.sum(new_sub == g) == members.size:
+            preserved += 1
+    n_free = int(np.sum(keep < 0))
+    # every intact subgroup survives, except the one a single leftover UAV is regrouped with
+    assert preserved >= kept.size - (1 if n_free == 1 else 0)
+    assert preserved < kept.size + 1
+    sizes = np.bincount(new_sub)
+    assert sizes.min() >= 2 and sizes.max() <= 3
