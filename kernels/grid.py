@@ -182,7 +182,8 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
 
 
 @ti.kernel
-def grid_neighbours(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: float, count: ti.types.ndarray(), idsum: ti.types.ndarray()):
+def grid_neighbours(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: float,
+                    count: ti.types.ndarray(), idsum: ti.types.ndarray()):
     """For tests: per UAV, the number of other UAVs within ``radius`` (<= cell size)
     found through the grid, and the sum of their (slot + 1)^2 (an order-free fingerprint)."""
     for i in range(n):

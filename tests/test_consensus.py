@@ -9,9 +9,9 @@ import taichi_swarm as ts
 from taichi_swarm import metrics as M
 from taichi_swarm import reference as ref
 from taichi_swarm.runner import initial_state
-from taichi_swarm.simulation import InitialState, Simulation
+from taichi_swarm.simulation import Simulation
 
-from conftest import scatter, small_config
+from conftest import small_config
 
 
 def test_circular_mean_across_the_cut():

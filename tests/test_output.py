@@ -2,14 +2,12 @@
 
 import csv
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import taichi_swarm as ts
-from taichi_swarm.sweep import load_sweep, run_one, run_sweep, summary_row
+from taichi_swarm.sweep import load_sweep, summary_row
 
 from conftest import small_config
 from test_cli import PAPER, cli

@@ -1,7 +1,6 @@
 """Reliability: determinism, checkpoints and resume, signals, divergence, faults."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
