@@ -15,6 +15,7 @@ from __future__ import annotations
 import taichi as ti
 
 MAX_LEVELS = 64
+HIST_BINS = 160          # 8 bins per decade from 1e-12 (see kernels/metrics.py)
 from taichi_swarm.config import MAX_DISCS  # noqa: E402  (one limit, checked by the config)
 
 
@@ -76,6 +77,7 @@ class GraphFields:
         self.err_max = ti.field(float, cap)  # over pairs of this node's children: max |D - r|
         self.err_sum = ti.field(float, cap)
         self.energy = ti.field(float, cap)   # sum of weighted pair potentials
+        self.level = ti.field(ti.i32, cap)   # level m of the node
 
 
 class GridFields:
@@ -107,6 +109,10 @@ class MetricFields:
         nb = cap // block + 1
         self.uav = ti.field(ti.f64, (nb, N_UAV_COLS))
         self.node = ti.field(ti.f64, (MAX_LEVELS, nb, 3))
+        # log-binned histograms (integer counts: order-free) of |D - r| per layer
+        # and of each UAV's yaw deviation from the mean, for percentiles
+        self.err_hist = ti.field(ti.i32, (MAX_LEVELS, HIST_BINS))
+        self.yaw_hist = ti.field(ti.i32, HIST_BINS)
 
 
 class ObstacleFields:

@@ -9,6 +9,7 @@ a deterministic, antisymmetric separating direction (:func:`pair_dir`).
 
 import taichi as ti
 
+from .metrics import hist_bin
 from .grid import in_cell, n_segments, reach, segment
 
 TWO_PI = 6.283185307179586
@@ -67,8 +68,8 @@ def centroids_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32):
 
 
 @ti.kernel
-def layer1_forces(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, zeta: float,
-                  dmin: float, with_metrics: ti.template()):
+def layer1_forces(sw: ti.template(), gr: ti.template(), mp: ti.template(), n_sub: ti.i32,
+                  zeta: float, dmin: float, with_metrics: ti.template()):
     """Layer-1 force on every UAV from its subgroup siblings, into ``sw.f1``, and the
     subgroup centroids ``gr.X``.
 
@@ -97,6 +98,7 @@ def layer1_forces(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, zeta: flo
                     emax = ti.max(emax, err)
                     esum += err
                     en += pot
+                    ti.atomic_add(mp.err_hist[1, hist_bin(err, mp.err_hist.shape[1])], 1)
             sw.f1[a] += fa
         if ti.static(with_metrics):
             gr.err_max[k] = emax
@@ -105,8 +107,8 @@ def layer1_forces(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, zeta: flo
 
 
 @ti.kernel
-def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, dmin: float,
-                       with_metrics: ti.template()):
+def upper_layer_forces(gr: ti.template(), mp: ti.template(), lo: ti.i32, hi: ti.i32,
+                       zeta: float, dmin: float, with_metrics: ti.template()):
     """Layer-m force (m >= 2) on every child of the groups ``lo:hi``, into ``gr.F``.
 
     With metrics, pair energies are weighted by the mean size of the two nodes.
@@ -130,6 +132,7 @@ def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, d
                     emax = ti.max(emax, err)
                     esum += err
                     en += 0.5 * (gr.size[a] + gr.size[b]) * pot
+                    ti.atomic_add(mp.err_hist[gr.level[k], hist_bin(err, mp.err_hist.shape[1])], 1)
             gr.F[a] += fa
         if ti.static(with_metrics):
             gr.err_max[k] = emax

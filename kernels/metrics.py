@@ -13,6 +13,17 @@ KE, W, DMIN, NEAR, KEMAX, VX, VY, SIN, COS, ACTIVE, VDEV, YDEV = range(12)
 N_UAV_COLS = 12
 # columns of the per-level node partials
 EMAX, ESUM, ENERGY = range(3)
+# histograms: bin b holds values in [10^(b/8 + LOG_MIN), 10^((b+1)/8 + LOG_MIN))
+BINS_PER_DECADE = 8
+LOG_MIN = -12.0
+
+
+@ti.func
+def hist_bin(v, nbins: ti.template()) -> ti.i32:
+    """Log-scale bin of a value >= 0 (values below 1e-12 go to bin 0)."""
+    lv = ti.log(ti.max(ti.cast(v, ti.f32), 1e-30)) * 0.4342944819   # log10
+    b = ti.cast(ti.floor((lv - LOG_MIN) * BINS_PER_DECADE), ti.i32)
+    return ti.min(ti.max(b, 0), nbins - 1)
 
 
 @ti.kernel
@@ -59,7 +70,8 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
 @ti.kernel
 def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32,
                            vmx: ti.f64, vmy: ti.f64, mean_yaw: ti.f64):
-    """Block maxima of |v - mean v| and of |wrap(psi - mean yaw)| (second pass)."""
+    """Block maxima of |v - mean v| and of |wrap(psi - mean yaw)| (second pass),
+    and the histogram of the yaw deviations [deg]."""
     for b in range((n + B - 1) // B):
         vdev = ti.cast(0.0, ti.f64)
         ydev = ti.cast(0.0, ti.f64)
@@ -69,7 +81,10 @@ def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: t
                 dx = ti.cast(v[0], ti.f64) - vmx
                 dy = ti.cast(v[1], ti.f64) - vmy
                 vdev = ti.max(vdev, ti.sqrt(dx * dx + dy * dy))
-                ydev = ti.max(ydev, ti.abs(wrap(ti.cast(sw.psi[i], ti.f64) - mean_yaw)))
+                yd = ti.abs(wrap(ti.cast(sw.psi[i], ti.f64) - mean_yaw))
+                ydev = ti.max(ydev, yd)
+                ti.atomic_add(mp.yaw_hist[hist_bin(yd * 57.29577951308232,
+                                                   mp.yaw_hist.shape[0])], 1)
         mp.uav[b, VDEV] = vdev
         mp.uav[b, YDEV] = ydev
 

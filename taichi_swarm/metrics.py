@@ -26,10 +26,23 @@ def columns(n_layers: int) -> list[str]:
     """The metrics.csv header for a graph of ``n_layers`` layers."""
     cols = ["step", "time", "phase", "consensus_layer"]
     for m in range(1, n_layers + 1):
-        cols += [f"err_max_l{m}", f"err_mean_l{m}"]
+        cols += [f"err_max_l{m}", f"err_mean_l{m}", f"err_p50_l{m}", f"err_p95_l{m}"]
     cols += ["min_dist", "near_miss", "kinetic", "potential", "energy", "max_speed",
-             "vel_disagreement", "yaw_spread_deg", "polarization"]
+             "vel_disagreement", "yaw_spread_deg", "yaw_dev_p50_deg", "yaw_dev_p95_deg",
+             "polarization"]
     return cols
+
+
+def hist_percentile(counts: np.ndarray, q: float) -> float:
+    """q-quantile of a log-binned histogram (kernels/metrics.py): the geometric
+    centre of the bin holding it (resolution: a factor 10^(1/8) = 1.33)."""
+    from taichi_swarm.kernels.metrics import BINS_PER_DECADE, LOG_MIN
+
+    total = int(counts.sum())
+    if total == 0:
+        return 0.0
+    b = int(np.searchsorted(np.cumsum(counts), q * total))
+    return float(10.0 ** (LOG_MIN + (b + 0.5) / BINS_PER_DECADE)) if b > 0 else 0.0
 
 
 # -- circular statistics -----------------------------------------------------
@@ -77,6 +90,7 @@ def reduce_fields(sim: "Simulation") -> dict[str, float]:
     B = mp.BLOCK
     nb = (n + B - 1) // B
     KM.uav_partials(sw, mp, n, B)
+    mp.yaw_hist.fill(0)
     part = mp.uav.to_numpy()[:nb]
     act = part[:, KM.ACTIVE].sum()
     vm = part[:, [KM.VX, KM.VY]].sum(0) / max(act, 1.0)
@@ -89,11 +103,14 @@ def reduce_fields(sim: "Simulation") -> dict[str, float]:
         for m in range(1, L + 1):
             KM.node_partials(gr, mp, off[m], off[m + 1], B, m - 1)
         node = mp.node.to_numpy()[:L]
+        hist = mp.err_hist.to_numpy()
         for m in range(1, L + 1):
             nbm = (off[m + 1] - off[m] + B - 1) // B
             blk = node[m - 1, :nbm]
             row[f"err_max_l{m}"] = float(blk[:, KM.EMAX].max())
             row[f"err_mean_l{m}"] = float(blk[:, KM.ESUM].sum() / max(sim.pairs_per_level[m - 1], 1))
+            row[f"err_p50_l{m}"] = hist_percentile(hist[m], 0.5)
+            row[f"err_p95_l{m}"] = hist_percentile(hist[m], 0.95)
             pot += float(blk[:, KM.ENERGY].sum())
     kin = float(part[:, KM.KE].sum())
     pot += float(part[:, KM.W].sum())
@@ -105,6 +122,9 @@ def reduce_fields(sim: "Simulation") -> dict[str, float]:
     row["max_speed"] = float(np.sqrt(2.0 * part[:, KM.KEMAX].max()))
     row["vel_disagreement"] = float(part[:, KM.VDEV].max()) if act else 0.0
     row["yaw_spread_deg"] = float(np.degrees(part[:, KM.YDEV].max())) if act else 0.0
+    yh = mp.yaw_hist.to_numpy()
+    row["yaw_dev_p50_deg"] = hist_percentile(yh, 0.5)
+    row["yaw_dev_p95_deg"] = hist_percentile(yh, 0.95)
     row["polarization"] = (float(np.hypot(part[:, KM.SIN].sum(), part[:, KM.COS].sum()) / act)
                            if act else 1.0)
     return row

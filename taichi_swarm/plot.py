@@ -1,10 +1,11 @@
 """Figures of a finished run (headless, matplotlib Agg): ``taichi-swarm plot RUN_DIR``.
 
 - ``fig2_distances.png``: neighbour distance of every sibling pair over steps,
-  one panel per layer (the paper's figure 2); for large runs, the max and mean
-  distance error per layer instead;
+  one panel per layer (the paper's figure 2); for large runs, the max, 95th
+  and 50th percentile of the distance error per layer instead;
 - ``fig3_yaw.png``: every UAV's yaw over steps (the paper's figure 3); for
-  large runs, the yaw spread and polarization;
+  large runs, the yaw spread and the 95th and 50th percentile of the yaw
+  deviation from the mean;
 - ``energy.png``: kinetic, potential and total energy, log scale;
 - ``formation.png``: the final positions coloured by subgroup.
 Phase changes are marked by vertical lines.
@@ -61,13 +62,15 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     else:
         fig, ax = plt.subplots(figsize=(7, 3.5))
         for m in range(1, L + 1):
-            line, = ax.semilogy(steps, np.maximum(met[f"err_max_l{m}"], 1e-12), lw=1,
-                                label=f"layer {m} max")
-            ax.semilogy(steps, np.maximum(met[f"err_mean_l{m}"], 1e-12), lw=1, ls=":",
-                        color=line.get_color(), label=f"layer {m} mean")
+            c = f"C{m - 1}"
+            ax.semilogy(steps, np.maximum(met[f"err_max_l{m}"], 1e-12), lw=1, color=c,
+                        label=f"layer {m}: max, p95, p50")
+            for col, ls in ((f"err_p95_l{m}", "--"), (f"err_p50_l{m}", ":")):
+                if col in met:
+                    ax.semilogy(steps, np.maximum(met[col], 1e-12), lw=1, ls=ls, color=c)
         ax.set_xlabel("step")
         ax.set_ylabel("|D - r| [m]")
-        ax.set_title("Distance error per layer")
+        ax.set_title("Distance error per layer (max, 95th and 50th percentile)")
         ax.legend(fontsize=7, ncol=2)
         _phase_lines(ax, man)
     fig.tight_layout()
@@ -85,12 +88,14 @@ def plot_run(run_dir: str | Path) -> list[Path]:
         ax.set_ylabel("yaw [deg] (unwrapped)")
         ax.set_title("Yaw of every UAV")
     else:
-        ax.plot(steps, met["yaw_spread_deg"], label="spread [deg]")
-        ax2 = ax.twinx()
-        ax2.plot(steps, met["polarization"], color="C1", label="polarization")
-        ax2.set_ylabel("polarization")
-        ax.set_ylabel("yaw spread [deg]")
-        ax.set_title("Yaw spread and polarization")
+        ax.semilogy(steps, np.maximum(met["yaw_spread_deg"], 1e-9), label="spread (max)")
+        for col, ls, name in (("yaw_dev_p95_deg", "--", "95th percentile"),
+                              ("yaw_dev_p50_deg", ":", "median")):
+            if col in met:
+                ax.semilogy(steps, np.maximum(met[col], 1e-9), ls=ls, label=name)
+        ax.set_ylabel("yaw deviation from the mean [deg]")
+        ax.set_title("Yaw spread and percentiles")
+        ax.legend(fontsize=8)
     ax.set_xlabel("step")
     _phase_lines(ax, man)
     fig.tight_layout()

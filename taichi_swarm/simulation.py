@@ -96,6 +96,7 @@ class Simulation:
         parent = np.full(cap, -1, np.int32)
         size = np.ones(cap, np.float64)
         r = np.ones(cap, np.float64)
+        level = np.zeros(cap, np.int32)
         for m in range(1, L + 1):
             cp = topo.child_ptr[m - 1]
             base = off[m - 1] if m >= 2 else 0
@@ -103,6 +104,7 @@ class Simulation:
             clo[sl] = base + cp[:-1]
             chi[sl] = base + cp[1:]
             r[sl] = self.r_layer[m - 1]
+            level[sl] = m
             up = topo.uav_ptr(m)
             size[sl] = np.diff(up)
             if m < L:
@@ -111,6 +113,7 @@ class Simulation:
         g.clo.from_numpy(clo)
         g.chi.from_numpy(chi)
         g.parent.from_numpy(parent)
+        g.level.from_numpy(level)
         g.size.from_numpy(size.astype(self._np_float))
         g.r.from_numpy(r.astype(self._np_float))
         sub = np.zeros(cap, np.int32)
@@ -168,13 +171,16 @@ class Simulation:
         m = self.cfg.model
         L, off = self.L, self.level_off
         dmin = m.d_clamp
+        mp = self.fields.metrics
+        if with_metrics:
+            mp.err_hist.fill(0)
         if L >= 1:
             n1 = off[2]
-            K.layer1_forces(sw, gr, n1, m.zeta, dmin, with_metrics)
+            K.layer1_forces(sw, gr, mp, n1, m.zeta, dmin, with_metrics)
             if L >= 2:
                 for lev in range(2, L):
                     K.centroids_upper(gr, off[lev], off[lev + 1])
-                K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, dmin, with_metrics)
+                K.upper_layer_forces(gr, mp, off[2], off[L + 1], m.zeta, dmin, with_metrics)
                 for lev in range(L - 1, 0, -1):
                     K.push_down(gr, off[lev], off[lev + 1], 1 if lev == L - 1 else 0)
         G.grid_build(sw, gd, self.n, m.r0)

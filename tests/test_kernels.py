@@ -198,3 +198,31 @@ def test_numpy_stepper_agrees_with_kernels(backend):
         np.testing.assert_allclose(got, want, rtol=F32_RTOL, atol=F32_RTOL * np.abs(want).max())
     finally:
         sim.release()
+
+
+def test_percentile_columns_match_numpy(backend):
+    from taichi_swarm import metrics as M
+
+    n = 3000
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 31)
+    psi = np.random.default_rng(4).normal(0.3, 0.2, n)
+    sim = Simulation(small_config(n=n), InitialState(x, np.zeros((n, 2)), psi))
+    try:
+        sim.compute_forces(with_metrics=True)
+        row = sim.metrics()
+        xs = slots(sim, sim.fields.swarm.x)
+        pairs = M.sibling_pairs(sim.topology)
+        d = M.pair_distances(sim.topology, xs, pairs)
+        start = 0
+        for m, p in enumerate(pairs, start=1):
+            err = np.abs(d[start:start + len(p)] - sim.r_layer[m - 1])
+            start += len(p)
+            for q, col in ((50, f"err_p50_l{m}"), (95, f"err_p95_l{m}")):
+                want = np.percentile(err, q)
+                assert want / 1.4 <= row[col] <= want * 1.4, (col, row[col], want)
+        dev = np.degrees(np.abs(M.wrap_angle(psi - M.circular_mean(psi))))
+        for q, col in ((50, "yaw_dev_p50_deg"), (95, "yaw_dev_p95_deg")):
+            want = np.percentile(dev, q)
+            assert want / 1.4 <= row[col] <= want * 1.4, (col, row[col], want)
+    finally:
+        sim.release()
