@@ -23,12 +23,12 @@ if not _os.path.isdir(_os.path.join(_here, "kernels")):
 
 from .config import Config, ConfigError, config_from_dict, load_config  # noqa: E402
 
-__all__ = ["Config", "ConfigError", "config_from_dict", "load_config", "run", "load_run",
-           "RunResult", "__version__"]
+__all__ = ["Config", "ConfigError", "config_from_dict", "load_config", "run", "resume",
+           "load_run", "RunResult", "__version__"]
 
 
 def __getattr__(name: str):
-    if name in ("run", "load_run", "RunResult", "initial_state"):
+    if name in ("run", "resume", "load_run", "RunResult", "initial_state"):
         from . import runner
 
         return getattr(runner, name)

@@ -184,3 +184,26 @@ def test_fault_by_ids_and_bad_ids(backend, tmp_path):
     bad.write_text(PAPER.read_text() + "\n[[faults]]\nstep = 10\nids = [3, 3]\n")
     p = cli("validate", bad)
     assert p.returncode == 2 and "faults[0].ids" in p.stderr
+
+
+def test_resume_after_faults_from_a_periodic_checkpoint(backend, tmp_path):
+    """Faults before the checkpoint: the restored layer graph continues bit for bit."""
+    cfg = small_config(n=81, seed=3, formation__min_steps=700, formation__max_steps=700,
+                       consensus__enabled=False, migration__enabled=False,
+                       output__checkpoint_every=500,
+                       faults=[{"step": 200, "count": 20},
+                               {"step": 400, "action": "freeze", "count": 10}])
+    out = tmp_path / "run"
+    assert ts.run(cfg, out).status == "completed"
+    ref_csv = (out / "metrics.csv").read_bytes()
+    ref = final_arrays(out)
+    # make it look like the run stopped after its step-500 checkpoint
+    man = json.loads((out / "manifest.json").read_text())
+    man["status"] = "interrupted"
+    (out / "manifest.json").write_text(json.dumps(man))
+    (out / "state_final.npz").unlink()
+    res = ts.resume(out)
+    assert res.status == "completed" and res.summary["steps"] == 700
+    assert (out / "metrics.csv").read_bytes() == ref_csv
+    assert final_arrays(out) == ref
+    assert json.loads((out / "manifest.json").read_text())["resumed_at"] == [500]
