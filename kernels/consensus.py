@@ -102,10 +102,11 @@ def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: 
         target = gr.MM[root] if concurrent == 1 else gr.tgt[k]
         s = 0.0
         c = 0.0
+        dev = 0.0
         for i in range(gr.clo[k], gr.chi[k]):
             psi = sw.psi[i]
             err = wrap_near(target - psi)          # both in (-pi, pi]
-            ti.atomic_max(sw.max_yaw_dev[None], ti.abs(err))
+            dev = ti.max(dev, ti.abs(err))
             step = kappa * err
             if max_turn > 0:
                 step = ti.min(ti.max(step, -max_turn), max_turn)
@@ -113,6 +114,7 @@ def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: 
             sw.psi[i] = p
             s += ti.sin(p)
             c += ti.cos(p)
+        ti.atomic_max(sw.max_yaw_dev[None], dev)   # once per subgroup
         gr.S[k] = ti.Vector([s, c])
         y = ti.atan2(s, c)
         gr.Y[k] = y

@@ -79,27 +79,45 @@ def layer1_forces(sw: ti.template(), gr: ti.template(), mp: ti.template(), n_sub
     for k in range(n_sub):
         lo, hi = gr.clo[k], gr.chi[k]
         r = gr.r[k]
-        acc = ti.Vector([0.0, 0.0])
-        for i in range(lo, hi):
-            sw.f1[i] = ti.Vector([0.0, 0.0])
-            acc += sw.x[i]
-        gr.X[k] = acc / gr.size[k]
         emax = 0.0
         esum = 0.0
         en = 0.0
-        for a in range(lo, hi):
-            xa = sw.x[a]
-            fa = ti.Vector([0.0, 0.0])
-            for b in range(a + 1, hi):
-                f, err, pot = layer_pair(xa, sw.x[b], a, b, r, zeta, dmin)
-                fa += f
-                sw.f1[b] -= f
-                if ti.static(with_metrics):
-                    emax = ti.max(emax, err)
-                    esum += err
-                    en += pot
-                    ti.atomic_add(mp.err_hist[1, hist_bin(err, mp.err_hist.shape[1])], 1)
-            sw.f1[a] += fa
+        if hi - lo == 3:                     # the common triangle, all in registers
+            x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
+            gr.X[k] = (x0 + x1 + x2) / 3.0
+            f01, e01, p01 = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
+            f02, e02, p02 = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
+            f12, e12, p12 = layer_pair(x1, x2, lo + 1, lo + 2, r, zeta, dmin)
+            sw.f1[lo] = f01 + f02
+            sw.f1[lo + 1] = f12 - f01
+            sw.f1[lo + 2] = -f02 - f12
+            if ti.static(with_metrics):
+                emax = ti.max(e01, ti.max(e02, e12))
+                esum = e01 + e02 + e12
+                en = p01 + p02 + p12
+                nb = mp.err_hist.shape[1]
+                ti.atomic_add(mp.err_hist[1, hist_bin(e01, nb)], 1)
+                ti.atomic_add(mp.err_hist[1, hist_bin(e02, nb)], 1)
+                ti.atomic_add(mp.err_hist[1, hist_bin(e12, nb)], 1)
+        else:
+            acc = ti.Vector([0.0, 0.0])
+            for i in range(lo, hi):
+                sw.f1[i] = ti.Vector([0.0, 0.0])
+                acc += sw.x[i]
+            gr.X[k] = acc / gr.size[k]
+            for a in range(lo, hi):
+                xa = sw.x[a]
+                fa = ti.Vector([0.0, 0.0])
+                for b in range(a + 1, hi):
+                    f, err, pot = layer_pair(xa, sw.x[b], a, b, r, zeta, dmin)
+                    fa += f
+                    sw.f1[b] -= f
+                    if ti.static(with_metrics):
+                        emax = ti.max(emax, err)
+                        esum += err
+                        en += pot
+                        ti.atomic_add(mp.err_hist[1, hist_bin(err, mp.err_hist.shape[1])], 1)
+                sw.f1[a] += fa
         if ti.static(with_metrics):
             gr.err_max[k] = emax
             gr.err_sum[k] = esum
@@ -116,24 +134,45 @@ def upper_layer_forces(gr: ti.template(), mp: ti.template(), lo: ti.i32, hi: ti.
     for k in range(lo, hi):
         clo, chi = gr.clo[k], gr.chi[k]
         r = gr.r[k]
-        for c in range(clo, chi):
-            gr.F[c] = ti.Vector([0.0, 0.0])
         emax = 0.0
         esum = 0.0
         en = 0.0
-        for a in range(clo, chi):
-            xa = gr.X[a]
-            fa = ti.Vector([0.0, 0.0])
-            for b in range(a + 1, chi):
-                f, err, pot = layer_pair(xa, gr.X[b], a, b, r, zeta, dmin)
-                fa += f
-                gr.F[b] -= f
-                if ti.static(with_metrics):
-                    emax = ti.max(emax, err)
-                    esum += err
-                    en += 0.5 * (gr.size[a] + gr.size[b]) * pot
-                    ti.atomic_add(mp.err_hist[gr.level[k], hist_bin(err, mp.err_hist.shape[1])], 1)
-            gr.F[a] += fa
+        if chi - clo == 3:                   # the common case, all in registers
+            a, b, c = clo, clo + 1, clo + 2
+            xa, xb, xc = gr.X[a], gr.X[b], gr.X[c]
+            fab, eab, pab = layer_pair(xa, xb, a, b, r, zeta, dmin)
+            fac, eac, pac = layer_pair(xa, xc, a, c, r, zeta, dmin)
+            fbc, ebc, pbc = layer_pair(xb, xc, b, c, r, zeta, dmin)
+            gr.F[a] = fab + fac
+            gr.F[b] = fbc - fab
+            gr.F[c] = -fac - fbc
+            if ti.static(with_metrics):
+                sa, sb, sc = gr.size[a], gr.size[b], gr.size[c]
+                emax = ti.max(eab, ti.max(eac, ebc))
+                esum = eab + eac + ebc
+                en = 0.5 * ((sa + sb) * pab + (sa + sc) * pac + (sb + sc) * pbc)
+                nb = mp.err_hist.shape[1]
+                lev = gr.level[k]
+                ti.atomic_add(mp.err_hist[lev, hist_bin(eab, nb)], 1)
+                ti.atomic_add(mp.err_hist[lev, hist_bin(eac, nb)], 1)
+                ti.atomic_add(mp.err_hist[lev, hist_bin(ebc, nb)], 1)
+        else:
+            for q in range(clo, chi):
+                gr.F[q] = ti.Vector([0.0, 0.0])
+            for a in range(clo, chi):
+                xa = gr.X[a]
+                fa = ti.Vector([0.0, 0.0])
+                for b in range(a + 1, chi):
+                    f, err, pot = layer_pair(xa, gr.X[b], a, b, r, zeta, dmin)
+                    fa += f
+                    gr.F[b] -= f
+                    if ti.static(with_metrics):
+                        emax = ti.max(emax, err)
+                        esum += err
+                        en += 0.5 * (gr.size[a] + gr.size[b]) * pot
+                        ti.atomic_add(mp.err_hist[gr.level[k], hist_bin(err, mp.err_hist.shape[1])],
+                                      1)
+                gr.F[a] += fa
         if ti.static(with_metrics):
             gr.err_max[k] = emax
             gr.err_sum[k] = esum
