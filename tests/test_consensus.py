@@ -135,3 +135,23 @@ def test_concurrent_schedule_converges(backend):
     assert res.summary["first_step"]["yaw_spread_3deg"] is not None
     assert res.summary["first_step"]["yaw_spread_0.1deg"] is not None
     assert set(res.metrics["consensus_layer"][res.metrics["phase"] == "consensus"]) == {0}
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_deviation_from_the_group_target_never_grows_within_a_layer(backend, seed):
+    sim = make(27, seed)
+    try:
+        layer, prev, seen = 1, None, set()
+        for _ in range(600):
+            dev = sim.yaw_step(layer)
+            if prev is not None:
+                assert dev <= prev + 1e-5, (layer, prev, dev)
+            prev = dev
+            if dev < math.radians(0.5):
+                seen.add(layer)
+                if layer == sim.L:
+                    break
+                layer, prev = layer + 1, None
+        assert seen == {1, 2, 3}
+    finally:
+        sim.release()
