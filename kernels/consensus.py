@@ -1,11 +1,17 @@
 """Yaw consensus kernels (MODEL.md section 4): one reduction per group per level.
 
-All means are circular: atan2 of summed sines and cosines; differences are
-wrapped to (-pi, pi].
+All means are circular. A node keeps S = (sum sin, sum cos) of its UAVs' yaws;
+its yaw is the direction of S, so a parent needs S / |S| of its children, not
+an angle: an angle (atan2) is taken only where a target is needed (the groups
+of the active layer, or the root for the concurrent schedule). Differences are
+wrapped to (-pi, pi]. In float32, sin/cos and atan2 are polynomials
+(:mod:`.fastmath`, error below 3e-7 rad); in float64 they are the library's.
 """
 
 
 import taichi as ti
+
+from .fastmath import atan2_f, sincos_f
 
 PI = 3.141592653589793
 TWO_PI = 6.283185307179586
@@ -31,57 +37,74 @@ def wrap_near(a):
     return w
 
 
+@ti.func
+def unit(S):
+    """Direction of a (sum sin, sum cos) vector: (sin, cos) of its angle; (0, 1) for S = 0
+    (the angle atan2(0, 0) = 0)."""
+    nrm = S.norm()
+    res = ti.Vector([0.0, 1.0])
+    if nrm > 0:
+        res = S / nrm
+    return res
+
+
 @ti.kernel
 def yaw_sums_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
-    """Per subgroup: S = (sum sin, sum cos) of its UAVs' yaws, Y = MM = mu = atan2(S)."""
+    """Per subgroup: S = (sum sin, sum cos) of its UAVs' yaws; MMu = S / |S|."""
     for k in range(n_sub):
         s = 0.0
         c = 0.0
         for i in range(gr.clo[k], gr.chi[k]):
-            s += ti.sin(sw.psi[i])
-            c += ti.cos(sw.psi[i])
-        gr.S[k] = ti.Vector([s, c])
-        y = ti.atan2(s, c)
-        gr.Y[k] = y
-        gr.MM[k] = y
-        gr.mu[k] = y
+            si, ci = sincos_f(sw.psi[i])
+            s += si
+            c += ci
+        S = ti.Vector([s, c])
+        gr.S[k] = S
+        gr.MMu[k] = unit(S)
 
 
 @ti.kernel
-def yaw_sums_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32, concurrent: ti.template()):
-    """Per level-m node (m >= 2), from its children.
+def yaw_sums_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32, concurrent: ti.template(),
+                   with_target: ti.i32):
+    """Per level-m node (m >= 2) ``lo:hi``, from its children.
 
-    Sequential: S = sum of the children's S, Y = atan2(S) (circular mean of its
-    UAVs), mu = circular mean of the children's Y (the group's target).
-    Concurrent: MM = circular mean of the children's MM (mean of means).
+    Sequential: S = sum of the children's S; with_target: mu = circular mean
+    of the children's yaws (the group's target).
+    Concurrent: MMu = direction of the sum of the children's MMu (the mean of
+    means); with_target: mu = its angle.
     """
     for k in range(lo, hi):
         if ti.static(concurrent):
-            ms = 0.0
-            mc = 0.0
+            acc = ti.Vector([0.0, 0.0])
             for c in range(gr.clo[k], gr.chi[k]):
-                ms += ti.sin(gr.MM[c])
-                mc += ti.cos(gr.MM[c])
-            gr.MM[k] = ti.atan2(ms, mc)
+                acc += gr.MMu[c]
+            gr.MMu[k] = unit(acc)
+            if with_target == 1:
+                gr.mu[k] = atan2_f(acc[0], acc[1])
         else:
             S = ti.Vector([0.0, 0.0])
-            ys = 0.0
-            yc = 0.0
+            acc = ti.Vector([0.0, 0.0])
             for c in range(gr.clo[k], gr.chi[k]):
-                S += gr.S[c]
-                ys += ti.sin(gr.Y[c])
-                yc += ti.cos(gr.Y[c])
+                Sc = gr.S[c]
+                S += Sc
+                acc += unit(Sc)
             gr.S[k] = S
-            gr.Y[k] = ti.atan2(S[0], S[1])
-            gr.mu[k] = ti.atan2(ys, yc)
+            if with_target == 1:
+                gr.mu[k] = atan2_f(acc[0], acc[1])
 
 
 @ti.kernel
-def target_down(gr: ti.template(), lo: ti.i32, hi: ti.i32, top: ti.i32):
-    """tgt of level nodes ``lo:hi``: their own mu (top = 1) or their parent's tgt."""
+def target_down(gr: ti.template(), lo: ti.i32, hi: ti.i32, top: ti.i32, own_mean: ti.i32):
+    """tgt of level nodes ``lo:hi``: their parent's tgt, or at the active level
+    (top = 1) their own mu; own_mean = 1 (the active level is 1): the
+    subgroup's own circular mean."""
     for k in range(lo, hi):
         if top == 1:
-            gr.tgt[k] = gr.mu[k]
+            if own_mean == 1:
+                S = gr.S[k]
+                gr.tgt[k] = atan2_f(S[0], S[1])
+            else:
+                gr.tgt[k] = gr.mu[k]
         else:
             gr.tgt[k] = gr.tgt[gr.parent[k]]
 
@@ -90,16 +113,16 @@ def target_down(gr: ti.template(), lo: ti.i32, hi: ti.i32, top: ti.i32):
 def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: ti.i32,
                root: ti.i32, kappa: float, max_turn: float):
     """One consensus step for the UAVs of every subgroup, which also refreshes the
-    subgroups' S, Y, MM, mu from the new yaws (ready for the next step).
+    subgroups' S and MMu from the new yaws (ready for the next step).
 
     Sequential: target = tgt of the subgroup (pushed down by :func:`target_down`).
-    Concurrent: target = MM of the root (mean of means).
+    Concurrent: target = mu of the root (the mean of means).
     psi <- wrap(psi + clip(kappa * wrap(target - psi), +-max_turn)); max_turn <= 0: no limit.
     max_yaw_dev = max |wrap(target - psi)| before the update (the agreement test).
     """
     sw.max_yaw_dev[None] = 0.0
     for k in range(n_sub):
-        target = gr.MM[root] if concurrent == 1 else gr.tgt[k]
+        target = gr.mu[root] if concurrent == 1 else gr.tgt[k]
         s = 0.0
         c = 0.0
         dev = 0.0
@@ -112,11 +135,10 @@ def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: 
                 step = ti.min(ti.max(step, -max_turn), max_turn)
             p = wrap_near(psi + step)
             sw.psi[i] = p
-            s += ti.sin(p)
-            c += ti.cos(p)
+            sp, cp = sincos_f(p)
+            s += sp
+            c += cp
         ti.atomic_max(sw.max_yaw_dev[None], dev)   # once per subgroup
-        gr.S[k] = ti.Vector([s, c])
-        y = ti.atan2(s, c)
-        gr.Y[k] = y
-        gr.MM[k] = y
-        gr.mu[k] = y
+        S = ti.Vector([s, c])
+        gr.S[k] = S
+        gr.MMu[k] = unit(S)

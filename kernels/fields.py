@@ -70,8 +70,7 @@ class GraphFields:
         self.F = ti.field(vec, cap)          # layer force on this node from its siblings
         self.Facc = ti.field(vec, cap)       # sum of F over the node and its ancestors
         self.S = ti.field(vec, cap)          # (sum sin, sum cos) of the yaws of its UAVs
-        self.Y = ti.field(float, cap)        # node yaw: circular mean of its UAVs
-        self.MM = ti.field(float, cap)       # mean of means (concurrent schedule)
+        self.MMu = ti.field(vec, cap)        # direction (sin, cos) of the mean of means (concurrent)
         self.mu = ti.field(float, cap)       # consensus target of this group [rad]
         self.tgt = ti.field(float, cap)      # target of the active layer, pushed down [rad]
         self.err_max = ti.field(float, cap)  # over pairs of this node's children: max |D - r|

@@ -206,15 +206,18 @@ class Simulation:
         sw, gr = self.fields.swarm, self.fields.graph
         off, L = self.level_off, self.L
         c = self.cfg.consensus
-        concurrent = layer == 0
+        concurrent = layer == 0 and L >= 2    # one level: the same as layer 1
+        if layer == 0 and L == 1:
+            layer = 1
         top = L if concurrent else layer
         if not self._yaw_sums_valid:
             C.yaw_sums_level1(sw, gr, off[2])
         for lev in range(2, top + 1):
-            C.yaw_sums_upper(gr, off[lev], off[lev + 1], concurrent)
+            C.yaw_sums_upper(gr, off[lev], off[lev + 1], concurrent, 1 if lev == top else 0)
         if not concurrent:
             for lev in range(layer, 0, -1):
-                C.target_down(gr, off[lev], off[lev + 1], 1 if lev == layer else 0)
+                C.target_down(gr, off[lev], off[lev + 1], 1 if lev == layer else 0,
+                              1 if layer == 1 else 0)
         max_turn = math.radians(c.omega_max_deg) * self.cfg.model.dt
         C.yaw_update(sw, gr, off[2], 1 if concurrent else 0, off[L], c.kappa, max_turn)
         self._yaw_sums_valid = True         # the update refreshed the level-1 sums

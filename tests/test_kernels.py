@@ -226,3 +226,38 @@ def test_percentile_columns_match_numpy(backend):
             assert want / 1.4 <= row[col] <= want * 1.4, (col, row[col], want)
     finally:
         sim.release()
+
+
+def test_fast_trig_matches_numpy(backend):
+    # the float32 polynomials of the yaw kernels, over the whole circle and at its edges
+    import taichi as ti
+
+    from taichi_swarm.kernels.fastmath import atan2_f, sincos_f
+
+    @ti.kernel
+    def trig(a: ti.types.ndarray(), sc: ti.types.ndarray(), yx: ti.types.ndarray(),
+             at: ti.types.ndarray()):
+        for i in range(a.shape[0]):
+            s, c = sincos_f(a[i])
+            sc[i, 0] = s
+            sc[i, 1] = c
+            at[i] = atan2_f(yx[i, 0], yx[i, 1])
+
+    rng = np.random.default_rng(0)
+    a = np.concatenate([rng.uniform(-np.pi, np.pi, 20000),
+                        [np.pi, -np.pi, 0.0, np.pi / 2, -np.pi / 2]]).astype(np.float32)
+    ang = rng.uniform(-np.pi, np.pi, a.size)
+    rad = 10.0 ** rng.uniform(-6, 6, a.size)
+    yx = np.stack([rad * np.sin(ang), rad * np.cos(ang)], 1)
+    yx[:8] = [[0, 1], [0, -1], [1, 0], [-1, 0], [0, 0], [1, 1], [-1, -1], [3, -3]]
+    yx = yx.astype(np.float32)
+    sc = np.zeros((a.size, 2), np.float32)
+    at = np.zeros(a.size, np.float32)
+    trig(a, sc, yx, at)
+    a64 = a.astype(np.float64)
+    assert np.abs(sc[:, 0] - np.sin(a64)).max() < 3e-7
+    assert np.abs(sc[:, 1] - np.cos(a64)).max() < 3e-7
+    want = np.arctan2(yx[:, 0].astype(np.float64), yx[:, 1].astype(np.float64))
+    assert np.abs(at - want).max() < 3e-7
+    assert at[1] == np.float32(np.pi) and at[4] == 0.0     # the (-pi, pi] convention
+    assert np.all((at > -np.pi - 1e-6) & (at <= np.float32(np.pi)))
