@@ -1,9 +1,10 @@
-"""sin/cos and atan2 for the yaw kernels.
+"""sin/cos and atan2 for the kernels.
 
 In float32 (the default precision) these are short polynomials, several times
 faster than the library calls on the CPU, with errors at float32 rounding
-level (sin/cos below 3e-7, atan2 below 3e-7 rad; tests/test_kernels.py checks
-both against numpy). In float64 they are ``ti.sin``/``ti.cos``/``ti.atan2``.
+level (sin/cos below 3e-7, atan2 below 3e-7 rad; tests/test_kernels.py
+checks them against numpy). In float64 they are ``ti.sin``/``ti.cos``/``ti.atan2``.
+(``ti.log`` needs no replacement: the library's is as fast as a polynomial.)
 The choice is made when a kernel compiles, from the backend's default float
 type, which is fixed for the life of a backend.
 """
@@ -77,3 +78,4 @@ def atan2_f(y, x):
     else:
         res = ti.atan2(y, x)
     return res
+

@@ -15,7 +15,7 @@ from __future__ import annotations
 import taichi as ti
 
 MAX_LEVELS = 64
-HIST_BINS = 160          # 8 bins per decade from 1e-12 (see kernels/metrics.py)
+HIST_BINS = 272          # 4 bins per octave from 2^-40 to 2^28 (see kernels/metrics.py)
 from taichi_swarm.config import MAX_DISCS  # noqa: E402  (one limit, checked by the config)
 
 
@@ -30,7 +30,7 @@ def capacity_for(n: int) -> int:
 class SwarmFields:
     """Per-UAV state in hierarchy order: cap rows, the first n in use.
 
-    x, v: (cap,) vec2 [m], [m/s]; psi: (cap,) yaw [rad]; f1: layer-1 force;
+    x, v: (cap,) vec2 [m], [m/s]; psi: (cap,) yaw [rad];
     f: total formation force of the last evaluation; sub: level-1 node of the
     UAV (-1 for a frozen UAV, which stays in place as an obstacle);
     ke, w_obs, dmin, near: per-UAV metric terms of the last metrics pass.
@@ -42,7 +42,6 @@ class SwarmFields:
         self.x = ti.field(vec, cap)
         self.v = ti.field(vec, cap)
         self.psi = ti.field(float, cap)
-        self.f1 = ti.field(vec, cap)
         self.f = ti.field(vec, cap)
         self.sub = ti.field(ti.i32, cap)
         self.ke = ti.field(float, cap)
@@ -73,9 +72,6 @@ class GraphFields:
         self.MMu = ti.field(vec, cap)        # direction (sin, cos) of the mean of means (concurrent)
         self.mu = ti.field(float, cap)       # consensus target of this group [rad]
         self.tgt = ti.field(float, cap)      # target of the active layer, pushed down [rad]
-        self.err_max = ti.field(float, cap)  # over pairs of this node's children: max |D - r|
-        self.err_sum = ti.field(float, cap)
-        self.energy = ti.field(float, cap)   # sum of weighted pair potentials
         self.level = ti.field(ti.i32, cap)   # level m of the node
 
 
@@ -99,15 +95,29 @@ class GridFields:
 
 
 class MetricFields:
-    """Block partials of the metric reductions (see kernels/metrics.py)."""
+    """Block partials of the metric reductions (see kernels/metrics.py).
+
+    Per-UAV partials come in blocks of ``BLOCK`` consecutive slots; the node
+    partials in blocks of ``BLOCK`` nodes of one level (block b covers nodes
+    ``blk_lo[b]:blk_hi[b]`` of level ``blk_level[b]``; level m's blocks are
+    ``level_blk[m]:level_blk[m+1]``). Each block has its own histogram row, so
+    no two threads ever count into the same bin.
+    """
 
     def __init__(self, cap: int, block: int):
         from .metrics import N_UAV_COLS
 
         self.BLOCK = block
         nb = cap // block + 1
+        self.max_node_blocks = nbn = cap // block + MAX_LEVELS + 1
         self.uav = ti.field(ti.f64, (nb, N_UAV_COLS))
-        self.node = ti.field(ti.f64, (MAX_LEVELS, nb, 3))
+        self.uav_hist = ti.field(ti.i32, (nb, HIST_BINS))
+        self.node = ti.field(ti.f64, (nbn, 3))
+        self.node_hist = ti.field(ti.i32, (nbn, HIST_BINS))
+        self.blk_lo = ti.field(ti.i32, nbn)
+        self.blk_hi = ti.field(ti.i32, nbn)
+        self.blk_level = ti.field(ti.i32, nbn)
+        self.level_blk = ti.field(ti.i32, MAX_LEVELS + 2)
         # log-binned histograms (integer counts: order-free) of |D - r| per layer
         # and of each UAV's yaw deviation from the mean, for percentiles
         self.err_hist = ti.field(ti.i32, (MAX_LEVELS, HIST_BINS))
@@ -130,8 +140,20 @@ class FieldSet:
         self.graph = GraphFields(cap)
         self.grid = GridFields(cap)
         self.obstacles = ObstacleFields()
-        self.metrics = MetricFields(cap, 4096 if _on_cpu() else 256)
+        self.metrics = MetricFields(cap, metric_block(cap))
         self.in_use = False
+
+
+def metric_block(cap: int) -> int:
+    """Entries per metric block: 256 on a GPU; on the CPU about cap / 4096 (64..4096).
+
+    Taichi's CPU backend hands a parallel loop to its threads in pieces of at
+    least 512 iterations, so a loop over fewer than ~1024 blocks runs on one
+    thread: the CPU wants a few thousand blocks at the sizes that matter.
+    """
+    if not _on_cpu():
+        return 256
+    return min(4096, max(64, cap // 4096))
 
 
 def _on_cpu() -> bool:

@@ -9,8 +9,8 @@ a deterministic, antisymmetric separating direction (:func:`pair_dir`).
 
 import taichi as ti
 
-from .metrics import hist_bin
-from .grid import in_cell, n_segments, reach, segment
+from .fastmath import sincos_f
+from .grid import in_cell, n_segments, reach, reach_box, segment
 
 TWO_PI = 6.283185307179586
 HASH_A = 0x9E3779B1
@@ -58,6 +58,16 @@ def layer_pair(Xa, Xb, ia: ti.i32, ib: ti.i32, r: float, zeta: float, dmin: floa
 
 
 @ti.kernel
+def centroids_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
+    """Centroid ``gr.X`` of every subgroup from its UAVs."""
+    for k in range(n_sub):
+        acc = ti.Vector([0.0, 0.0])
+        for i in range(gr.clo[k], gr.chi[k]):
+            acc += sw.x[i]
+        gr.X[k] = acc / gr.size[k]
+
+
+@ti.kernel
 def centroids_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32):
     """Centroid of level-m nodes ``lo:hi`` from their (already computed) children."""
     for k in range(lo, hi):
@@ -68,94 +78,20 @@ def centroids_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32):
 
 
 @ti.kernel
-def layer1_forces(sw: ti.template(), gr: ti.template(), mp: ti.template(), n_sub: ti.i32,
-                  zeta: float, dmin: float, with_metrics: ti.template()):
-    """Layer-1 force on every UAV from its subgroup siblings, into ``sw.f1``, and the
-    subgroup centroids ``gr.X``.
-
-    One thread per subgroup computes each pair once. With metrics, also the
-    subgroup's err_max, err_sum and pair energy.
-    """
-    for k in range(n_sub):
-        lo, hi = gr.clo[k], gr.chi[k]
-        r = gr.r[k]
-        emax = 0.0
-        esum = 0.0
-        en = 0.0
-        if hi - lo == 3:                     # the common triangle, all in registers
-            x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
-            gr.X[k] = (x0 + x1 + x2) / 3.0
-            f01, e01, p01 = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
-            f02, e02, p02 = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
-            f12, e12, p12 = layer_pair(x1, x2, lo + 1, lo + 2, r, zeta, dmin)
-            sw.f1[lo] = f01 + f02
-            sw.f1[lo + 1] = f12 - f01
-            sw.f1[lo + 2] = -f02 - f12
-            if ti.static(with_metrics):
-                emax = ti.max(e01, ti.max(e02, e12))
-                esum = e01 + e02 + e12
-                en = p01 + p02 + p12
-                nb = mp.err_hist.shape[1]
-                ti.atomic_add(mp.err_hist[1, hist_bin(e01, nb)], 1)
-                ti.atomic_add(mp.err_hist[1, hist_bin(e02, nb)], 1)
-                ti.atomic_add(mp.err_hist[1, hist_bin(e12, nb)], 1)
-        else:
-            acc = ti.Vector([0.0, 0.0])
-            for i in range(lo, hi):
-                sw.f1[i] = ti.Vector([0.0, 0.0])
-                acc += sw.x[i]
-            gr.X[k] = acc / gr.size[k]
-            for a in range(lo, hi):
-                xa = sw.x[a]
-                fa = ti.Vector([0.0, 0.0])
-                for b in range(a + 1, hi):
-                    f, err, pot = layer_pair(xa, sw.x[b], a, b, r, zeta, dmin)
-                    fa += f
-                    sw.f1[b] -= f
-                    if ti.static(with_metrics):
-                        emax = ti.max(emax, err)
-                        esum += err
-                        en += pot
-                        ti.atomic_add(mp.err_hist[1, hist_bin(err, mp.err_hist.shape[1])], 1)
-                sw.f1[a] += fa
-        if ti.static(with_metrics):
-            gr.err_max[k] = emax
-            gr.err_sum[k] = esum
-            gr.energy[k] = en
-
-
-@ti.kernel
-def upper_layer_forces(gr: ti.template(), mp: ti.template(), lo: ti.i32, hi: ti.i32,
-                       zeta: float, dmin: float, with_metrics: ti.template()):
-    """Layer-m force (m >= 2) on every child of the groups ``lo:hi``, into ``gr.F``.
-
-    With metrics, pair energies are weighted by the mean size of the two nodes.
-    """
+def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, dmin: float):
+    """Layer-m force (m >= 2) on every child of the groups ``lo:hi``, into ``gr.F``."""
     for k in range(lo, hi):
         clo, chi = gr.clo[k], gr.chi[k]
         r = gr.r[k]
-        emax = 0.0
-        esum = 0.0
-        en = 0.0
         if chi - clo == 3:                   # the common case, all in registers
             a, b, c = clo, clo + 1, clo + 2
             xa, xb, xc = gr.X[a], gr.X[b], gr.X[c]
-            fab, eab, pab = layer_pair(xa, xb, a, b, r, zeta, dmin)
-            fac, eac, pac = layer_pair(xa, xc, a, c, r, zeta, dmin)
-            fbc, ebc, pbc = layer_pair(xb, xc, b, c, r, zeta, dmin)
+            fab, _, _ = layer_pair(xa, xb, a, b, r, zeta, dmin)
+            fac, _, _ = layer_pair(xa, xc, a, c, r, zeta, dmin)
+            fbc, _, _ = layer_pair(xb, xc, b, c, r, zeta, dmin)
             gr.F[a] = fab + fac
             gr.F[b] = fbc - fab
             gr.F[c] = -fac - fbc
-            if ti.static(with_metrics):
-                sa, sb, sc = gr.size[a], gr.size[b], gr.size[c]
-                emax = ti.max(eab, ti.max(eac, ebc))
-                esum = eab + eac + ebc
-                en = 0.5 * ((sa + sb) * pab + (sa + sc) * pac + (sb + sc) * pbc)
-                nb = mp.err_hist.shape[1]
-                lev = gr.level[k]
-                ti.atomic_add(mp.err_hist[lev, hist_bin(eab, nb)], 1)
-                ti.atomic_add(mp.err_hist[lev, hist_bin(eac, nb)], 1)
-                ti.atomic_add(mp.err_hist[lev, hist_bin(ebc, nb)], 1)
         else:
             for q in range(clo, chi):
                 gr.F[q] = ti.Vector([0.0, 0.0])
@@ -163,20 +99,10 @@ def upper_layer_forces(gr: ti.template(), mp: ti.template(), lo: ti.i32, hi: ti.
                 xa = gr.X[a]
                 fa = ti.Vector([0.0, 0.0])
                 for b in range(a + 1, chi):
-                    f, err, pot = layer_pair(xa, gr.X[b], a, b, r, zeta, dmin)
+                    f, _, _ = layer_pair(xa, gr.X[b], a, b, r, zeta, dmin)
                     fa += f
                     gr.F[b] -= f
-                    if ti.static(with_metrics):
-                        emax = ti.max(emax, err)
-                        esum += err
-                        en += 0.5 * (gr.size[a] + gr.size[b]) * pot
-                        ti.atomic_add(mp.err_hist[gr.level[k], hist_bin(err, mp.err_hist.shape[1])],
-                                      1)
                 gr.F[a] += fa
-        if ti.static(with_metrics):
-            gr.err_max[k] = emax
-            gr.err_sum[k] = esum
-            gr.energy[k] = en
 
 
 @ti.kernel
@@ -209,63 +135,157 @@ def disc_repulsion(p, od: ti.template(), n_discs: ti.i32, eta: float, r0: float,
     return f, w
 
 
+@ti.func
+def avoid_term(xi, xj, diff, d2, i: ti.i32, j: ti.i32, slo: ti.i32, shi: ti.i32,
+               n_active: ti.i32, r0sq: float, eta: float, r0: float, dmin: float, safety: float,
+               fo, w, dmn, near, with_metrics: ti.template()):
+    """Add candidate j (``diff`` = x_j - x_i, ``d2`` = |diff|^2) to UAV i's collision
+    avoidance (non-siblings: j outside ``slo:shi``) and metric terms; returns them."""
+    if d2 < r0sq and j != i:
+        dist = ti.sqrt(d2)
+        both_frozen = i >= n_active and j >= n_active
+        if ti.static(with_metrics):
+            if not both_frozen:
+                dmn = ti.min(dmn, dist)
+                if j > i and dist < safety:
+                    near += 1
+        if j < slo or j >= shi:
+            u = pair_dir(diff, dist, i, j)
+            dc = ti.max(dist, dmin)
+            fo -= eta * r0 / dc * u
+            if ti.static(with_metrics):
+                if j > i and not both_frozen:
+                    w += -eta * r0 * ti.log(dc / r0)
+    return fo, w, dmn, near
+
+
+@ti.func
+def avoid_uav(sw: ti.template(), gd: ti.template(), i: ti.i32, slo: ti.i32, shi: ti.i32,
+              n_active: ti.i32, eta: float, r0: float, dmin: float, safety: float,
+              with_metrics: ti.template()):
+    """Collision avoidance on UAV i from every non-sibling within r0, through the grid
+    cells its r0-disc touches: (force, pair energy of pairs j > i, min distance, near misses)."""
+    xi = sw.x[i]
+    c0, c1 = reach(gd, xi, r0)
+    fo = ti.Vector([0.0, 0.0])
+    w = 0.0
+    dmn = r0
+    near = 0
+    r0sq = r0 * r0
+    for cy in range(c0[1], c1[1] + 1):
+        for q in range(n_segments(gd, c0, c1)):
+            lo, hi = segment(gd, c0, c1, cy, q)
+            for e in range(lo, hi):
+                j = gd.sorted[e]
+                xj = sw.x[j]
+                if in_cell(gd, xj, c0[0] + q, cy) == 1:
+                    diff = xj - xi
+                    fo, w, dmn, near = avoid_term(xi, xj, diff, diff.norm_sqr(), i, j, slo, shi,
+                                                  n_active, r0sq, eta, r0, dmin, safety,
+                                                  fo, w, dmn, near, with_metrics)
+    return fo, w, dmn, near
+
+
+@ti.func
+def finish_uav(sw: ti.template(), od: ti.template(), i: ti.i32, f_layer, fo, w, dmn, near,
+               n_discs: ti.i32, eta: float, r0: float, dmin: float, with_metrics: ti.template()):
+    """f = collision + discs + layer forces into sw.f[i] (and the metric terms)."""
+    fd, wd = disc_repulsion(sw.x[i], od, n_discs, eta, r0, dmin)
+    sw.f[i] = fo + fd + f_layer
+    if ti.static(with_metrics):
+        sw.ke[i] = 0.5 * sw.v[i].norm_sqr()
+        sw.w_obs[i] = w + wd
+        sw.dmin[i] = dmn
+        sw.near[i] = near
+
+
 @ti.kernel
 def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
-                     od: ti.template(), n: ti.i32, n_layers: ti.i32, n_discs: ti.i32,
-                     eta: float, r0: float, dmin: float, safety: float,
-                     with_metrics: ti.template()):
+                     od: ti.template(), n_sub: ti.i32, n_active: ti.i32, n: ti.i32,
+                     n_layers: ti.i32, n_discs: ti.i32, zeta: float, eta: float, r0: float,
+                     dmin: float, safety: float, with_metrics: ti.template()):
     """Formation force per UAV (no damping) into ``sw.f``.
 
-    Gathers, per UAV, the collision avoidance of every non-sibling UAV closer
-    than r0 through the grid (the cells its r0-disc touches), the static discs and
-    the layer forces (``sw.f1`` + ``gr.Facc`` of its subgroup). With metrics:
-    per-UAV kinetic energy, obstacle energy (each pair once), minimum distance
-    to any UAV within r0 (r0 if none) and near-miss count (pairs once); pairs of
-    two frozen UAVs (constant) are left out of the metrics.
+    One thread per subgroup: the layer-1 forces among its UAVs, the layer
+    forces of the levels above (``gr.Facc`` of the subgroup, already pushed
+    down), the static discs, and the collision avoidance of every non-sibling
+    UAV closer than r0, gathered through the grid. A subgroup of three whose
+    members lie close together walks the cells around all three once; others
+    walk each member's cells. UAVs in no subgroup (frozen ones, slots n_active..n-1,
+    or every UAV when there is no layer) get collision avoidance and discs only.
+    With metrics: per-UAV kinetic energy, obstacle energy (each pair once),
+    minimum distance to any UAV within r0 (r0 if none) and near-miss count
+    (pairs once); pairs of two frozen UAVs (constant) are left out of the metrics.
     """
     r0sq = r0 * r0
-    for i in range(n):
-        xi = sw.x[i]
-        si = sw.sub[i]
-        c0, c1 = reach(gd, xi, r0)
-        fo = ti.Vector([0.0, 0.0])
-        w = 0.0
-        dmn = r0
-        near = 0
-        for cy in range(c0[1], c1[1] + 1):
-            for q in range(n_segments(gd, c0, c1)):
-                lo, hi = segment(gd, c0, c1, cy, q)
-                for e in range(lo, hi):
-                    j = gd.sorted[e]
-                    xj = sw.x[j]
-                    diff = xj - xi
-                    d2 = diff.norm_sqr()
-                    if d2 < r0sq and j != i and in_cell(gd, xj, c0[0] + q, cy) == 1:
-                        dist = ti.sqrt(d2)
-                        if ti.static(with_metrics):
-                            if si >= 0 or sw.sub[j] >= 0:     # not two frozen UAVs
-                                dmn = ti.min(dmn, dist)
-                                if j > i and dist < safety:
-                                    near += 1
-                        if si < 0 or sw.sub[j] != si:
-                            u = pair_dir(diff, dist, i, j)
-                            dc = ti.max(dist, dmin)
-                            fo -= eta * r0 / dc * u
-                            if ti.static(with_metrics):
-                                if j > i and (si >= 0 or sw.sub[j] >= 0):
-                                    w += -eta * r0 * ti.log(dc / r0)
-        fd, wd = disc_repulsion(xi, od, n_discs, eta, r0, dmin)
-        f = fo + fd
-        if si >= 0 and n_layers >= 1:
-            f += sw.f1[i]
-            if n_layers >= 2:
-                f += gr.Facc[si]
-        sw.f[i] = f
-        if ti.static(with_metrics):
-            sw.ke[i] = 0.5 * sw.v[i].norm_sqr()
-            sw.w_obs[i] = w + wd
-            sw.dmin[i] = dmn
-            sw.near[i] = near
+    for k in range(n_sub):
+        lo, hi = gr.clo[k], gr.chi[k]
+        r = gr.r[k]
+        fup = ti.Vector([0.0, 0.0])
+        if n_layers >= 2:
+            fup = gr.Facc[k]
+        done = 0
+        if hi - lo == 3:
+            x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
+            c0, c1 = reach_box(gd, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)), r0)
+            if c1[0] - c0[0] <= 3 and c1[1] - c0[1] <= 3:       # a compact triangle
+                done = 1
+                f01, _, _ = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
+                f02, _, _ = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
+                f12, _, _ = layer_pair(x1, x2, lo + 1, lo + 2, r, zeta, dmin)
+                fo0 = ti.Vector([0.0, 0.0])
+                fo1 = ti.Vector([0.0, 0.0])
+                fo2 = ti.Vector([0.0, 0.0])
+                w0, w1, w2 = 0.0, 0.0, 0.0
+                m0, m1, m2 = r0, r0, r0
+                q0, q1, q2 = 0, 0, 0
+                for cy in range(c0[1], c1[1] + 1):
+                    for q in range(n_segments(gd, c0, c1)):
+                        elo, ehi = segment(gd, c0, c1, cy, q)
+                        for e in range(elo, ehi):
+                            j = gd.sorted[e]
+                            xj = sw.x[j]
+                            if in_cell(gd, xj, c0[0] + q, cy) == 1:
+                                d0 = xj - x0
+                                d1 = xj - x1
+                                d2 = xj - x2
+                                fo0, w0, m0, q0 = avoid_term(
+                                    x0, xj, d0, d0.norm_sqr(), lo, j, lo, hi, n_active, r0sq,
+                                    eta, r0, dmin, safety, fo0, w0, m0, q0, with_metrics)
+                                fo1, w1, m1, q1 = avoid_term(
+                                    x1, xj, d1, d1.norm_sqr(), lo + 1, j, lo, hi, n_active, r0sq,
+                                    eta, r0, dmin, safety, fo1, w1, m1, q1, with_metrics)
+                                fo2, w2, m2, q2 = avoid_term(
+                                    x2, xj, d2, d2.norm_sqr(), lo + 2, j, lo, hi, n_active, r0sq,
+                                    eta, r0, dmin, safety, fo2, w2, m2, q2, with_metrics)
+                finish_uav(sw, od, lo, (f01 + f02) + fup, fo0, w0, m0, q0, n_discs, eta, r0,
+                           dmin, with_metrics)
+                finish_uav(sw, od, lo + 1, (f12 - f01) + fup, fo1, w1, m1, q1, n_discs, eta,
+                           r0, dmin, with_metrics)
+                finish_uav(sw, od, lo + 2, (-f02 - f12) + fup, fo2, w2, m2, q2, n_discs, eta,
+                           r0, dmin, with_metrics)
+        if done == 0:
+            for i in range(lo, hi):          # layer-1 forces, each pair once, into sw.f
+                sw.f[i] = ti.Vector([0.0, 0.0])
+            for a in range(lo, hi):
+                xa = sw.x[a]
+                fa = ti.Vector([0.0, 0.0])
+                for b in range(a + 1, hi):
+                    f, _, _ = layer_pair(xa, sw.x[b], a, b, r, zeta, dmin)
+                    fa += f
+                    sw.f[b] -= f
+                sw.f[a] += fa
+            for i in range(lo, hi):
+                fo, w, dmn, near = avoid_uav(sw, gd, i, lo, hi, n_active, eta, r0, dmin,
+                                             safety, with_metrics)
+                finish_uav(sw, od, i, sw.f[i] + fup, fo, w, dmn, near, n_discs, eta, r0, dmin,
+                           with_metrics)
+    first = n_active if n_sub > 0 else 0
+    for i in range(first, n):
+        fo, w, dmn, near = avoid_uav(sw, gd, i, 0, 0, n_active, eta, r0, dmin, safety,
+                                     with_metrics)
+        finish_uav(sw, od, i, ti.Vector([0.0, 0.0]), fo, w, dmn, near, n_discs, eta, r0, dmin,
+                   with_metrics)
 
 
 @ti.kernel
@@ -281,8 +301,8 @@ def integrate(sw: ti.template(), n: ti.i32, k1: float, dt: float, v_cruise: floa
             vi = sw.v[i]
             u = sw.f[i] - k1 * vi
             if v_cruise != 0:
-                th = sw.psi[i]
-                u += (k1 * v_cruise) * ti.Vector([ti.cos(th), ti.sin(th)])
+                sp, cp = sincos_f(sw.psi[i])
+                u += (k1 * v_cruise) * ti.Vector([cp, sp])
             if a_max > 0:
                 un = u.norm()
                 if un > a_max:

@@ -45,16 +45,23 @@ def bucket_of(gd: ti.template(), cx: ti.i32, cy: ti.i32) -> ti.i32:
 
 
 @ti.func
-def reach(gd: ti.template(), p, radius: float):
-    """Cell ranges [cx0, cx1] x [cy0, cy1] that a disc of ``radius`` (<= cell side)
-    around ``p`` touches: at most 3 x 3 cells, 2 x 2 when the side is >= 2 radius."""
+def reach_box(gd: ti.template(), lo, hi, radius: float):
+    """Cell ranges [cx0, cx1] x [cy0, cy1] that the box ``lo..hi`` grown by ``radius``
+    touches, clipped to a dense grid."""
     inv = gd.fmeta[0]
-    c0 = cell_of(p - radius, inv)
-    c1 = cell_of(p + radius, inv)
+    c0 = cell_of(lo - radius, inv)
+    c1 = cell_of(hi + radius, inv)
     if gd.meta[0] == 1:                       # clip to the dense grid
         c0 = ti.max(c0, ti.Vector([gd.meta[1], gd.meta[2]]))
         c1 = ti.min(c1, ti.Vector([gd.meta[1] + gd.meta[3] - 1, gd.meta[2] + gd.meta[4] - 1]))
     return c0, c1
+
+
+@ti.func
+def reach(gd: ti.template(), p, radius: float):
+    """Cell ranges that a disc of ``radius`` (<= cell side) around ``p`` touches: at
+    most 3 x 3 cells, 2 x 2 when the side is >= 2 radius."""
+    return reach_box(gd, p, p, radius)
 
 
 @ti.func

@@ -7,23 +7,27 @@ thread into a row of partials; the driver combines the few rows in numpy.
 import taichi as ti
 
 from .consensus import wrap
+from .fastmath import sincos_f
 
 # columns of the per-UAV partials
 KE, W, DMIN, NEAR, KEMAX, VX, VY, SIN, COS, ACTIVE, VDEV, YDEV = range(12)
 N_UAV_COLS = 12
 # columns of the per-level node partials
 EMAX, ESUM, ENERGY = range(3)
-# histograms: bin b holds values in [10^(b/8 + LOG_MIN), 10^((b+1)/8 + LOG_MIN))
-BINS_PER_DECADE = 8
-LOG_MIN = -12.0
+# histograms: 4 bins per octave, read off a float32's exponent and top two
+# mantissa bits (no log): bin b > 0 holds [lower(b), lower(b + 1)) with
+# lower(b) = the float32 whose bits are (b + BIN_OFFSET) << 21, so 2^LOG2_MIN
+# at b = 0; bin 0 also holds everything below, the last bin everything above.
+BIN_SHIFT = 21
+LOG2_MIN = -40                                  # 2^-40 = 9.1e-13
+BIN_OFFSET = (127 + LOG2_MIN) << 2
 
 
 @ti.func
 def hist_bin(v, nbins: ti.template()) -> ti.i32:
-    """Log-scale bin of a value >= 0 (values below 1e-12 go to bin 0)."""
-    lv = ti.log(ti.max(ti.cast(v, ti.f32), 1e-30)) * 0.4342944819   # log10
-    b = ti.cast(ti.floor((lv - LOG_MIN) * BINS_PER_DECADE), ti.i32)
-    return ti.min(ti.max(b, 0), nbins - 1)
+    """Bin of a value >= 0 (see above); NaN lands in the last bin."""
+    bits = ti.bit_cast(ti.cast(v, ti.f32), ti.i32)
+    return ti.min(ti.max((bits >> BIN_SHIFT) - BIN_OFFSET, 0), nbins - 1)
 
 
 @ti.kernel
@@ -51,9 +55,9 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
                 v = sw.v[i]
                 vx += ti.cast(v[0], ti.f64)
                 vy += ti.cast(v[1], ti.f64)
-                p = sw.psi[i]
-                ss += ti.cast(ti.sin(p), ti.f64)
-                cc += ti.cast(ti.cos(p), ti.f64)
+                sp, cp = sincos_f(sw.psi[i])
+                ss += ti.cast(sp, ti.f64)
+                cc += ti.cast(cp, ti.f64)
                 act += 1.0
         mp.uav[b, KE] = ke
         mp.uav[b, W] = w
@@ -71,10 +75,12 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
 def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32,
                            vmx: ti.f64, vmy: ti.f64, mean_yaw: ti.f64):
     """Block maxima of |v - mean v| and of |wrap(psi - mean yaw)| (second pass),
-    and the histogram of the yaw deviations [deg]."""
+    and per block the histogram of the yaw deviations [deg] (mp.uav_hist rows)."""
     for b in range((n + B - 1) // B):
         vdev = ti.cast(0.0, ti.f64)
         ydev = ti.cast(0.0, ti.f64)
+        for q in range(mp.uav_hist.shape[1]):
+            mp.uav_hist[b, q] = 0
         for i in range(b * B, ti.min(n, (b + 1) * B)):
             if sw.sub[i] >= 0:
                 v = sw.v[i]
@@ -83,24 +89,73 @@ def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: t
                 vdev = ti.max(vdev, ti.sqrt(dx * dx + dy * dy))
                 yd = ti.abs(wrap(ti.cast(sw.psi[i], ti.f64) - mean_yaw))
                 ydev = ti.max(ydev, yd)
-                ti.atomic_add(mp.yaw_hist[hist_bin(yd * 57.29577951308232,
-                                                   mp.yaw_hist.shape[0])], 1)
+                q = hist_bin(yd * 57.29577951308232, mp.uav_hist.shape[1])
+                mp.uav_hist[b, q] = mp.uav_hist[b, q] + 1    # row b is this thread's
         mp.uav[b, VDEV] = vdev
         mp.uav[b, YDEV] = ydev
 
 
 @ti.kernel
-def node_partials(gr: ti.template(), mp: ti.template(), lo: ti.i32, hi: ti.i32, B: ti.i32,
-                  row: ti.i32):
-    """Block max of err_max and sums of err_sum and energy over nodes ``lo:hi`` into mp.node[row]."""
-    for b in range((hi - lo + B - 1) // B):
-        emax = ti.cast(0.0, ti.f64)
-        esum = ti.cast(0.0, ti.f64)
-        en = ti.cast(0.0, ti.f64)
-        for k in range(lo + b * B, ti.min(hi, lo + (b + 1) * B)):
-            emax = ti.max(emax, ti.cast(gr.err_max[k], ti.f64))
-            esum += ti.cast(gr.err_sum[k], ti.f64)
-            en += ti.cast(gr.energy[k], ti.f64)
-        mp.node[row, b, EMAX] = emax
-        mp.node[row, b, ESUM] = esum
-        mp.node[row, b, ENERGY] = en
+def yaw_hist_reduce(mp: ti.template(), nb: ti.i32):
+    """yaw_hist = the sum of the first ``nb`` rows of uav_hist."""
+    for q in range(mp.yaw_hist.shape[0]):
+        s = 0
+        for b in range(nb):
+            s += mp.uav_hist[b, q]
+        mp.yaw_hist[q] = s
+
+
+@ti.kernel
+def layer_metrics(sw: ti.template(), gr: ti.template(), mp: ti.template(), n_blocks: ti.i32,
+                  zeta: float, dmin: float):
+    """Per block of nodes (``mp.blk_lo:blk_hi`` of level ``blk_level``), over the
+    sibling pairs of each node's children: max and sum of |D - r|, the pair
+    energy weighted by the mean size of the two (1 for UAVs), into mp.node[b],
+    and the histogram of |D - r| into mp.node_hist[b]. Children are UAVs at
+    level 1 (positions x) and nodes above (centroids X of the last force pass).
+    """
+    for b in range(n_blocks):
+        lev = mp.blk_level[b]
+        acc = ti.Vector([0.0, 0.0, 0.0], ti.f64)      # max |D - r|, sum |D - r|, energy
+        nbins = mp.node_hist.shape[1]
+        for q in range(nbins):
+            mp.node_hist[b, q] = 0
+        for k in range(mp.blk_lo[b], mp.blk_hi[b]):
+            clo, chi = gr.clo[k], gr.chi[k]
+            r = gr.r[k]
+            if lev == 1:
+                for a in range(clo, chi):
+                    for c in range(a + 1, chi):
+                        acc = pair_metrics(mp, b, sw.x[a], sw.x[c], 1.0, r, zeta, dmin, acc)
+            else:
+                for a in range(clo, chi):
+                    for c in range(a + 1, chi):
+                        acc = pair_metrics(mp, b, gr.X[a], gr.X[c], 0.5 * (gr.size[a] + gr.size[c]),
+                                           r, zeta, dmin, acc)
+        mp.node[b, EMAX] = acc[0]
+        mp.node[b, ESUM] = acc[1]
+        mp.node[b, ENERGY] = acc[2]
+
+
+@ti.func
+def pair_metrics(mp: ti.template(), b: ti.i32, xa, xc, wgt, r, zeta, dmin, acc):
+    """Add one sibling pair to a block's (max, sum of |D - r|, energy) and histogram row b."""
+    dist = (xc - xa).norm()
+    err = ti.abs(dist - r)
+    dc = ti.max(dist, dmin)
+    pot = zeta * (dc * ti.log(dc / r) - dc + r)
+    e64 = ti.cast(err, ti.f64)
+    q = hist_bin(err, mp.node_hist.shape[1])
+    mp.node_hist[b, q] = mp.node_hist[b, q] + 1       # row b is this thread's: no atomic
+    return ti.Vector([ti.max(acc[0], e64), acc[1] + e64, acc[2] + ti.cast(wgt * pot, ti.f64)],
+                     ti.f64)
+
+
+@ti.kernel
+def err_hist_reduce(mp: ti.template(), n_levels: ti.i32):
+    """err_hist[m] = the sum of the node_hist rows of level m's blocks, m = 1..n_levels."""
+    for m, q in ti.ndrange((1, n_levels + 1), mp.err_hist.shape[1]):
+        s = 0
+        for b in range(mp.level_blk[m], mp.level_blk[m + 1]):
+            s += mp.node_hist[b, q]
+        mp.err_hist[m, q] = s

@@ -34,15 +34,20 @@ def columns(n_layers: int) -> list[str]:
 
 
 def hist_percentile(counts: np.ndarray, q: float) -> float:
-    """q-quantile of a log-binned histogram (kernels/metrics.py): the geometric
-    centre of the bin holding it (resolution: a factor 10^(1/8) = 1.33)."""
-    from taichi_swarm.kernels.metrics import BINS_PER_DECADE, LOG_MIN
+    """q-quantile of a histogram of the kernels (kernels/metrics.py: 4 bins per
+    octave): the geometric centre of the bin holding it (within a factor 1.12),
+    0 for the lowest bin."""
+    from taichi_swarm.kernels.metrics import BIN_OFFSET, BIN_SHIFT
 
     total = int(counts.sum())
     if total == 0:
         return 0.0
     b = int(np.searchsorted(np.cumsum(counts), q * total))
-    return float(10.0 ** (LOG_MIN + (b + 0.5) / BINS_PER_DECADE)) if b > 0 else 0.0
+    if b == 0:
+        return 0.0
+    edges = (np.array([b, b + 1], np.uint32) + BIN_OFFSET) << BIN_SHIFT
+    lo, hi = edges.view(np.float32).astype(np.float64)
+    return float(np.sqrt(lo * hi))
 
 
 # -- circular statistics -----------------------------------------------------
@@ -85,28 +90,26 @@ def reduce_fields(sim: "Simulation") -> dict[str, float]:
     """
     from taichi_swarm.kernels import metrics as KM
 
-    sw, gr, mp = sim.fields.swarm, sim.fields.graph, sim.fields.metrics
-    n, L, off = sim.n, sim.L, sim.level_off
+    sw, mp = sim.fields.swarm, sim.fields.metrics
+    n, L = sim.n, sim.L
     B = mp.BLOCK
     nb = (n + B - 1) // B
     KM.uav_partials(sw, mp, n, B)
-    mp.yaw_hist.fill(0)
     part = mp.uav.to_numpy()[:nb]
     act = part[:, KM.ACTIVE].sum()
     vm = part[:, [KM.VX, KM.VY]].sum(0) / max(act, 1.0)
     mean_yaw = float(np.arctan2(part[:, KM.SIN].sum(), part[:, KM.COS].sum()))
     KM.uav_deviation_partials(sw, mp, n, B, float(vm[0]), float(vm[1]), mean_yaw)
+    KM.yaw_hist_reduce(mp, nb)
     part = mp.uav.to_numpy()[:nb]
     row: dict[str, float] = {}
     pot = 0.0
     if L:
-        for m in range(1, L + 1):
-            KM.node_partials(gr, mp, off[m], off[m + 1], B, m - 1)
-        node = mp.node.to_numpy()[:L]
+        node = mp.node.to_numpy()[: sim.n_node_blocks]     # left by compute_forces
         hist = mp.err_hist.to_numpy()
+        first = sim.level_blocks
         for m in range(1, L + 1):
-            nbm = (off[m + 1] - off[m] + B - 1) // B
-            blk = node[m - 1, :nbm]
+            blk = node[first[m]: first[m + 1]]
             row[f"err_max_l{m}"] = float(blk[:, KM.EMAX].max())
             row[f"err_mean_l{m}"] = float(blk[:, KM.ESUM].sum() / max(sim.pairs_per_level[m - 1], 1))
             row[f"err_p50_l{m}"] = hist_percentile(hist[m], 0.5)

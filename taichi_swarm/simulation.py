@@ -127,11 +127,36 @@ class Simulation:
         for m in range(1, L + 1):
             k = np.diff(topo.child_ptr[m - 1])
             self.pairs_per_level.append(int((k * (k - 1) // 2).sum()))
+        self._upload_metric_blocks()
         discs = np.zeros((kf_max_discs(), 3), np.float64)
         d = np.asarray(self.cfg.obstacles.discs, np.float64).reshape(-1, 3)
         discs[: d.shape[0]] = d
         self.fields.obstacles.disc.from_numpy(discs.astype(self._np_float))
         self.n_discs = d.shape[0]
+
+    def _upload_metric_blocks(self) -> None:
+        """The node blocks of the layer metrics: BLOCK nodes of one level each."""
+        mp, off, L = self.fields.metrics, self.level_off, self.L
+        B = mp.BLOCK
+        lo, hi, lev, first = [], [], [], [0, 0]
+        for m in range(1, L + 1):
+            starts = np.arange(off[m], off[m + 1], B)
+            lo.append(starts)
+            hi.append(np.minimum(starts + B, off[m + 1]))
+            lev.append(np.full(starts.size, m))
+            first.append(first[-1] + starts.size)
+        self.n_node_blocks = first[-1]
+        nbn = mp.max_node_blocks
+        for fld, parts in ((mp.blk_lo, lo), (mp.blk_hi, hi), (mp.blk_level, lev)):
+            buf = np.zeros(nbn, np.int32)
+            if parts:
+                buf[: self.n_node_blocks] = np.concatenate(parts)
+            fld.from_numpy(buf)
+        lb = np.zeros(mp.level_blk.shape[0], np.int32)
+        lb[: len(first)] = first
+        lb[len(first):] = first[-1]
+        mp.level_blk.from_numpy(lb)
+        self.level_blocks = first            # level m: blocks first[m]:first[m+1]
 
     @property
     def _np_float(self) -> type:
@@ -152,7 +177,6 @@ class Simulation:
             buf = np.zeros(shape, ft)
             buf[:n] = np.asarray(arr, np.float64)[order]
             fld.from_numpy(buf)
-        self.fields.swarm.f1.fill(0)
         self._yaw_sums_valid = False
 
     def release(self) -> None:
@@ -171,20 +195,24 @@ class Simulation:
         m = self.cfg.model
         L, off = self.L, self.level_off
         dmin = m.d_clamp
-        mp = self.fields.metrics
-        if with_metrics:
-            mp.err_hist.fill(0)
+        n_sub = off[2] if L >= 1 else 0
         if L >= 1:
-            n1 = off[2]
-            K.layer1_forces(sw, gr, mp, n1, m.zeta, dmin, with_metrics)
+            K.centroids_level1(sw, gr, n_sub)
             if L >= 2:
                 for lev in range(2, L):
                     K.centroids_upper(gr, off[lev], off[lev + 1])
-                K.upper_layer_forces(gr, mp, off[2], off[L + 1], m.zeta, dmin, with_metrics)
+                K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, dmin)
                 for lev in range(L - 1, 0, -1):
                     K.push_down(gr, off[lev], off[lev + 1], 1 if lev == L - 1 else 0)
         G.grid_build(sw, gd, self.n, m.r0)
-        K.formation_forces(sw, gr, gd, self.fields.obstacles, self.n, L, self.n_discs, m.eta, m.r0, dmin, self.cfg.safety, with_metrics)
+        K.formation_forces(sw, gr, gd, self.fields.obstacles, n_sub, self.n_active, self.n, L,
+                           self.n_discs, m.zeta, m.eta, m.r0, dmin, self.cfg.safety, with_metrics)
+        if with_metrics and L >= 1:
+            from taichi_swarm.kernels import metrics as KM
+
+            mp = self.fields.metrics
+            KM.layer_metrics(sw, gr, mp, self.n_node_blocks, m.zeta, dmin)
+            KM.err_hist_reduce(mp, L)
 
     def integrate(self, v_cruise: float = 0.0) -> None:
         """Advance x, v by one step using the last computed forces."""

@@ -218,18 +218,19 @@ def test_percentile_columns_match_numpy(backend):
             err = np.abs(d[start:start + len(p)] - sim.r_layer[m - 1])
             start += len(p)
             for q, col in ((50, f"err_p50_l{m}"), (95, f"err_p95_l{m}")):
-                want = np.percentile(err, q)
-                assert want / 1.4 <= row[col] <= want * 1.4, (col, row[col], want)
+                # the sample quantile (no interpolation) lies in the reported bin: 4 per octave
+                want = np.percentile(err, q, method="inverted_cdf")
+                assert want / 1.1181 <= row[col] <= want * 1.1181, (col, row[col], want)
         dev = np.degrees(np.abs(M.wrap_angle(psi - M.circular_mean(psi))))
         for q, col in ((50, "yaw_dev_p50_deg"), (95, "yaw_dev_p95_deg")):
-            want = np.percentile(dev, q)
-            assert want / 1.4 <= row[col] <= want * 1.4, (col, row[col], want)
+            want = np.percentile(dev, q, method="inverted_cdf")
+            assert want / 1.1181 <= row[col] <= want * 1.1181, (col, row[col], want)
     finally:
         sim.release()
 
 
 def test_fast_trig_matches_numpy(backend):
-    # the float32 polynomials of the yaw kernels, over the whole circle and at its edges
+    # the float32 polynomials of the kernels, over the whole circle and at its edges
     import taichi as ti
 
     from taichi_swarm.kernels.fastmath import atan2_f, sincos_f
