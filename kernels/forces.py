@@ -10,7 +10,7 @@ a deterministic, antisymmetric separating direction (:func:`pair_dir`).
 import taichi as ti
 
 from .fastmath import sincos_f
-from .grid import in_cell, n_segments, reach, reach_box, segment
+from .grid import grid_view, in_cell, n_segments, reach, reach_box, segment
 
 TWO_PI = 6.283185307179586
 HASH_A = 0x9E3779B1
@@ -160,25 +160,25 @@ def avoid_term(xi, xj, diff, d2, i: ti.i32, j: ti.i32, slo: ti.i32, shi: ti.i32,
 
 
 @ti.func
-def avoid_uav(sw: ti.template(), gd: ti.template(), i: ti.i32, slo: ti.i32, shi: ti.i32,
+def avoid_uav(sw: ti.template(), gd: ti.template(), gm, inv, i: ti.i32, slo: ti.i32, shi: ti.i32,
               n_active: ti.i32, eta: float, r0: float, dmin: float, safety: float,
               with_metrics: ti.template()):
     """Collision avoidance on UAV i from every non-sibling within r0, through the grid
     cells its r0-disc touches: (force, pair energy of pairs j > i, min distance, near misses)."""
     xi = sw.x[i]
-    c0, c1 = reach(gd, xi, r0)
+    c0, c1 = reach(gm, inv, xi, r0)
     fo = ti.Vector([0.0, 0.0])
     w = 0.0
     dmn = r0
     near = 0
     r0sq = r0 * r0
     for cy in range(c0[1], c1[1] + 1):
-        for q in range(n_segments(gd, c0, c1)):
-            lo, hi = segment(gd, c0, c1, cy, q)
+        for q in range(n_segments(gm, c0, c1)):
+            lo, hi = segment(gd, gm, c0, c1, cy, q)
             for e in range(lo, hi):
                 j = gd.sorted[e]
                 xj = sw.x[j]
-                if in_cell(gd, xj, c0[0] + q, cy) == 1:
+                if in_cell(gm, inv, xj, c0[0] + q, cy) == 1:
                     diff = xj - xi
                     fo, w, dmn, near = avoid_term(xi, xj, diff, diff.norm_sqr(), i, j, slo, shi,
                                                   n_active, r0sq, eta, r0, dmin, safety,
@@ -219,6 +219,7 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     """
     r0sq = r0 * r0
     for k in range(n_sub):
+        gm, inv = grid_view(gd)              # per iteration: locals the inner loops keep in registers
         lo, hi = gr.clo[k], gr.chi[k]
         r = gr.r[k]
         fup = ti.Vector([0.0, 0.0])
@@ -227,7 +228,8 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
         done = 0
         if hi - lo == 3:
             x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
-            c0, c1 = reach_box(gd, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)), r0)
+            c0, c1 = reach_box(gm, inv, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)),
+                               r0)
             if c1[0] - c0[0] <= 3 and c1[1] - c0[1] <= 3:       # a compact triangle
                 done = 1
                 f01, _, _ = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
@@ -240,12 +242,12 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                 m0, m1, m2 = r0, r0, r0
                 q0, q1, q2 = 0, 0, 0
                 for cy in range(c0[1], c1[1] + 1):
-                    for q in range(n_segments(gd, c0, c1)):
-                        elo, ehi = segment(gd, c0, c1, cy, q)
+                    for q in range(n_segments(gm, c0, c1)):
+                        elo, ehi = segment(gd, gm, c0, c1, cy, q)
                         for e in range(elo, ehi):
                             j = gd.sorted[e]
                             xj = sw.x[j]
-                            if in_cell(gd, xj, c0[0] + q, cy) == 1:
+                            if in_cell(gm, inv, xj, c0[0] + q, cy) == 1:
                                 d0 = xj - x0
                                 d1 = xj - x1
                                 d2 = xj - x2
@@ -276,13 +278,14 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                     sw.f[b] -= f
                 sw.f[a] += fa
             for i in range(lo, hi):
-                fo, w, dmn, near = avoid_uav(sw, gd, i, lo, hi, n_active, eta, r0, dmin,
+                fo, w, dmn, near = avoid_uav(sw, gd, gm, inv, i, lo, hi, n_active, eta, r0, dmin,
                                              safety, with_metrics)
                 finish_uav(sw, od, i, sw.f[i] + fup, fo, w, dmn, near, n_discs, eta, r0, dmin,
                            with_metrics)
     first = n_active if n_sub > 0 else 0
     for i in range(first, n):
-        fo, w, dmn, near = avoid_uav(sw, gd, i, 0, 0, n_active, eta, r0, dmin, safety,
+        gm, inv = grid_view(gd)
+        fo, w, dmn, near = avoid_uav(sw, gd, gm, inv, i, 0, 0, n_active, eta, r0, dmin, safety,
                                      with_metrics)
         finish_uav(sw, od, i, ti.Vector([0.0, 0.0]), fo, w, dmn, near, n_discs, eta, r0, dmin,
                    with_metrics)

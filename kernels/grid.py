@@ -45,57 +45,65 @@ def bucket_of(gd: ti.template(), cx: ti.i32, cy: ti.i32) -> ti.i32:
 
 
 @ti.func
-def reach_box(gd: ti.template(), lo, hi, radius: float):
+def grid_view(gd: ti.template()):
+    """The grid's parameters as locals, read once per kernel: (gm, inv) with gm =
+    (dense?, cx0, cy0, nx, ny, T) and inv = 1 / cell side. Queries take these
+    instead of reading the grid's fields again in every inner loop."""
+    gm = ti.Vector([gd.meta[0], gd.meta[1], gd.meta[2], gd.meta[3], gd.meta[4], gd.T])
+    return gm, gd.fmeta[0]
+
+
+@ti.func
+def reach_box(gm, inv, lo, hi, radius: float):
     """Cell ranges [cx0, cx1] x [cy0, cy1] that the box ``lo..hi`` grown by ``radius``
     touches, clipped to a dense grid."""
-    inv = gd.fmeta[0]
     c0 = cell_of(lo - radius, inv)
     c1 = cell_of(hi + radius, inv)
-    if gd.meta[0] == 1:                       # clip to the dense grid
-        c0 = ti.max(c0, ti.Vector([gd.meta[1], gd.meta[2]]))
-        c1 = ti.min(c1, ti.Vector([gd.meta[1] + gd.meta[3] - 1, gd.meta[2] + gd.meta[4] - 1]))
+    if gm[0] == 1:                            # clip to the dense grid
+        c0 = ti.max(c0, ti.Vector([gm[1], gm[2]]))
+        c1 = ti.min(c1, ti.Vector([gm[1] + gm[3] - 1, gm[2] + gm[4] - 1]))
     return c0, c1
 
 
 @ti.func
-def reach(gd: ti.template(), p, radius: float):
+def reach(gm, inv, p, radius: float):
     """Cell ranges that a disc of ``radius`` (<= cell side) around ``p`` touches: at
     most 3 x 3 cells, 2 x 2 when the side is >= 2 radius."""
-    return reach_box(gd, p, p, radius)
+    return reach_box(gm, inv, p, p, radius)
 
 
 @ti.func
-def n_segments(gd: ti.template(), c0, c1) -> ti.i32:
+def n_segments(gm, c0, c1) -> ti.i32:
     """Bucket ranges per row: 1 in a dense grid (a row is contiguous), else one per cell."""
     k = 1
-    if gd.meta[0] == 0:
+    if gm[0] == 0:
         k = c1[0] - c0[0] + 1
     return k
 
 
 @ti.func
-def segment(gd: ti.template(), c0, c1, cy: ti.i32, q: ti.i32):
+def segment(gd: ti.template(), gm, c0, c1, cy: ti.i32, q: ti.i32):
     """Bucket range [lo, hi) of piece ``q`` of row ``cy`` of the reach ``c0..c1``."""
     lo = 0
     hi = 0
-    if gd.meta[0] == 1:
+    if gm[0] == 1:
         if c0[0] <= c1[0]:
-            row = (cy - gd.meta[2]) * gd.meta[3] - gd.meta[1]
+            row = (cy - gm[2]) * gm[3] - gm[1]
             lo = gd.start[row + c0[0]]
             hi = gd.start[row + c1[0] + 1]
     else:
-        key = hash_bucket(c0[0] + q, cy, gd.T)
+        key = hash_bucket(c0[0] + q, cy, gm[5])
         lo = gd.start[key]
         hi = gd.start[key + 1]
     return lo, hi
 
 
 @ti.func
-def in_cell(gd: ti.template(), p, cx: ti.i32, cy: ti.i32) -> ti.i32:
+def in_cell(gm, inv, p, cx: ti.i32, cy: ti.i32) -> ti.i32:
     """True unless the grid is hashed and ``p`` is not in cell (cx, cy)."""
     ok = 1
-    if gd.meta[0] == 0:
-        cp = cell_of(p, gd.fmeta[0])
+    if gm[0] == 0:
+        cp = cell_of(p, inv)
         ok = ti.cast(cp[0] == cx and cp[1] == cy, ti.i32)
     return ok
 
@@ -193,18 +201,19 @@ def grid_neighbours(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: flo
                     count: ti.types.ndarray(), idsum: ti.types.ndarray()):
     """For tests: per UAV, the number of other UAVs within ``radius`` (<= cell size)
     found through the grid, and the sum of their (slot + 1)^2 (an order-free fingerprint)."""
+    gm, inv = grid_view(gd)
     for i in range(n):
         xi = sw.x[i]
-        c0, c1 = reach(gd, xi, radius)
+        c0, c1 = reach(gm, inv, xi, radius)
         c = 0
         s = ti.cast(0, ti.i64)
         for cy in range(c0[1], c1[1] + 1):
-            for q in range(n_segments(gd, c0, c1)):
-                lo, hi = segment(gd, c0, c1, cy, q)
+            for q in range(n_segments(gm, c0, c1)):
+                lo, hi = segment(gd, gm, c0, c1, cy, q)
                 for e in range(lo, hi):
                     j = gd.sorted[e]
                     xj = sw.x[j]
-                    if j != i and in_cell(gd, xj, c0[0] + q, cy) == 1:
+                    if j != i and in_cell(gm, inv, xj, c0[0] + q, cy) == 1:
                         if (xj - xi).norm() < radius:
                             c += 1
                             s += ti.cast(j + 1, ti.i64) * ti.cast(j + 1, ti.i64)
