@@ -64,58 +64,12 @@ def yaw_sums_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
 
 
 @ti.kernel
-def yaw_sums_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32, concurrent: ti.template(),
-                   with_target: ti.i32):
-    """Per level-m node (m >= 2) ``lo:hi``, from its children.
-
-    Sequential: S = sum of the children's S; with_target: mu = circular mean
-    of the children's yaws (the group's target).
-    Concurrent: MMu = direction of the sum of the children's MMu (the mean of
-    means); with_target: mu = its angle.
-    """
-    for k in range(lo, hi):
-        if ti.static(concurrent):
-            acc = ti.Vector([0.0, 0.0])
-            for c in range(gr.clo[k], gr.chi[k]):
-                acc += gr.MMu[c]
-            gr.MMu[k] = unit(acc)
-            if with_target == 1:
-                gr.mu[k] = atan2_f(acc[0], acc[1])
-        else:
-            S = ti.Vector([0.0, 0.0])
-            acc = ti.Vector([0.0, 0.0])
-            for c in range(gr.clo[k], gr.chi[k]):
-                Sc = gr.S[c]
-                S += Sc
-                acc += unit(Sc)
-            gr.S[k] = S
-            if with_target == 1:
-                gr.mu[k] = atan2_f(acc[0], acc[1])
-
-
-@ti.kernel
-def target_down(gr: ti.template(), lo: ti.i32, hi: ti.i32, top: ti.i32, own_mean: ti.i32):
-    """tgt of level nodes ``lo:hi``: their parent's tgt, or at the active level
-    (top = 1) their own mu; own_mean = 1 (the active level is 1): the
-    subgroup's own circular mean."""
-    for k in range(lo, hi):
-        if top == 1:
-            if own_mean == 1:
-                S = gr.S[k]
-                gr.tgt[k] = atan2_f(S[0], S[1])
-            else:
-                gr.tgt[k] = gr.mu[k]
-        else:
-            gr.tgt[k] = gr.tgt[gr.parent[k]]
-
-
-@ti.kernel
 def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: ti.i32,
                root: ti.i32, kappa: float, max_turn: float):
     """One consensus step for the UAVs of every subgroup, which also refreshes the
     subgroups' S and MMu from the new yaws (ready for the next step).
 
-    Sequential: target = tgt of the subgroup (pushed down by :func:`target_down`).
+    Sequential: target = tgt of the subgroup (pushed down by a TARGET sweep, kernels/levels.py).
     Concurrent: target = mu of the root (the mean of means).
     psi <- wrap(psi + clip(kappa * wrap(target - psi), +-max_turn)); max_turn <= 0: no limit.
     max_yaw_dev = max |wrap(target - psi)| before the update (the agreement test).

@@ -73,6 +73,7 @@ class GraphFields:
         self.mu = ti.field(float, cap)       # consensus target of this group [rad]
         self.tgt = ti.field(float, cap)      # target of the active layer, pushed down [rad]
         self.level = ti.field(ti.i32, cap)   # level m of the node
+        self.level_off = ti.field(ti.i32, MAX_LEVELS + 2)   # level m: level_off[m]:level_off[m+1]
 
 
 class GridFields:

@@ -68,16 +68,6 @@ def centroids_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
 
 
 @ti.kernel
-def centroids_upper(gr: ti.template(), lo: ti.i32, hi: ti.i32):
-    """Centroid of level-m nodes ``lo:hi`` from their (already computed) children."""
-    for k in range(lo, hi):
-        acc = ti.Vector([0.0, 0.0])
-        for c in range(gr.clo[k], gr.chi[k]):
-            acc += gr.size[c] * gr.X[c]
-        gr.X[k] = acc / gr.size[k]
-
-
-@ti.kernel
 def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, dmin: float):
     """Layer-m force (m >= 2) on every child of the groups ``lo:hi``, into ``gr.F``."""
     for k in range(lo, hi):
@@ -103,16 +93,6 @@ def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, d
                     fa += f
                     gr.F[b] -= f
                 gr.F[a] += fa
-
-
-@ti.kernel
-def push_down(gr: ti.template(), lo: ti.i32, hi: ti.i32, top: ti.i32):
-    """Facc = F + Facc(parent) for level nodes ``lo:hi``; ``top``=1 at level L-1."""
-    for k in range(lo, hi):
-        acc = gr.F[k]
-        if top == 0:
-            acc += gr.Facc[gr.parent[k]]
-        gr.Facc[k] = acc
 
 
 @ti.func
@@ -157,6 +137,19 @@ def avoid_term(xi, xj, diff, d2, i: ti.i32, j: ti.i32, slo: ti.i32, shi: ti.i32,
                 if j > i and not both_frozen:
                     w += -eta * r0 * ti.log(dc / r0)
     return fo, w, dmn, near
+
+
+@ti.func
+def sibling_metrics(xa, xb, r0sq: float, safety: float, ma, mb, qa):
+    """Metric terms of a sibling pair a < b: both minimum distances, a's near misses."""
+    d2 = (xb - xa).norm_sqr()
+    if d2 < r0sq:
+        dist = ti.sqrt(d2)
+        ma = ti.min(ma, dist)
+        mb = ti.min(mb, dist)
+        if dist < safety:
+            qa += 1
+    return ma, mb, qa
 
 
 @ti.func
@@ -246,20 +239,29 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                         elo, ehi = segment(gd, gm, c0, c1, cy, q)
                         for e in range(elo, ehi):
                             j = gd.sorted[e]
-                            xj = sw.x[j]
-                            if in_cell(gm, inv, xj, c0[0] + q, cy) == 1:
+                            if j < lo or j >= hi:        # siblings: below, from registers
+                                xj = sw.x[j]
                                 d0 = xj - x0
                                 d1 = xj - x1
                                 d2 = xj - x2
-                                fo0, w0, m0, q0 = avoid_term(
-                                    x0, xj, d0, d0.norm_sqr(), lo, j, lo, hi, n_active, r0sq,
-                                    eta, r0, dmin, safety, fo0, w0, m0, q0, with_metrics)
-                                fo1, w1, m1, q1 = avoid_term(
-                                    x1, xj, d1, d1.norm_sqr(), lo + 1, j, lo, hi, n_active, r0sq,
-                                    eta, r0, dmin, safety, fo1, w1, m1, q1, with_metrics)
-                                fo2, w2, m2, q2 = avoid_term(
-                                    x2, xj, d2, d2.norm_sqr(), lo + 2, j, lo, hi, n_active, r0sq,
-                                    eta, r0, dmin, safety, fo2, w2, m2, q2, with_metrics)
+                                s0 = d0.norm_sqr()
+                                s1 = d1.norm_sqr()
+                                s2 = d2.norm_sqr()
+                                if (ti.min(s0, ti.min(s1, s2)) < r0sq
+                                        and in_cell(gm, inv, xj, c0[0] + q, cy) == 1):
+                                    fo0, w0, m0, q0 = avoid_term(
+                                        x0, xj, d0, s0, lo, j, lo, hi, n_active, r0sq,
+                                        eta, r0, dmin, safety, fo0, w0, m0, q0, with_metrics)
+                                    fo1, w1, m1, q1 = avoid_term(
+                                        x1, xj, d1, s1, lo + 1, j, lo, hi, n_active, r0sq,
+                                        eta, r0, dmin, safety, fo1, w1, m1, q1, with_metrics)
+                                    fo2, w2, m2, q2 = avoid_term(
+                                        x2, xj, d2, s2, lo + 2, j, lo, hi, n_active, r0sq,
+                                        eta, r0, dmin, safety, fo2, w2, m2, q2, with_metrics)
+                if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
+                    m0, m1, q0 = sibling_metrics(x0, x1, r0sq, safety, m0, m1, q0)
+                    m0, m2, q0 = sibling_metrics(x0, x2, r0sq, safety, m0, m2, q0)
+                    m1, m2, q1 = sibling_metrics(x1, x2, r0sq, safety, m1, m2, q1)
                 finish_uav(sw, od, lo, (f01 + f02) + fup, fo0, w0, m0, q0, n_discs, eta, r0,
                            dmin, with_metrics)
                 finish_uav(sw, od, lo + 1, (f12 - f01) + fup, fo1, w1, m1, q1, n_discs, eta,

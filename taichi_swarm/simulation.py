@@ -110,6 +110,11 @@ class Simulation:
             if m < L:
                 parent[sl] = off[m + 1] + topo.parent(m + 1)
         g = self.fields.graph
+        lo = np.zeros(g.level_off.shape[0], np.int32)
+        lo[: L + 2] = off
+        lo[L + 2:] = off[-1]
+        g.level_off.from_numpy(lo)
+        self._sizes = sizes            # nodes per level (index 0: UAVs)
         g.clo.from_numpy(clo)
         g.chi.from_numpy(chi)
         g.parent.from_numpy(parent)
@@ -190,6 +195,7 @@ class Simulation:
         """Formation force of the current state into the force buffer."""
         from taichi_swarm.kernels import forces as K
         from taichi_swarm.kernels import grid as G
+        from taichi_swarm.kernels import levels as S
 
         sw, gr, gd = self.fields.swarm, self.fields.graph, self.fields.grid
         m = self.cfg.model
@@ -199,11 +205,10 @@ class Simulation:
         if L >= 1:
             K.centroids_level1(sw, gr, n_sub)
             if L >= 2:
-                for lev in range(2, L):
-                    K.centroids_upper(gr, off[lev], off[lev + 1])
+                if L >= 3:                       # levels 2..L-1
+                    S.sweep_up(gr, S.CENTROID, 2, L, self._n_par(2, L), 0, 0)
                 K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, dmin)
-                for lev in range(L - 1, 0, -1):
-                    K.push_down(gr, off[lev], off[lev + 1], 1 if lev == L - 1 else 0)
+                S.sweep_down(gr, S.PUSH, 1, L, self._n_par(1, L), L - 1, 0)
         G.grid_build(sw, gd, self.n, m.r0)
         K.formation_forces(sw, gr, gd, self.fields.obstacles, n_sub, self.n_active, self.n, L,
                            self.n_discs, m.zeta, m.eta, m.r0, dmin, self.cfg.safety, with_metrics)
@@ -213,6 +218,11 @@ class Simulation:
             mp = self.fields.metrics
             KM.layer_metrics(sw, gr, mp, self.n_node_blocks, m.zeta, dmin)
             KM.err_hist_reduce(mp, L)
+
+    def _n_par(self, lev_lo: int, lev_hi: int) -> int:
+        from taichi_swarm.kernels.levels import n_parallel
+
+        return n_parallel(self._sizes[lev_lo: lev_hi])
 
     def integrate(self, v_cruise: float = 0.0) -> None:
         """Advance x, v by one step using the last computed forces."""
@@ -228,6 +238,7 @@ class Simulation:
         Returns the largest |yaw - target| before the update [rad].
         """
         from taichi_swarm.kernels import consensus as C
+        from taichi_swarm.kernels import levels as S
 
         if self.L == 0:
             return 0.0
@@ -240,12 +251,12 @@ class Simulation:
         top = L if concurrent else layer
         if not self._yaw_sums_valid:
             C.yaw_sums_level1(sw, gr, off[2])
-        for lev in range(2, top + 1):
-            C.yaw_sums_upper(gr, off[lev], off[lev + 1], concurrent, 1 if lev == top else 0)
+        if top >= 2:
+            S.sweep_up(gr, S.YAW_SUM_MM if concurrent else S.YAW_SUM, 2, top + 1,
+                       self._n_par(2, top + 1), top, 0)
         if not concurrent:
-            for lev in range(layer, 0, -1):
-                C.target_down(gr, off[lev], off[lev + 1], 1 if lev == layer else 0,
-                              1 if layer == 1 else 0)
+            S.sweep_down(gr, S.TARGET, 1, layer + 1, self._n_par(1, layer + 1), layer,
+                         1 if layer == 1 else 0)
         max_turn = math.radians(c.omega_max_deg) * self.cfg.model.dt
         C.yaw_update(sw, gr, off[2], 1 if concurrent else 0, off[L], c.kappa, max_turn)
         self._yaw_sums_valid = True         # the update refreshed the level-1 sums

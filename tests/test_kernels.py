@@ -262,3 +262,27 @@ def test_fast_trig_matches_numpy(backend):
     assert np.abs(at - want).max() < 3e-7
     assert at[1] == np.float32(np.pi) and at[4] == 0.0     # the (-pi, pi] convention
     assert np.all((at > -np.pi - 1e-6) & (at <= np.float32(np.pi)))
+
+
+@pytest.mark.parametrize("n_frozen", [0, 7])
+def test_min_distance_and_near_misses_match_brute_force(backend, n_frozen):
+    # every pair counts (siblings too), each once; pairs of two frozen UAVs do not
+    n = 120
+    x = scatter(n, 9.0, 21)
+    frozen = np.zeros(n, bool)
+    frozen[np.random.default_rng(2).choice(n, n_frozen, replace=False)] = True
+    cfg = small_config(n=n, output__safety_distance=0.8)
+    sim = Simulation(cfg, InitialState(x, np.zeros((n, 2)), np.zeros(n)), frozen=frozen)
+    try:
+        sim.compute_forces(with_metrics=True)
+        row = sim.metrics()
+        xs = sim.state().x
+        d = np.linalg.norm(xs[:, None] - xs[None], axis=2)
+        iu = np.triu_indices(n, 1)
+        keep = ~(frozen[iu[0]] & frozen[iu[1]])
+        dp = d[iu][keep]
+        r0 = cfg.model.r0
+        assert row["min_dist"] == pytest.approx(min(dp.min(), r0), rel=1e-5)
+        assert row["near_miss"] == int((dp < 0.8).sum()) > 0
+    finally:
+        sim.release()

@@ -1,0 +1,113 @@
+"""Level sweeps: one launch runs a per-node operation over many levels in order.
+
+A pass over the layer graph (centroids and yaw sums upwards, accumulated
+forces and targets downwards) must finish level m before level m +- 1 starts.
+One kernel per level would cost a launch per level (about 50 us each on the
+CPU, most of a step at n = 10^4). A sweep runs the large levels as
+consecutive parallel loops of one kernel (unrolled for up to ``PAR_LEVELS``
+levels) and all small ones in one serial loop: Taichi's CPU backend runs a
+loop of fewer than ~1024 iterations on one thread anyway.
+"""
+
+import taichi as ti
+
+from .consensus import unit
+from .fastmath import atan2_f
+
+PAR_LEVELS = 8
+PAR_MIN = 2048          # nodes a level needs for a parallel loop of its own
+
+CENTROID, PUSH, YAW_SUM, YAW_SUM_MM, TARGET = range(5)
+
+
+def n_parallel(level_sizes: list[int]) -> int:
+    """How many of the given (consecutive, bottom-up) levels get a parallel loop."""
+    k = 0
+    while k < min(PAR_LEVELS, len(level_sizes)) and level_sizes[k] >= PAR_MIN:
+        k += 1
+    return k
+
+
+@ti.func
+def level_bounds(gr: ti.template(), lev: ti.i32, on: ti.i32):
+    """Nodes ``lo:hi`` of level lev; empty unless ``on``."""
+    lo = 0
+    hi = 0
+    if on == 1:
+        lo = gr.level_off[lev]
+        hi = gr.level_off[lev + 1]
+    return lo, hi
+
+
+@ti.func
+def node_op(gr: ti.template(), op: ti.template(), k: ti.i32, lev: ti.i32, a0: ti.i32,
+            a1: ti.i32):
+    """One node's part of a pass (see :func:`sweep_up`, :func:`sweep_down`)."""
+    if ti.static(op == CENTROID):              # centroid from the children's
+        acc = ti.Vector([0.0, 0.0])
+        for c in range(gr.clo[k], gr.chi[k]):
+            acc += gr.size[c] * gr.X[c]
+        gr.X[k] = acc / gr.size[k]
+    elif ti.static(op == PUSH):                # Facc = F + Facc(parent); a0 = top level
+        acc = gr.F[k]
+        if lev < a0:
+            acc += gr.Facc[gr.parent[k]]
+        gr.Facc[k] = acc
+    elif ti.static(op == YAW_SUM):             # S; at level a0 also the group's target mu
+        S = ti.Vector([0.0, 0.0])
+        acc = ti.Vector([0.0, 0.0])
+        for c in range(gr.clo[k], gr.chi[k]):
+            Sc = gr.S[c]
+            S += Sc
+            acc += unit(Sc)
+        gr.S[k] = S
+        if lev == a0:
+            gr.mu[k] = atan2_f(acc[0], acc[1])
+    elif ti.static(op == YAW_SUM_MM):          # mean of means; at level a0 its angle
+        acc = ti.Vector([0.0, 0.0])
+        for c in range(gr.clo[k], gr.chi[k]):
+            acc += gr.MMu[c]
+        gr.MMu[k] = unit(acc)
+        if lev == a0:
+            gr.mu[k] = atan2_f(acc[0], acc[1])
+    elif ti.static(op == TARGET):              # tgt: own mu at level a0, else the parent's
+        if lev == a0:
+            if a1 == 1:                        # active layer 1: the subgroup's own mean
+                S = gr.S[k]
+                gr.tgt[k] = atan2_f(S[0], S[1])
+            else:
+                gr.tgt[k] = gr.mu[k]
+        else:
+            gr.tgt[k] = gr.tgt[gr.parent[k]]
+
+
+@ti.kernel
+def sweep_up(gr: ti.template(), op: ti.template(), lev_lo: ti.i32, lev_hi: ti.i32,
+             n_par: ti.i32, a0: ti.i32, a1: ti.i32):
+    """``op`` on levels lev_lo, ..., lev_hi - 1 in this order; the first ``n_par``
+    levels in parallel, the rest serially."""
+    for s in ti.static(range(PAR_LEVELS)):
+        lo, hi = level_bounds(gr, lev_lo + s, 1 if s < n_par else 0)
+        for k in range(lo, hi):
+            node_op(gr, op, k, lev_lo + s, a0, a1)
+    ti.loop_config(serialize=True)
+    for lev in range(lev_lo + n_par, lev_hi):
+        for k in range(gr.level_off[lev], gr.level_off[lev + 1]):
+            node_op(gr, op, k, lev, a0, a1)
+
+
+@ti.kernel
+def sweep_down(gr: ti.template(), op: ti.template(), lev_lo: ti.i32, lev_hi: ti.i32,
+               n_par: ti.i32, a0: ti.i32, a1: ti.i32):
+    """``op`` on levels lev_hi - 1, ..., lev_lo in this order; the bottom ``n_par``
+    levels in parallel, the others (first) serially."""
+    ti.loop_config(serialize=True)
+    for t in range(lev_hi - 1 - (lev_lo + n_par) + 1):
+        lev = lev_hi - 1 - t
+        for k in range(gr.level_off[lev], gr.level_off[lev + 1]):
+            node_op(gr, op, k, lev, a0, a1)
+    for s in ti.static(range(PAR_LEVELS)):
+        lev = lev_lo + n_par - 1 - s
+        lo, hi = level_bounds(gr, lev, 1 if s < n_par else 0)
+        for k in range(lo, hi):
+            node_op(gr, op, k, lev, a0, a1)
