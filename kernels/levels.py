@@ -14,7 +14,7 @@ import taichi as ti
 from .consensus import unit
 from .fastmath import atan2_f
 
-PAR_LEVELS = 8
+PAR_LEVELS = 5
 PAR_MIN = 2048          # nodes a level needs for a parallel loop of its own
 
 CENTROID, PUSH, YAW_SUM, YAW_SUM_MM, TARGET = range(5)
