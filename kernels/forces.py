@@ -118,9 +118,14 @@ def disc_repulsion(p, od: ti.template(), n_discs: ti.i32, eta: float, r0: float,
 @ti.func
 def avoid_term(xi, xj, diff, d2, i: ti.i32, j: ti.i32, slo: ti.i32, shi: ti.i32,
                n_active: ti.i32, r0sq: float, eta: float, r0: float, dmin: float, safety: float,
-               fo, w, dmn, near, with_metrics: ti.template()):
+               fx: float, wx: float, fo, w, dmn, near, with_metrics: ti.template()):
     """Add candidate j (``diff`` = x_j - x_i, ``d2`` = |diff|^2) to UAV i's collision
-    avoidance (non-siblings: j outside ``slo:shi``) and metric terms; returns them."""
+    avoidance (non-siblings: j outside ``slo:shi``) and metric terms; returns them.
+
+    The force ``fo`` and the energy ``w`` are summed in 64-bit fixed point (units
+    1/fx and 1/wx): integer sums do not depend on the order in which the grid
+    hands over the candidates, so the result is the same for any thread count.
+    """
     if d2 < r0sq and j != i:
         dist = ti.sqrt(d2)
         both_frozen = i >= n_active and j >= n_active
@@ -132,11 +137,17 @@ def avoid_term(xi, xj, diff, d2, i: ti.i32, j: ti.i32, slo: ti.i32, shi: ti.i32,
         if j < slo or j >= shi:
             u = pair_dir(diff, dist, i, j)
             dc = ti.max(dist, dmin)
-            fo -= eta * r0 / dc * u
+            fo -= ti.cast((eta * r0 / dc * fx) * u, ti.i64)
             if ti.static(with_metrics):
                 if j > i and not both_frozen:
-                    w += -eta * r0 * ti.log(dc / r0)
+                    w += ti.cast(-eta * r0 * ti.log(dc / r0) * wx, ti.i64)
     return fo, w, dmn, near
+
+
+@ti.func
+def fixed_zero():
+    """Zero force and energy accumulators of :func:`avoid_term`."""
+    return ti.Vector([0, 0], ti.i64), ti.cast(0, ti.i64)
 
 
 @ti.func
@@ -155,13 +166,13 @@ def sibling_metrics(xa, xb, r0sq: float, safety: float, ma, mb, qa):
 @ti.func
 def avoid_uav(sw: ti.template(), gd: ti.template(), gm, inv, i: ti.i32, slo: ti.i32, shi: ti.i32,
               n_active: ti.i32, eta: float, r0: float, dmin: float, safety: float,
-              with_metrics: ti.template()):
+              fx: float, wx: float, with_metrics: ti.template()):
     """Collision avoidance on UAV i from every non-sibling within r0, through the grid
-    cells its r0-disc touches: (force, pair energy of pairs j > i, min distance, near misses)."""
+    cells its r0-disc touches: (force, pair energy of pairs j > i, both in fixed
+    point, min distance, near misses)."""
     xi = sw.x[i]
     c0, c1 = reach(gm, inv, xi, r0)
-    fo = ti.Vector([0.0, 0.0])
-    w = 0.0
+    fo, w = fixed_zero()
     dmn = r0
     near = 0
     r0sq = r0 * r0
@@ -174,29 +185,48 @@ def avoid_uav(sw: ti.template(), gd: ti.template(), gm, inv, i: ti.i32, slo: ti.
                 if in_cell(gm, inv, xj, c0[0] + q, cy) == 1:
                     diff = xj - xi
                     fo, w, dmn, near = avoid_term(xi, xj, diff, diff.norm_sqr(), i, j, slo, shi,
-                                                  n_active, r0sq, eta, r0, dmin, safety,
+                                                  n_active, r0sq, eta, r0, dmin, safety, fx, wx,
                                                   fo, w, dmn, near, with_metrics)
     return fo, w, dmn, near
 
 
 @ti.func
 def finish_uav(sw: ti.template(), od: ti.template(), i: ti.i32, f_layer, fo, w, dmn, near,
-               n_discs: ti.i32, eta: float, r0: float, dmin: float, with_metrics: ti.template()):
-    """f = collision + discs + layer forces into sw.f[i] (and the metric terms)."""
+               n_discs: ti.i32, eta: float, r0: float, dmin: float, fx: float, wx: float,
+               with_metrics: ti.template()):
+    """f = collision (fixed point fo) + discs + layer forces into sw.f[i] (and the
+    metric terms)."""
     fd, wd = disc_repulsion(sw.x[i], od, n_discs, eta, r0, dmin)
-    sw.f[i] = fo + fd + f_layer
+    sw.f[i] = ti.cast(fo, float) * (1.0 / fx) + fd + f_layer
     if ti.static(with_metrics):
         sw.ke[i] = 0.5 * sw.v[i].norm_sqr()
-        sw.w_obs[i] = w + wd
+        sw.w_obs[i] = ti.cast(w, float) * (1.0 / wx) + wd
         sw.dmin[i] = dmn
         sw.near[i] = near
+
+
+MAX_TERMS_LOG2 = 20     # fixed point sums stay exact for up to 2^20 neighbours within r0
+
+
+def fixed_point_scales(eta: float, r0: float, dmin: float) -> tuple[float, float]:
+    """Units (fx, wx) of the fixed-point collision sums: powers of two such that
+    2^20 terms of the largest size (eta r0 / dmin for a force, eta r0 ln(r0 / dmin)
+    for an energy) fit in 62 bits. With the defaults the force resolution is
+    2^-29 m/s^2, far below float32 rounding of the forces that matter."""
+    import math
+
+    def scale(biggest: float) -> float:
+        return 2.0 ** min(32, math.floor(62 - MAX_TERMS_LOG2 - math.log2(max(biggest, 1e-30))))
+
+    return scale(eta * r0 / dmin), scale(eta * r0 * max(math.log(r0 / dmin), 1.0))
 
 
 @ti.kernel
 def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                      od: ti.template(), n_sub: ti.i32, n_active: ti.i32, n: ti.i32,
                      n_layers: ti.i32, n_discs: ti.i32, zeta: float, eta: float, r0: float,
-                     dmin: float, safety: float, with_metrics: ti.template()):
+                     dmin: float, safety: float, fx: float, wx: float,
+                     with_metrics: ti.template()):
     """Formation force per UAV (no damping) into ``sw.f``.
 
     One thread per subgroup: the layer-1 forces among its UAVs, the layer
@@ -209,6 +239,8 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     With metrics: per-UAV kinetic energy, obstacle energy (each pair once),
     minimum distance to any UAV within r0 (r0 if none) and near-miss count
     (pairs once); pairs of two frozen UAVs (constant) are left out of the metrics.
+    Collision forces and energies are summed in fixed point (see :func:`avoid_term`;
+    ``fx``, ``wx``: :func:`fixed_point_scales`).
     """
     r0sq = r0 * r0
     for k in range(n_sub):
@@ -228,10 +260,9 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                 f01, _, _ = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
                 f02, _, _ = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
                 f12, _, _ = layer_pair(x1, x2, lo + 1, lo + 2, r, zeta, dmin)
-                fo0 = ti.Vector([0.0, 0.0])
-                fo1 = ti.Vector([0.0, 0.0])
-                fo2 = ti.Vector([0.0, 0.0])
-                w0, w1, w2 = 0.0, 0.0, 0.0
+                fo0, w0 = fixed_zero()
+                fo1, w1 = fixed_zero()
+                fo2, w2 = fixed_zero()
                 m0, m1, m2 = r0, r0, r0
                 q0, q1, q2 = 0, 0, 0
                 for cy in range(c0[1], c1[1] + 1):
@@ -251,23 +282,26 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                                         and in_cell(gm, inv, xj, c0[0] + q, cy) == 1):
                                     fo0, w0, m0, q0 = avoid_term(
                                         x0, xj, d0, s0, lo, j, lo, hi, n_active, r0sq,
-                                        eta, r0, dmin, safety, fo0, w0, m0, q0, with_metrics)
+                                        eta, r0, dmin, safety, fx, wx, fo0, w0, m0, q0,
+                                        with_metrics)
                                     fo1, w1, m1, q1 = avoid_term(
                                         x1, xj, d1, s1, lo + 1, j, lo, hi, n_active, r0sq,
-                                        eta, r0, dmin, safety, fo1, w1, m1, q1, with_metrics)
+                                        eta, r0, dmin, safety, fx, wx, fo1, w1, m1, q1,
+                                        with_metrics)
                                     fo2, w2, m2, q2 = avoid_term(
                                         x2, xj, d2, s2, lo + 2, j, lo, hi, n_active, r0sq,
-                                        eta, r0, dmin, safety, fo2, w2, m2, q2, with_metrics)
+                                        eta, r0, dmin, safety, fx, wx, fo2, w2, m2, q2,
+                                        with_metrics)
                 if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
                     m0, m1, q0 = sibling_metrics(x0, x1, r0sq, safety, m0, m1, q0)
                     m0, m2, q0 = sibling_metrics(x0, x2, r0sq, safety, m0, m2, q0)
                     m1, m2, q1 = sibling_metrics(x1, x2, r0sq, safety, m1, m2, q1)
                 finish_uav(sw, od, lo, (f01 + f02) + fup, fo0, w0, m0, q0, n_discs, eta, r0,
-                           dmin, with_metrics)
+                           dmin, fx, wx, with_metrics)
                 finish_uav(sw, od, lo + 1, (f12 - f01) + fup, fo1, w1, m1, q1, n_discs, eta,
-                           r0, dmin, with_metrics)
+                           r0, dmin, fx, wx, with_metrics)
                 finish_uav(sw, od, lo + 2, (-f02 - f12) + fup, fo2, w2, m2, q2, n_discs, eta,
-                           r0, dmin, with_metrics)
+                           r0, dmin, fx, wx, with_metrics)
         if done == 0:
             for i in range(lo, hi):          # layer-1 forces, each pair once, into sw.f
                 sw.f[i] = ti.Vector([0.0, 0.0])
@@ -281,16 +315,16 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                 sw.f[a] += fa
             for i in range(lo, hi):
                 fo, w, dmn, near = avoid_uav(sw, gd, gm, inv, i, lo, hi, n_active, eta, r0, dmin,
-                                             safety, with_metrics)
+                                             safety, fx, wx, with_metrics)
                 finish_uav(sw, od, i, sw.f[i] + fup, fo, w, dmn, near, n_discs, eta, r0, dmin,
-                           with_metrics)
+                           fx, wx, with_metrics)
     first = n_active if n_sub > 0 else 0
     for i in range(first, n):
         gm, inv = grid_view(gd)
         fo, w, dmn, near = avoid_uav(sw, gd, gm, inv, i, 0, 0, n_active, eta, r0, dmin, safety,
-                                     with_metrics)
+                                     fx, wx, with_metrics)
         finish_uav(sw, od, i, ti.Vector([0.0, 0.0]), fo, w, dmn, near, n_discs, eta, r0, dmin,
-                   with_metrics)
+                   fx, wx, with_metrics)
 
 
 @ti.kernel

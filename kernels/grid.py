@@ -7,8 +7,10 @@ swarm; a query visits only the cells its disc touches, at most 3 x 3, and in a
 dense grid each row of them is one contiguous range); when that would make
 cells too coarse (a far outlier, a huge area) cells of the minimum side are
 hashed into ``T`` buckets and a query keeps only members of the wanted cell.
-Memory is O(T) either way. Members of a bucket are sorted by slot, so every
-gather over neighbours runs in the same order for any thread count.
+Memory is O(T) either way. The order of the members within a bucket depends
+on thread timing (the count uses atomics); gathers over neighbours therefore
+only use order-free reductions (integer and fixed-point sums, min, max), so
+their results are the same for any thread count.
 """
 
 import taichi as ti
@@ -111,7 +113,7 @@ def in_cell(gm, inv, p, cx: ti.i32, cy: ti.i32) -> ti.i32:
 @ti.kernel
 def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float):
     """Sort UAV slots 0..n-1 into cells; afterwards bucket b holds
-    ``sorted[start[b]:start[b+1]]`` in increasing slot order.
+    ``sorted[start[b]:start[b+1]]`` (in no particular order).
 
     The cell side is ``max(min_cell, sqrt(box area / T))`` for a dense grid
     over the swarm's bounding box; if that would exceed ``MAX_COARSEN *
@@ -185,15 +187,6 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
             acc += gd.count[b * B + j]
     for i in range(n):
         gd.sorted[gd.start[gd.key[i]] + gd.slot[i]] = i
-    for c in range(T):
-        lo, hi = gd.start[c], gd.start[c + 1]
-        for a in range(lo + 1, hi):
-            val = gd.sorted[a]
-            j = a - 1
-            while j >= lo and gd.sorted[j] > val:
-                gd.sorted[j + 1] = gd.sorted[j]
-                j -= 1
-            gd.sorted[j + 1] = val
 
 
 @ti.kernel

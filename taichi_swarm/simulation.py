@@ -210,8 +210,10 @@ class Simulation:
                 K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, dmin)
                 S.sweep_down(gr, S.PUSH, 1, L, self._n_par(1, L), L - 1, 0)
         G.grid_build(sw, gd, self.n, m.r0)
+        fx, wx = K.fixed_point_scales(m.eta, m.r0, dmin)
         K.formation_forces(sw, gr, gd, self.fields.obstacles, n_sub, self.n_active, self.n, L,
-                           self.n_discs, m.zeta, m.eta, m.r0, dmin, self.cfg.safety, with_metrics)
+                           self.n_discs, m.zeta, m.eta, m.r0, dmin, self.cfg.safety, fx, wx,
+                           with_metrics)
         if with_metrics and L >= 1:
             from taichi_swarm.kernels import metrics as KM
 

@@ -286,3 +286,38 @@ def test_min_distance_and_near_misses_match_brute_force(backend, n_frozen):
         assert row["near_miss"] == int((dp < 0.8).sum()) > 0
     finally:
         sim.release()
+
+
+def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
+    # the grid's count uses atomics, so members of a cell come in any order: the
+    # gathers must give the same bits whatever that order is
+    from taichi_swarm.kernels import forces as K
+
+    n = 400
+    x = scatter(n, 12.0, 8)                       # dense: many candidates per cell
+    v = np.random.default_rng(1).normal(0, 1, (n, 2))
+    sim = Simulation(small_config(n=n), InitialState(x, v, np.zeros(n)))
+    try:
+        sim.compute_forces(with_metrics=True)
+        f_a = sim.fields.swarm.f.to_numpy()
+        w_a = sim.fields.swarm.w_obs.to_numpy()
+        gd = sim.fields.grid
+        start, srt = gd.start.to_numpy(), gd.sorted.to_numpy()
+        rng = np.random.default_rng(5)
+        moved = 0
+        for c in np.nonzero(np.diff(start) >= 2)[0]:
+            lo, hi = start[c], start[c + 1]
+            perm = srt[lo:hi][::-1] if rng.random() < 0.5 else rng.permutation(srt[lo:hi])
+            moved += int(np.any(perm != srt[lo:hi]))
+            srt[lo:hi] = perm
+        assert moved > 10
+        gd.sorted.from_numpy(srt)
+        m, L = sim.cfg.model, sim.L
+        fx, wx = K.fixed_point_scales(m.eta, m.r0, m.d_clamp)
+        K.formation_forces(sim.fields.swarm, sim.fields.graph, gd, sim.fields.obstacles,
+                           sim.level_off[2], sim.n_active, n, L, sim.n_discs, m.zeta, m.eta,
+                           m.r0, m.d_clamp, sim.cfg.safety, fx, wx, True)
+        np.testing.assert_array_equal(sim.fields.swarm.f.to_numpy(), f_a)
+        np.testing.assert_array_equal(sim.fields.swarm.w_obs.to_numpy(), w_a)
+    finally:
+        sim.release()
