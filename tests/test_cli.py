@@ -188,3 +188,21 @@ def test_plot_writes_figures(tmp_path):
         img = mpimg.imread(out / name)
         assert img.shape[0] > 200 and img.shape[1] > 200
         assert img[..., :3].std() > 0.02             # not a blank canvas
+
+
+def test_float64_run_agrees_with_float32(tmp_path):
+    # the float64 path (library trig, float64 fixed-point inputs) against the default
+    runs = {}
+    for prec in ("f32", "f64"):
+        out = tmp_path / prec
+        p = cli("run", PAPER, "--out", out, "--set", f'precision="{prec}"',
+                "--set", "formation.max_steps=300", "--set", "consensus.max_steps=200",
+                "--set", "migration.enabled=false", "--quiet")
+        assert p.returncode == 0, p.stderr
+        runs[prec] = np.genfromtxt(out / "metrics.csv", delimiter=",", names=True,
+                                   dtype=None, encoding="utf-8")
+    a, b = runs["f32"], runs["f64"]
+    assert a.shape == b.shape
+    for col in ("err_max_l1", "err_max_l2", "err_max_l3", "energy", "yaw_spread_deg"):
+        np.testing.assert_allclose(b[col], a[col], rtol=2e-3, atol=2e-3)
+    assert b["yaw_spread_deg"][-1] < 3.0 < b["yaw_spread_deg"][0]
