@@ -211,8 +211,12 @@ MAX_TERMS_LOG2 = 20     # fixed point sums stay exact for up to 2^20 neighbours 
 def fixed_point_scales(eta: float, r0: float, dmin: float) -> tuple[float, float]:
     """Units (fx, wx) of the fixed-point collision sums: powers of two such that
     2^20 terms of the largest size (eta r0 / dmin for a force, eta r0 ln(r0 / dmin)
-    for an energy) fit in 62 bits. With the defaults the force resolution is
-    2^-29 m/s^2, far below float32 rounding of the forces that matter."""
+    for an energy) fit in 62 bits.
+
+    Every collision term is at least eta (at distance r0), and the config keeps
+    dmin >= 1e-6 r0, so a term's resolution 1/fx is at most 2^-22 of the smallest
+    term (float32 rounding); with the defaults it is 2^-29 m/s^2.
+    """
     import math
 
     def scale(biggest: float) -> float:

@@ -50,7 +50,7 @@ class ModelConfig:
     dt: float = 0.02
     """time step [s]"""
     d_min: float = 0.0
-    """distance clamp in forces [m]; 0 means 1e-3 * r[0]"""
+    """distance clamp in forces [m], at least 1e-6 * r[0]; 0 means 1e-3 * r[0]"""
     a_max: float = 0.0
     """acceleration limit [m/s^2]; 0 = off"""
     v_max: float = 0.0
@@ -68,7 +68,9 @@ class ModelConfig:
             val = getattr(self, name)
             _check(val >= 0 and math.isfinite(val), f"model.{name}", ">= 0 (0 = default/off)", val)
         if self.d_min:
-            _check(self.d_min < self.r[0], "model.d_min", f"< r[0] = {self.r[0]}", self.d_min)
+            _check(1e-6 * self.r[0] <= self.d_min < self.r[0], "model.d_min",
+                   f"in [1e-6 r[0], r[0]) = [{1e-6 * self.r[0]:g}, {self.r[0]:g}) (0: default)",
+                   self.d_min)
 
     @property
     def r0(self) -> float:

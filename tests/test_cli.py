@@ -74,6 +74,7 @@ BAD = [
     (["--set", "consensus.schedule=\"random\""], "consensus.schedule"),
     (["--init", "/nonexistent/state.npz"], "init"),
     (["--set", "formation.tol=0"], "formation.tol"),
+    (["--set", "model.d_min=1e-9"], "model.d_min"),
     (["--set", "obstacles.discs=[[1, 2]]"], "obstacles.discs[0]"),
     (["--set", "model=3"], "model"),
     (["--set", "model=3", "--set", "model.k1=3"], "model"),

@@ -155,3 +155,20 @@ def test_deviation_from_the_group_target_never_grows_within_a_layer(backend, see
         assert seen == {1, 2, 3}
     finally:
         sim.release()
+
+
+@pytest.mark.parametrize("layer", [0, 1, 3, 6])
+def test_yaw_step_matches_reference_on_a_large_graph(backend, layer):
+    # levels of >= 2048 nodes: the sweeps' parallel loops, then their serial tail
+    n = 30000
+    sim = make(n, 2, consensus__kappa=0.3, consensus__omega_max_deg=200.0)
+    try:
+        assert sim._n_par(1, sim.L) >= 2 and layer <= sim.L
+        psi = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
+        want, want_dev = ref.yaw_step(sim.topology, psi, layer, 0.3, math.radians(4))
+        dev = sim.yaw_step(layer)
+        got = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
+        assert np.abs(M.wrap_angle(got - want)).max() < 2e-5
+        assert dev == pytest.approx(want_dev, abs=2e-5)
+    finally:
+        sim.release()

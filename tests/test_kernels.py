@@ -321,3 +321,42 @@ def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
         np.testing.assert_array_equal(sim.fields.swarm.w_obs.to_numpy(), w_a)
     finally:
         sim.release()
+
+
+def test_large_graph_forces_and_energy_match_numpy(backend):
+    # enough UAVs that the level sweeps run their parallel loops (levels of >= 2048 nodes)
+    from taichi_swarm.kernels.levels import PAR_MIN
+
+    n = 30000
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 77)
+    sim = make_sim(x)
+    try:
+        assert sim._n_par(2, sim.L) >= 1 and sim.level_off[3] - sim.level_off[2] >= PAR_MIN
+        m = sim.cfg.model
+        st = ref.NumpyStepper(sim.topology, sim.r_layer, m.zeta, m.eta, m.r0, m.k1, m.dt, m.d_clamp)
+        xs = slots(sim, sim.fields.swarm.x)
+        sim.compute_forces(with_metrics=True)
+        got = slots(sim, sim.fields.swarm.f)
+        want = st.forces(xs)
+        np.testing.assert_allclose(got, want, rtol=F32_RTOL, atol=F32_RTOL * np.abs(want).max())
+        # the potential, vectorised (ref.energy is brute force): layers, then obstacles
+        from scipy.spatial import cKDTree
+
+        from taichi_swarm import metrics as M
+
+        topo, pot = sim.topology, 0.0
+        cents = M.level_centroids(topo, xs)
+        for lev, p in enumerate(M.sibling_pairs(topo), start=1):
+            size = np.diff(topo.uav_ptr(lev - 1)).astype(float)
+            D = np.maximum(np.linalg.norm(cents[lev - 1][p[:, 1]] - cents[lev - 1][p[:, 0]], axis=1),
+                           m.d_clamp)
+            rm = sim.r_layer[lev - 1]
+            pot += (0.5 * (size[p[:, 0]] + size[p[:, 1]]) * m.zeta * (D * np.log(D / rm) - D + rm)).sum()
+        pr = cKDTree(xs).query_pairs(m.r0, output_type="ndarray")
+        sub = topo.ancestor_of_slots(1)
+        pr = pr[sub[pr[:, 0]] != sub[pr[:, 1]]]
+        d = np.maximum(np.linalg.norm(xs[pr[:, 1]] - xs[pr[:, 0]], axis=1), m.d_clamp)
+        pot += (-m.eta * m.r0 * np.log(d / m.r0)).sum()
+        assert sim.metrics()["potential"] == pytest.approx(pot, rel=2e-5)
+    finally:
+        sim.release()
