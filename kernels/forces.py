@@ -227,10 +227,9 @@ def fixed_point_scales(eta: float, r0: float, dmin: float) -> tuple[float, float
 
 @ti.kernel
 def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
-                     od: ti.template(), n_sub: ti.i32, n_active: ti.i32, n: ti.i32,
-                     n_layers: ti.i32, n_discs: ti.i32, zeta: float, eta: float, r0: float,
-                     dmin: float, safety: float, fx: float, wx: float,
-                     with_metrics: ti.template()):
+                     od: ti.template(), n_sub: ti.i32, n_active: ti.i32, n_layers: ti.i32,
+                     n_discs: ti.i32, zeta: float, eta: float, r0: float, dmin: float,
+                     safety: float, fx: float, wx: float, with_metrics: ti.template()):
     """Formation force per UAV (no damping) into ``sw.f``.
 
     One thread per subgroup: the layer-1 forces among its UAVs, the layer
@@ -239,7 +238,7 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     UAV closer than r0, gathered through the grid. A subgroup of three whose
     members lie close together walks the cells around all three once; others
     walk each member's cells. UAVs in no subgroup (frozen ones, slots n_active..n-1,
-    or every UAV when there is no layer) get collision avoidance and discs only.
+    or every UAV when there is no layer) are left to :func:`loose_uav_forces`.
     With metrics: per-UAV kinetic energy, obstacle energy (each pair once),
     minimum distance to any UAV within r0 (r0 if none) and near-miss count
     (pairs once); pairs of two frozen UAVs (constant) are left out of the metrics.
@@ -322,7 +321,16 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                                              safety, fx, wx, with_metrics)
                 finish_uav(sw, od, i, sw.f[i] + fup, fo, w, dmn, near, n_discs, eta, r0, dmin,
                            fx, wx, with_metrics)
-    first = n_active if n_sub > 0 else 0
+
+
+@ti.kernel
+def loose_uav_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), first: ti.i32,
+                     n_active: ti.i32, n: ti.i32, n_discs: ti.i32, eta: float, r0: float,
+                     dmin: float, safety: float, fx: float, wx: float,
+                     with_metrics: ti.template()):
+    """:func:`formation_forces` for the UAVs ``first:n`` in no subgroup (frozen ones, or
+    all when the graph has no layer): collision avoidance and discs only. Its own
+    kernel, so runs without such UAVs never compile it."""
     for i in range(first, n):
         gm, inv = grid_view(gd)
         fo, w, dmn, near = avoid_uav(sw, gd, gm, inv, i, 0, 0, n_active, eta, r0, dmin, safety,

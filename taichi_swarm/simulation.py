@@ -211,9 +211,13 @@ class Simulation:
                 S.sweep_down(gr, S.PUSH, 1, L, self._n_par(1, L), L - 1, 0)
         G.grid_build(sw, gd, self.n, m.r0)
         fx, wx = K.fixed_point_scales(m.eta, m.r0, dmin)
-        K.formation_forces(sw, gr, gd, self.fields.obstacles, n_sub, self.n_active, self.n, L,
-                           self.n_discs, m.zeta, m.eta, m.r0, dmin, self.cfg.safety, fx, wx,
-                           with_metrics)
+        od, safety = self.fields.obstacles, self.cfg.safety
+        K.formation_forces(sw, gr, gd, od, n_sub, self.n_active, L, self.n_discs, m.zeta, m.eta,
+                           m.r0, dmin, safety, fx, wx, with_metrics)
+        first = self.n_active if n_sub > 0 else 0
+        if first < self.n:
+            K.loose_uav_forces(sw, gd, od, first, self.n_active, self.n, self.n_discs, m.eta,
+                               m.r0, dmin, safety, fx, wx, with_metrics)
         if with_metrics and L >= 1:
             from taichi_swarm.kernels import metrics as KM
 

@@ -315,7 +315,7 @@ def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
         m, L = sim.cfg.model, sim.L
         fx, wx = K.fixed_point_scales(m.eta, m.r0, m.d_clamp)
         K.formation_forces(sim.fields.swarm, sim.fields.graph, gd, sim.fields.obstacles,
-                           sim.level_off[2], sim.n_active, n, L, sim.n_discs, m.zeta, m.eta,
+                           sim.level_off[2], sim.n_active, L, sim.n_discs, m.zeta, m.eta,
                            m.r0, m.d_clamp, sim.cfg.safety, fx, wx, True)
         np.testing.assert_array_equal(sim.fields.swarm.f.to_numpy(), f_a)
         np.testing.assert_array_equal(sim.fields.swarm.w_obs.to_numpy(), w_a)
