@@ -73,7 +73,7 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
         if with_metrics:
             sim.metrics()
         sim.integrate()
-        sim.yaw_step(L)
+        sim.heading_step(L)
 
     t = time.perf_counter()
     step(True)

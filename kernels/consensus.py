@@ -11,7 +11,7 @@ wrapped to (-pi, pi]. In float32, sin/cos and atan2 are polynomials
 
 import taichi as ti
 
-from .fastmath import atan2_f, sincos_f
+from .fastmath import sincos_f
 
 PI = 3.141592653589793
 TWO_PI = 6.283185307179586

@@ -1,8 +1,9 @@
 """Field containers, one per concern, allocated for a capacity ``cap >= n``.
 
-Containers are pooled per capacity: a new simulation of the same capacity
-class reuses the fields of a finished one, so kernels (which compile once
-per set of template fields) are not compiled again.
+Containers are pooled per capacity by a :class:`FieldPool`, which the backend
+object owns (one per ``ti.init``): a new simulation of the same capacity class
+reuses the fields of a finished one, so kernels (which compile once per set of
+template fields) are not compiled again.
 
 Node layout: the level-1..L nodes of the layer graph share flat arrays;
 level m occupies ``level_off[m] : level_off[m+1]`` (``level_off[1] = 0``).
@@ -14,9 +15,7 @@ from __future__ import annotations
 
 import taichi as ti
 
-MAX_LEVELS = 64
-HIST_BINS = 272          # 4 bins per octave from 2^-40 to 2^28 (see kernels/metrics.py)
-from taichi_swarm.config import MAX_DISCS  # noqa: E402  (one limit, checked by the config)
+from .limits import HIST_BINS, MAX_DISCS, MAX_LEVELS  # noqa: F401  (re-exported)
 
 
 def capacity_for(n: int) -> int:
@@ -138,11 +137,23 @@ class FieldSet:
     def __init__(self, cap: int):
         self.cap = cap
         self.swarm = SwarmFields(cap)
-        self.graph = GraphFields(cap)
         self.grid = GridFields(cap)
         self.obstacles = ObstacleFields()
         self.metrics = MetricFields(cap, metric_block(cap))
         self.in_use = False
+        self._extra: dict[str, object] = {}
+
+    def extra(self, name: str, make):
+        """A controller's own container (``make(cap)``), allocated on first use and kept
+        with the set: fields only one controller needs exist only in its runs."""
+        if name not in self._extra:
+            self._extra[name] = make(self.cap)
+        return self._extra[name]
+
+    @property
+    def graph(self) -> "GraphFields":
+        """The layer graph's container (the multi-layer controller's)."""
+        return self.extra("graph", GraphFields)
 
 
 def metric_block(cap: int) -> int:
@@ -161,29 +172,25 @@ def _on_cpu() -> bool:
     return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
 
 
-_pool: dict[tuple[int, int], list[FieldSet]] = {}
+class FieldPool:
+    """FieldSets by capacity class, reused once released. Owned by the backend object:
+    fields belong to one ``ti.init`` and die with it."""
 
+    def __init__(self) -> None:
+        self._sets: dict[int, list[FieldSet]] = {}
 
-def acquire(n: int) -> FieldSet:
-    """A free FieldSet of capacity class ``capacity_for(n)`` (new if none is free)."""
-    from taichi_swarm.backend import current_backend
+    def acquire(self, n: int) -> FieldSet:
+        """A free FieldSet of capacity class ``capacity_for(n)`` (new if none is free)."""
+        cap = capacity_for(n)
+        for fs in self._sets.setdefault(cap, []):
+            if not fs.in_use:
+                fs.in_use = True
+                return fs
+        fs = FieldSet(cap)
+        fs.in_use = True
+        self._sets[cap].append(fs)
+        return fs
 
-    cap = capacity_for(n)
-    key = (cap, id(current_backend()))
-    for fs in _pool.setdefault(key, []):
-        if not fs.in_use:
-            fs.in_use = True
-            return fs
-    fs = FieldSet(cap)
-    fs.in_use = True
-    _pool[key].append(fs)
-    return fs
-
-
-def release(fs: FieldSet) -> None:
-    fs.in_use = False
-
-
-def reset_pool() -> None:
-    """Forget pooled fields (call after ti.reset)."""
-    _pool.clear()
+    @staticmethod
+    def release(fs: FieldSet) -> None:
+        fs.in_use = False

@@ -212,6 +212,41 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
         gd.sorted[gd.start[gd.key[i]] + gd.slot[i]] = i
 
 
+@ti.func
+def gather(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.template(), ctx, acc,
+           opts: ti.template()):
+    """The neighbour loop: ``acc = pair(ctx, acc, j, x[j], opts)`` for every slot j whose
+    position lies in the cells ``c0..c1`` (from :func:`reach` or :func:`reach_box`);
+    returns acc.
+
+    ``pair`` is a ``ti.func`` (the per-pair work: a force, a metric, a count), ``ctx``
+    what it reads (a ``ti.Struct`` of the query point and parameters), ``acc`` what it
+    sums (any Taichi value or struct), ``opts`` compile-time options it is handed
+    unchanged (such as whether to add metric terms). Candidates come in no fixed order, so ``pair``
+    must accumulate order-free (integer or fixed-point sums, min, max) for results
+    that do not depend on the thread count. Filtering by distance is ``pair``'s job.
+    """
+    for cy in range(c0[1], c1[1] + 1):
+        for q in range(n_segments(gm, c0, c1)):
+            lo, hi = segment(gd, gm, c0, c1, cy, q)
+            for e in range(lo, hi):
+                j = gd.sorted[e]
+                xj = x[j]
+                if in_reach(gm, inv, xj, c0, c1, cy, q) == 1:
+                    acc = pair(ctx, acc, j, xj, opts)
+    return acc
+
+
+@ti.func
+def count_pair(ctx, acc, j, xj, opts: ti.template()):
+    """:func:`gather` work of :func:`grid_neighbours`: count and fingerprint the others
+    within ``ctx.radius``."""
+    if j != ctx.i and (xj - ctx.xi).norm() < ctx.radius:
+        acc.count += 1
+        acc.idsum += ti.cast(j + 1, ti.i64) * ti.cast(j + 1, ti.i64)
+    return acc
+
+
 @ti.kernel
 def grid_neighbours(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: float,
                     count: ti.types.ndarray(), idsum: ti.types.ndarray()):
@@ -221,17 +256,8 @@ def grid_neighbours(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: flo
     for i in range(n):
         xi = sw.x[i]
         c0, c1 = reach(gm, inv, xi, radius)
-        c = 0
-        s = ti.cast(0, ti.i64)
-        for cy in range(c0[1], c1[1] + 1):
-            for q in range(n_segments(gm, c0, c1)):
-                lo, hi = segment(gd, gm, c0, c1, cy, q)
-                for e in range(lo, hi):
-                    j = gd.sorted[e]
-                    xj = sw.x[j]
-                    if j != i and in_reach(gm, inv, xj, c0, c1, cy, q) == 1:
-                        if (xj - xi).norm() < radius:
-                            c += 1
-                            s += ti.cast(j + 1, ti.i64) * ti.cast(j + 1, ti.i64)
-        count[i] = c
-        idsum[i] = s
+        acc = gather(gd, sw.x, gm, inv, c0, c1, count_pair,
+                     ti.Struct(i=i, xi=xi, radius=radius),
+                     ti.Struct(count=0, idsum=ti.cast(0, ti.i64)), None)
+        count[i] = acc.count
+        idsum[i] = acc.idsum

@@ -8,6 +8,7 @@ import taichi as ti
 
 from .consensus import wrap
 from .fastmath import sincos_f
+from .forces import layer_pair
 
 # columns of the per-UAV partials
 KE, W, DMIN, NEAR, KEMAX, VX, VY, SIN, COS, ACTIVE, VDEV, YDEV = range(12)
@@ -126,24 +127,23 @@ def layer_metrics(sw: ti.template(), gr: ti.template(), mp: ti.template(), n_blo
             if lev == 1:
                 for a in range(clo, chi):
                     for c in range(a + 1, chi):
-                        acc = pair_metrics(mp, b, sw.x[a], sw.x[c], 1.0, r, zeta, dmin, acc)
+                        acc = pair_metrics(mp, b, sw.x[a], sw.x[c], a, c, 1.0, r, zeta, dmin, acc)
             else:
                 for a in range(clo, chi):
                     for c in range(a + 1, chi):
-                        acc = pair_metrics(mp, b, gr.X[a], gr.X[c], 0.5 * (gr.size[a] + gr.size[c]),
-                                           r, zeta, dmin, acc)
+                        acc = pair_metrics(mp, b, gr.X[a], gr.X[c], a, c,
+                                           0.5 * (gr.size[a] + gr.size[c]), r, zeta, dmin, acc)
         mp.node[b, EMAX] = acc[0]
         mp.node[b, ESUM] = acc[1]
         mp.node[b, ENERGY] = acc[2]
 
 
 @ti.func
-def pair_metrics(mp: ti.template(), b: ti.i32, xa, xc, wgt, r, zeta, dmin, acc):
-    """Add one sibling pair to a block's (max, sum of |D - r|, energy) and histogram row b."""
-    dist = (xc - xa).norm()
-    err = ti.abs(dist - r)
-    dc = ti.max(dist, dmin)
-    pot = zeta * (dc * ti.log(dc / r) - dc + r)
+def pair_metrics(mp: ti.template(), b: ti.i32, xa, xc, ia: ti.i32, ic: ti.i32, wgt, r, zeta,
+                 dmin, acc):
+    """Add one sibling pair to a block's (max, sum of |D - r|, energy) and histogram row b
+    (|D - r| and the energy from :func:`kernels.forces.layer_pair`)."""
+    _, err, pot = layer_pair(xa, xc, ia, ic, r, zeta, dmin)
     e64 = ti.cast(err, ti.f64)
     q = hist_bin(err, mp.node_hist.shape[1])
     mp.node_hist[b, q] = mp.node_hist[b, q] + 1       # row b is this thread's: no atomic

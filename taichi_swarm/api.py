@@ -44,12 +44,11 @@ class Simulation:
                  out_dir: str | Path | None = None, *, arch: str = "cpu", threads: int = 0):
         if not isinstance(cfg, Config):
             raise TypeError(f"cfg: must be a taichi_swarm.Config, got {type(cfg).__name__}")
+        given = state_from_arrays(init, cfg.n) if init is not None else None
         self._r = Runner(cfg, Path(out_dir) if out_dir is not None else None, arch, threads,
-                         progress=False)
-        if init is not None:
-            self._r._given_state = state_from_arrays(init, cfg.n)
+                         progress=False, given_state=given)
         self._result: RunResult | None = None
-        self._r.start(drive=False)
+        self._r.setup()
 
     # -- reading --------------------------------------------------------------
     @property
@@ -59,7 +58,7 @@ class Simulation:
     @property
     def step_count(self) -> int:
         """Steps integrated so far."""
-        return self._r.sim.step_count
+        return self._r.engine.step_count
 
     @property
     def phase(self) -> str:
@@ -73,12 +72,15 @@ class Simulation:
 
     @property
     def topology(self) -> Topology:
-        """The layer graph in force; ``order`` maps hierarchy slots to UAV ids."""
+        """The layer graph in force; ``order`` maps hierarchy slots to UAV ids (None for a
+        flat controller)."""
         import dataclasses
 
-        sim, r = self._r.sim, self._r
-        active = r.ids[~sim.frozen]
-        return dataclasses.replace(sim.topology, order=active[sim.topology.order])
+        eng = self._r.engine
+        if eng.topology is None:
+            return None
+        active = eng.ids[~eng.frozen]
+        return dataclasses.replace(eng.topology, order=active[eng.topology.order])
 
     @property
     def result(self) -> RunResult | None:
@@ -92,16 +94,16 @@ class Simulation:
             st = self._result.final_state
             st.ids = self._result.ids
             return st
-        return self._r._state_by_id()
+        return self._r.state_by_id()
 
     def metrics(self) -> dict[str, Any]:
         """The metrics row of the current state (as in metrics.csv)."""
         self._alive()
         r = self._r
-        if r.last_row is not None and r.last_row["step"] == r.sim.step_count:
+        if r.last_row is not None and r.last_row["step"] == r.engine.step_count:
             return dict(r.last_row)
-        r.sim.compute_forces(with_metrics=True)      # recomputed before the next step anyway
-        return r._row(r.ls)
+        r.engine.compute_forces(with_metrics=True)   # recomputed before the next step anyway
+        return r.current_row()
 
     # -- changing -------------------------------------------------------------
     def set_state(self, x: np.ndarray | None = None, v: np.ndarray | None = None,
@@ -112,7 +114,7 @@ class Simulation:
         cur = self.state()
         new = state_from_arrays({"x": cur.x if x is None else x, "v": cur.v if v is None else v,
                                  "psi": cur.psi if psi is None else psi}, cur.n, "set_state")
-        self._r.sim.set_state(new.x, new.v, new.psi)
+        self._r.engine.set_state(new.x, new.v, new.psi)
         self._r.last_row = None
 
     # -- advancing ------------------------------------------------------------
@@ -124,7 +126,7 @@ class Simulation:
             raise ValueError(f"step: k must be an integer >= 0, got {k!r}")
         target = self.step_count + k
         if k:
-            self._r._drive(until=lambda: self._r.sim.step_count >= target)
+            self._r.drive(until=lambda: self._r.engine.step_count >= target)
         self._close_if_ended()
         return self._r.last_row if self._result is not None else self.metrics()
 
@@ -136,7 +138,7 @@ class Simulation:
         order = PHASES + ("done",)
         if order.index(self.phase) > order.index(name):
             raise ValueError(f"run_phase: the run is past {name!r} (now {self.phase!r})")
-        self._r._drive(until=lambda: order.index(self._r.ls.phase) > order.index(name))
+        self._r.drive(until=lambda: order.index(self._r.ls.phase) > order.index(name))
         self._close_if_ended()
         return self._r.last_row if self._result is not None else self.metrics()
 
@@ -147,13 +149,13 @@ class Simulation:
         if not isinstance(every, int) or every < 1:
             raise ValueError(f"run: every must be an integer >= 1, got {every!r}")
         cb = None if callback is None else (lambda _runner: callback(self))
-        self._r._drive(callback=cb, every=every)
+        self._r.drive(callback=cb, every=every)
         return self.close()
 
     def close(self) -> RunResult:
         """End the run here (status 'stopped' unless it had ended) and release the backend."""
         if self._result is None:
-            self._result = self._r._end()
+            self._result = self._r.finish()
             self._raise_if_callback_failed()
         return self._result
 
@@ -173,11 +175,11 @@ class Simulation:
             raise RuntimeError("simulation: this run has ended (close() was called)")
 
     def _raise_if_callback_failed(self) -> None:
-        err = self._r._callback_error
+        err = self._r.callback_error
         if err is not None:
-            self._r._callback_error = None
+            self._r.callback_error = None
             if self._result is None:
-                self._result = self._r._end()
+                self._result = self._r.finish()
             raise err
 
 

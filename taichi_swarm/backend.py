@@ -7,19 +7,22 @@ API and the test fixture call :func:`init_backend` once per process.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 ARCHES = ("cpu", "gpu", "cuda", "vulkan", "metal", "opengl")
 
 
 @dataclass(frozen=True)
 class Backend:
-    """What :func:`init_backend` set up."""
+    """What :func:`init_backend` set up, and the pool of fields that live on it
+    (:class:`kernels.fields.FieldPool`: fields belong to one ``ti.init``)."""
 
     arch: str
     threads: int
     precision: str
     debug: bool
+    pool: Any = field(default=None, compare=False, repr=False)
 
 
 _current: Backend | None = None
@@ -89,21 +92,20 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
         return _current
     import taichi as ti
 
+    from taichi_swarm.kernels.fields import FieldPool
+
     ti_arch = {"cpu": ti.cpu, "gpu": ti.gpu, "cuda": ti.cuda, "vulkan": ti.vulkan,
                "metal": ti.metal, "opengl": ti.opengl}[arch]
     if _current is not None:
-        from taichi_swarm.kernels import fields as kf
-
-        ti.reset()
-        kf.reset_pool()
+        ti.reset()                    # the old backend's fields (and its pool) are gone
     ti.init(arch=ti_arch, default_fp=ti.f32 if precision == "f32" else ti.f64,
             default_ip=ti.i32, cpu_max_num_threads=threads, random_seed=seed % 2**31,
             debug=debug, log_level=ti.WARN, offline_cache=True)
     actual = ti.lang.impl.current_cfg().arch
     if arch in ("cuda", "vulkan", "metal", "opengl") and actual == ti.cpu:
         raise RuntimeError(f"--arch {arch}: backend not available on this machine")
-    _current = want
-    return want
+    _current = Backend(arch, threads, precision, debug, pool=FieldPool())
+    return _current
 
 
 def current_backend() -> Backend | None:

@@ -2,7 +2,9 @@
 
 The kernels leave per-UAV and per-group terms in fields; this module reduces
 them in float64 numpy (a fixed order, so rows are bitwise repeatable) into one
-CSV row. Column names are declared by :func:`columns`.
+CSV row. :class:`MetricsRecorder` owns them: it declares the columns (names
+built by :func:`layer_column` and the lists below) and returns the rows, which
+the CSV writer checks against the declared columns.
 
 Angles: circular statistics throughout; a spread is the largest circular
 distance from the circular mean, in degrees.
@@ -10,7 +12,7 @@ distance from the circular mean, in degrees.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,15 +24,33 @@ if TYPE_CHECKING:  # pragma: no cover
 PHASES = ("formation", "consensus", "migration", "done")
 
 
+#: the run's own columns, first in every row
+RUN_COLUMNS = ["step", "time", "phase", "consensus_layer"]
+#: statistics of each layer's distance errors |D - r| [m]
+LAYER_STATS = ("max", "mean", "p50", "p95")
+#: the swarm's columns, last in every row
+SWARM_COLUMNS = ["min_dist", "near_miss", "kinetic", "potential", "energy", "max_speed",
+                 "vel_disagreement", "yaw_spread_deg", "yaw_dev_p50_deg", "yaw_dev_p95_deg",
+                 "polarization"]
+
+
+def layer_column(stat: str, m: int) -> str:
+    """The column of statistic ``stat`` (one of LAYER_STATS) of layer m: ``err_<stat>_l<m>``."""
+    return f"err_{stat}_l{m}"
+
+
+def layer_of_column(name: str) -> tuple[str, int] | None:
+    """(stat, m) of a layer column, None for any other column."""
+    if not name.startswith("err_") or "_l" not in name:
+        return None
+    stat, _, m = name[4:].rpartition("_l")
+    return (stat, int(m)) if stat in LAYER_STATS and m.isdigit() else None
+
+
 def columns(n_layers: int) -> list[str]:
-    """The metrics.csv header for a graph of ``n_layers`` layers."""
-    cols = ["step", "time", "phase", "consensus_layer"]
-    for m in range(1, n_layers + 1):
-        cols += [f"err_max_l{m}", f"err_mean_l{m}", f"err_p50_l{m}", f"err_p95_l{m}"]
-    cols += ["min_dist", "near_miss", "kinetic", "potential", "energy", "max_speed",
-             "vel_disagreement", "yaw_spread_deg", "yaw_dev_p50_deg", "yaw_dev_p95_deg",
-             "polarization"]
-    return cols
+    """The metrics.csv header of a multi-layer run with ``n_layers`` layers."""
+    return (RUN_COLUMNS + [layer_column(s, m) for m in range(1, n_layers + 1) for s in LAYER_STATS]
+            + SWARM_COLUMNS)
 
 
 def hist_percentile(counts: np.ndarray, q: float) -> float:
@@ -80,57 +100,61 @@ def polarization(a: np.ndarray) -> float:
     return float(np.hypot(np.cos(a).mean(), np.sin(a).mean()))
 
 
-# -- reductions of the kernels' terms ----------------------------------------
+# -- the recorder ------------------------------------------------------------
 
-def reduce_fields(sim: "Engine") -> dict[str, float]:
-    """One metrics row (without step/time/phase) from the last metrics pass.
+class MetricsRecorder:
+    """The one owner of a run's metrics: declares the columns, launches the reduction
+    kernels, returns the rows (see docs/architecture.md).
 
-    The kernels reduce fixed blocks in float64 (kernels/metrics.py); the few
-    block rows are combined here in order, so rows repeat bitwise.
+    engine: the :class:`taichi_swarm.simulation.Engine` whose last
+    ``compute_forces(with_metrics=True)`` left the per-UAV terms in its fields.
+    Columns: :data:`RUN_COLUMNS`, the controller's own, :data:`SWARM_COLUMNS`.
     """
-    from taichi_swarm.kernels import metrics as KM
 
-    sw, mp = sim.fields.swarm, sim.fields.metrics
-    n, L = sim.n, sim.L
-    B = mp.BLOCK
-    nb = (n + B - 1) // B
-    KM.uav_partials(sw, mp, n, B)
-    part = mp.uav.to_numpy()[:nb]
-    act = part[:, KM.ACTIVE].sum()
-    vm = part[:, [KM.VX, KM.VY]].sum(0) / max(act, 1.0)
-    mean_yaw = float(np.arctan2(part[:, KM.SIN].sum(), part[:, KM.COS].sum()))
-    KM.uav_deviation_partials(sw, mp, n, B, float(vm[0]), float(vm[1]), mean_yaw)
-    KM.yaw_hist_reduce(mp, nb)
-    part = mp.uav.to_numpy()[:nb]
-    row: dict[str, float] = {}
-    pot = 0.0
-    if L:
-        node = mp.node.to_numpy()[: sim.n_node_blocks]     # left by compute_forces
-        hist = mp.err_hist.to_numpy()
-        first = sim.level_blocks
-        for m in range(1, L + 1):
-            blk = node[first[m]: first[m + 1]]
-            row[f"err_max_l{m}"] = float(blk[:, KM.EMAX].max())
-            row[f"err_mean_l{m}"] = float(blk[:, KM.ESUM].sum() / max(sim.pairs_per_level[m - 1], 1))
-            row[f"err_p50_l{m}"] = hist_percentile(hist[m], 0.5)
-            row[f"err_p95_l{m}"] = hist_percentile(hist[m], 0.95)
-            pot += float(blk[:, KM.ENERGY].sum())
-    kin = float(part[:, KM.KE].sum())
-    pot += float(part[:, KM.W].sum())
-    row["min_dist"] = float(part[:, KM.DMIN].min())
-    row["near_miss"] = int(part[:, KM.NEAR].sum())
-    row["kinetic"] = kin
-    row["potential"] = pot
-    row["energy"] = kin + pot
-    row["max_speed"] = float(np.sqrt(2.0 * part[:, KM.KEMAX].max()))
-    row["vel_disagreement"] = float(part[:, KM.VDEV].max()) if act else 0.0
-    row["yaw_spread_deg"] = float(np.degrees(part[:, KM.YDEV].max())) if act else 0.0
-    yh = mp.yaw_hist.to_numpy()
-    row["yaw_dev_p50_deg"] = hist_percentile(yh, 0.5)
-    row["yaw_dev_p95_deg"] = hist_percentile(yh, 0.95)
-    row["polarization"] = (float(np.hypot(part[:, KM.SIN].sum(), part[:, KM.COS].sum()) / act)
-                           if act else 1.0)
-    return row
+    def __init__(self, engine: "Engine"):
+        self.engine = engine
+
+    def columns(self) -> list[str]:
+        return RUN_COLUMNS + self.engine.controller.metric_columns() + SWARM_COLUMNS
+
+    def values(self) -> dict[str, Any]:
+        """Every column but the run's own (step, time, phase, consensus_layer).
+
+        The kernels reduce fixed blocks in float64 (kernels/metrics.py); the few
+        block rows are combined here in order, so rows repeat bitwise.
+        """
+        from taichi_swarm.kernels import metrics as KM
+
+        eng = self.engine
+        sw, mp = eng.fields.swarm, eng.fields.metrics
+        n = eng.n
+        B = mp.BLOCK
+        nb = (n + B - 1) // B
+        KM.uav_partials(sw, mp, n, B)
+        part = mp.uav.to_numpy()[:nb]
+        act = part[:, KM.ACTIVE].sum()
+        vm = part[:, [KM.VX, KM.VY]].sum(0) / max(act, 1.0)
+        mean_yaw = float(np.arctan2(part[:, KM.SIN].sum(), part[:, KM.COS].sum()))
+        KM.uav_deviation_partials(sw, mp, n, B, float(vm[0]), float(vm[1]), mean_yaw)
+        KM.yaw_hist_reduce(mp, nb)
+        part = mp.uav.to_numpy()[:nb]
+        row: dict[str, Any] = eng.controller.metric_values()
+        kin = float(part[:, KM.KE].sum())
+        pot = row.pop("potential") + float(part[:, KM.W].sum())
+        row["min_dist"] = float(part[:, KM.DMIN].min())
+        row["near_miss"] = int(part[:, KM.NEAR].sum())
+        row["kinetic"] = kin
+        row["potential"] = pot
+        row["energy"] = kin + pot
+        row["max_speed"] = float(np.sqrt(2.0 * part[:, KM.KEMAX].max()))
+        row["vel_disagreement"] = float(part[:, KM.VDEV].max()) if act else 0.0
+        row["yaw_spread_deg"] = float(np.degrees(part[:, KM.YDEV].max())) if act else 0.0
+        yh = mp.yaw_hist.to_numpy()
+        row["yaw_dev_p50_deg"] = hist_percentile(yh, 0.5)
+        row["yaw_dev_p95_deg"] = hist_percentile(yh, 0.95)
+        row["polarization"] = (float(np.hypot(part[:, KM.SIN].sum(), part[:, KM.COS].sum()) / act)
+                               if act else 1.0)
+        return row
 
 
 # -- per-pair data for small runs (figure 2) ---------------------------------

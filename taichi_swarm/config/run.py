@@ -1,0 +1,243 @@
+"""The whole run's config, :class:`Config`: top-level keys, sections, cross-checks."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_N0, MAX_STEPS, PAPER_N,
+                       PAPER_SIDE, ConsensusConfig, FaultConfig, FormationConfig,
+                       MigrationConfig, ModelConfig, ObstacleConfig, OutputConfig, _check,
+                       _coerce, _to_plain, expected_layers, overlapping_layers,
+                       precision_warnings)
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole run. ``Config()`` is the paper's 27-UAV case."""
+
+    n: int = PAPER_N
+    """number of UAVs"""
+    N0: int = 2
+    """neighbours per UAV in its subgroup (group size g = N0 + 1)"""
+    seed: int = 0
+    side: float = 0.0
+    """side of the initial scatter square [m]; 0 = from ``density``"""
+    density: float = 0.0
+    """UAVs per m^2 of the scatter square when ``side`` is 0; 0 = the paper's
+    27 UAVs over 25 m x 25 m (0.0432 per m^2), so any n keeps the paper's density"""
+    init_min_separation: float = 0.0
+    """> 0: scatter on a jittered lattice whose points are at least this far apart
+    [m] (a launch pad); 0 = the paper's uniform scatter"""
+    init: str = ""
+    """state file (.npz with x, v, psi) to start from instead of a random scatter"""
+    precision: str = "f32"
+    """'f32' or 'f64' for the kernels"""
+    controller: str = "multilayer"
+    """the force law: 'multilayer' (the paper's)"""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    formation: FormationConfig = field(default_factory=FormationConfig)
+    consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
+    migration: MigrationConfig = field(default_factory=MigrationConfig)
+    obstacles: ObstacleConfig = field(default_factory=ObstacleConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    faults: tuple[FaultConfig, ...] = ()
+    """[[faults]] tables, in step order"""
+
+    def __post_init__(self) -> None:
+        # built in Python, a config is checked like one read from TOML (the init file's
+        # existence is checked where it is read)
+        self.validate(check_files=False)
+
+    def validate(self, check_files: bool = True) -> None:
+        """Raise ConfigError (one line naming the field) unless every value is allowed.
+
+        check_files: also require the ``init`` file to exist (``resume`` does not:
+        its state comes from the checkpoint).
+        """
+        for name, tp in (("n", int), ("N0", int), ("seed", int), ("init", str),
+                         ("precision", str), ("controller", str)):
+            val = getattr(self, name)
+            _check(isinstance(val, tp) and not isinstance(val, bool), name,
+                   f"{'an integer' if tp is int else 'a string'}"
+                   + (" (a file name; pass arrays as Simulation(cfg, init=...))"
+                      if name == "init" else ""), type(val).__name__ if name == "init" else val)
+        for name in ("model", "formation", "consensus", "migration", "obstacles", "output"):
+            want = typing.get_type_hints(Config)[name]
+            sec = getattr(self, name)
+            _check(isinstance(sec, want), name, f"a {want.__name__}", type(sec).__name__)
+            hints = typing.get_type_hints(want)
+            for f in dataclasses.fields(want):        # types, as for a TOML config
+                _coerce(f"{name}.{f.name}", hints[f.name], getattr(sec, f.name))
+        _check(1 <= self.n <= 100_000_000, "n", "an integer in [1, 1e8]", self.n)
+        _check(1 <= self.N0 <= MAX_N0, "N0", f"an integer in [1, {MAX_N0}]", self.N0)
+        _check(0 <= self.seed < 2**63, "seed", "an integer in [0, 2^63)", self.seed)
+        _check(0 <= self.side <= MAX_COORD, "side", f"in [0, {MAX_COORD:g}] m (0 = from density)",
+               self.side)
+        _check(self.density >= 0 and math.isfinite(self.density), "density",
+               ">= 0 UAVs per m^2 (0 = the paper's)", self.density)
+        _check(not (self.side > 0 and self.density > 0), "density",
+               f"0 when side is set (side = {self.side:g} m fixes the density)", self.density)
+        _check(self.scatter_side <= MAX_COORD, "density",
+               f">= n / {MAX_COORD:g}^2 = {self.n / MAX_COORD ** 2:.3g} per m^2 (the scatter's "
+               f"side at most {MAX_COORD:g} m)", self.density)
+        _check(self.init_min_separation >= 0 and math.isfinite(self.init_min_separation),
+               "init_min_separation", ">= 0 [m] (0 = uniform scatter)", self.init_min_separation)
+        if self.init_min_separation > 0:
+            _check(not self.init, "init_min_separation",
+                   "0 when the start comes from an init file", self.init_min_separation)
+            cell = self.scatter_side / math.ceil(math.sqrt(self.n))
+            _check(self.init_min_separation <= cell, "init_min_separation",
+                   f"<= the lattice spacing side / ceil(sqrt(n)) = {cell:.4g} m at this density",
+                   self.init_min_separation)
+        _check(self.precision in ("f32", "f64"), "precision", "'f32' or 'f64'", self.precision)
+        _check(self.controller in CONTROLLERS, "controller",
+               " or ".join(repr(c) for c in CONTROLLERS), self.controller)
+        if self.init and check_files:
+            _check(Path(self.init).is_file(), "init", "an existing state file", self.init)
+        for sec in ("model", "formation", "consensus", "migration", "obstacles", "output"):
+            getattr(self, sec).validate()
+        _check(self.formation.min_steps <= self.formation_max_steps, "formation.min_steps",
+               f"<= formation.max_steps = {self.formation_max_steps}", self.formation.min_steps)
+        _check(self.formation_max_steps <= MAX_STEPS, "formation.max_steps",
+               f"(auto: 2 closing times of {self.closing_steps} steps + 1000) at most "
+               f"{MAX_STEPS:g}; set it, or a larger model.dt", self.formation_max_steps)
+        _check(self.migration.duration / self.model.dt <= MAX_STEPS, "migration.duration",
+               f"<= {MAX_STEPS:g} steps of model.dt = {self.model.dt:g} s "
+               f"({MAX_STEPS * self.model.dt:.3g} s)", self.migration.duration)
+        _check(len(self.obstacles.discs) <= MAX_DISCS, "obstacles.discs",
+               f"at most {MAX_DISCS} discs", len(self.obstacles.discs))
+        if self.output.safety_distance:
+            _check(self.output.safety_distance <= self.model.r0, "output.safety_distance",
+                   f"<= r[0] = {self.model.r0} (the grid's reach)", self.output.safety_distance)
+        if not self.init:
+            side = self.scatter_side
+            for k, (cx, cy, rad) in enumerate(self.obstacles.discs):
+                far = max(math.hypot(px - cx, py - cy) for px in (0.0, side) for py in (0.0, side))
+                _check(far > rad, f"obstacles.discs[{k}]",
+                       f"a disc that does not cover the whole initial square of side {side:g} m",
+                       [cx, cy, rad])
+        last = 0
+        removed = 0
+        for k, f in enumerate(self.faults):
+            f.validate(k, self.n)
+            _check(f.step >= last, f"faults[{k}].step", f">= the previous fault's step {last}",
+                   f.step)
+            _check(f.step <= self.max_total_steps, f"faults[{k}].step",
+                   f"<= the run's last step {self.max_total_steps}", f.step)
+            last = f.step
+            removed += f.count or len(f.ids)
+            _check(removed < self.n, f"faults[{k}]",
+                   f"leaving at least one active UAV of n = {self.n} (faults so far take {removed})",
+                   f.count or list(f.ids))
+    # -- derived values ---------------------------------------------------
+    @property
+    def max_total_steps(self) -> int:
+        """Upper bound on the run's length in steps (every phase at its limit)."""
+        tot = self.formation_max_steps
+        if self.consensus.enabled:
+            tot += self.consensus.max_steps
+        if self.migration.enabled:
+            tot += int(round(self.migration.duration / self.model.dt))
+        return tot
+
+    @property
+    def g(self) -> int:
+        return self.N0 + 1
+
+    @property
+    def scatter_side(self) -> float:
+        """Side of the initial scatter square [m]: ``side``, else sqrt(n / density)."""
+        if self.side > 0:
+            return self.side
+        return math.sqrt(self.n / self.scatter_density)
+
+    @property
+    def scatter_density(self) -> float:
+        """UAVs per m^2 of the initial scatter."""
+        if self.side > 0:
+            return self.n / self.side ** 2
+        return self.density if self.density > 0 else PAPER_N / PAPER_SIDE ** 2
+
+    @property
+    def group_size(self) -> int:
+        """Largest group the topology builder makes: g = N0 + 1 (3 for N0 = 1)."""
+        return max(self.g, 3) if self.N0 == 1 else self.g
+
+    @property
+    def n_layers(self) -> int:
+        """L for this n and N0 (the builder's count)."""
+        return expected_layers(self.n, self.N0)
+
+    def layer_distances(self, n_layers: int | None = None) -> list[float]:
+        """r_m [m] for m = 1..L (L of this n unless given), by ``model.r_rule``."""
+        L = self.n_layers if n_layers is None else n_layers
+        return self.model.layer_distances(L, self.group_size)
+
+    @property
+    def closing_steps(self) -> int:
+        """Predicted steps for the top layer to close from a scatter:
+        CLOSING_FACTOR k1 r_L / (zeta dt) (about 6.9 steps per metre of r_L at the
+        default gains)."""
+        r = self.layer_distances()
+        if not r:
+            return 0
+        m = self.model
+        return int(math.ceil(CLOSING_FACTOR * m.k1 * r[-1] / (m.zeta * m.dt)))
+
+    @property
+    def formation_max_steps(self) -> int:
+        """``formation.max_steps``, or when 0 the auto budget 2 closing_steps + 1000."""
+        fm = self.formation.max_steps
+        return fm if fm > 0 else 2 * self.closing_steps + 1000
+
+    @property
+    def safety(self) -> float:
+        return self.output.safety_distance or 0.25 * self.model.r0
+
+    def warnings(self) -> list[str]:
+        """One-line warnings about a valid but doubtful config (``validate`` prints them)."""
+        return self.layer_warnings() + self.start_warnings()
+
+    def layer_warnings(self) -> list[str]:
+        """Layer distances in force that break the no-overlap bound."""
+        out = []
+        r = self.layer_distances()
+        bad = overlapping_layers(r, self.group_size)
+        if bad:
+            which = ", ".join(f"r_{m} = {rm:.4g} m < {b:.4g} m" for m, rm, b in bad[:4])
+            more = f" (and {len(bad) - 4} more)" if len(bad) > 4 else ""
+            out.append(f"model.r: {which}{more}, below the no-overlap bound 2 R_(m-1) + r_1: "
+                       "neighbouring settled groups can overlap and fight collision avoidance")
+        return out
+
+    def start_warnings(self) -> list[str]:
+        """A scatter so dense that collision forces fling UAVs, or positions too far
+        from the origin for float32 (``run`` prints them)."""
+        out = []
+        if not self.init and self.precision == "f32":
+            out += precision_warnings(self.scatter_side, self.model.r0)
+        if not self.init and not self.init_min_separation and self.n > 1:
+            rho = self.scatter_density
+            nn = 0.5 / math.sqrt(rho)            # mean nearest-neighbour distance, Poisson
+            if nn < 0.1 * self.model.r0:
+                m = self.model
+                acc = m.eta * m.r0 / max(nn, m.d_clamp)
+                out.append(f"side/density: {rho:.3g} UAVs per m^2 puts the mean nearest neighbour "
+                           f"at {nn:.3g} m, under 0.1 r_1: collision forces eta r0 / d of about "
+                           f"{acc:.3g} m/s^2 will fling UAVs at up to {acc / max(m.k1, 1e-9):.3g} "
+                           "m/s (set side = 0 for the paper's density, or init_min_separation)")
+        return out
+
+    def replace(self, **changes: Any) -> "Config":
+        """A copy with top-level fields replaced (sections as dataclasses)."""
+        cfg = dataclasses.replace(self, **changes)
+        cfg.validate()
+        return cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_plain(dataclasses.asdict(self))

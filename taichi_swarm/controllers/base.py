@@ -1,0 +1,56 @@
+"""The narrow interface every controller implements.
+
+A controller owns what its force law needs beyond the shared per-UAV fields
+(the multi-layer controller: the layer graph), chooses the order in which the
+active UAVs are stored (its slots), and fills ``fields.swarm.f`` with every
+UAV's force; the engine builds the neighbour grid before :meth:`forces` and
+integrates afterwards (``u = f - damping (v - cruise velocity)``).
+
+Its metric columns (declared by :meth:`metric_columns`, filled by
+:meth:`metric_values`) join the swarm's in ``metrics.csv``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import numpy as np
+
+
+class Controller(Protocol):
+    name: str
+    n_layers: int
+    """layers of the graph (0 for a flat controller)"""
+    r_layer: list[float]
+    """desired distance of each layer [m] (a flat controller: its lattice spacing)"""
+
+    def slot_order(self) -> np.ndarray:
+        """(n_active,) int64: the active UAV (index into the positions it was built
+        from) held in each slot."""
+        ...
+
+    def group_of_slots(self) -> np.ndarray:
+        """(n_active,) int: each slot's level-1 group (0 for a flat controller)."""
+        ...
+
+    def damping(self) -> float:
+        """k1 [1/s] of the integration: 0 when :meth:`forces` damps on its own."""
+        ...
+
+    def forces(self, n: int, n_active: int, with_metrics: bool) -> None:
+        """The force of every slot ``0:n`` (frozen ones ``n_active:n`` too) into
+        ``fields.swarm.f``; with metrics also the per-UAV terms (ke, w_obs, dmin, near)."""
+        ...
+
+    def metric_columns(self) -> list[str]:
+        """The controller's own metrics.csv columns."""
+        ...
+
+    def metric_values(self) -> dict[str, Any]:
+        """Those columns' values after ``forces(with_metrics=True)``, and ``potential``:
+        the controller's share of the potential energy."""
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """Facts for the manifest."""
+        ...

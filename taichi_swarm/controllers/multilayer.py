@@ -1,0 +1,234 @@
+"""The paper's controller: layer forces over the multi-layer graph (docs/model.md 2-3).
+
+It builds the layer graph from the active UAVs' positions (or reuses one),
+stores the UAVs in hierarchy order (every group of every level owns a
+contiguous range of slots), uploads the graph into its own container
+(:class:`kernels.fields.GraphFields`), and computes each step: centroids up
+the levels, the layer forces of every level pushed down to the subgroups, and
+per subgroup the layer-1 forces fused with collision avoidance and the discs
+(:func:`kernels.forces.formation_forces`). Its metrics are the per-layer
+distance errors (``err_*_l<m>``) and the layer energy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..metrics import LAYER_STATS, hist_percentile, layer_column, pair_distances, pair_names, \
+    sibling_pairs
+from ..topology import Topology, build_topology
+
+
+@dataclass(frozen=True)
+class CollisionParams:
+    """The collision block of the force kernels (:func:`kernels.collision.params`)."""
+
+    n_active: int
+    n_discs: int
+    eta: float
+    eta_lin: float
+    r0: float
+    dmin: float
+    safety: float
+    fx: float
+    wx: float
+
+    @classmethod
+    def of(cls, cfg: Any, n_active: int, n_discs: int) -> "CollisionParams":
+        from taichi_swarm.kernels.collision import fixed_point_scales
+
+        m = cfg.model
+        fx, wx = fixed_point_scales(m.eta, m.r0, m.d_clamp)
+        return cls(n_active=n_active, n_discs=n_discs, eta=m.eta,
+                   eta_lin=m.eta if m.collision == "continuous" else 0.0, r0=m.r0,
+                   dmin=m.d_clamp, safety=cfg.safety, fx=fx, wx=wx)
+
+    def kwargs(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+class MultiLayerController:
+    """Layer forces of the multi-layer graph plus collision avoidance (see the module).
+
+    cfg: the run's config; fields: the engine's FieldSet; x_active (n_active, 2)
+    [m]: positions of the active UAVs; topology: a graph over them to reuse (a
+    resume); keep_subgroups (n_active,) int: level-1 groups to keep (-1: regroup).
+    """
+
+    name = "multilayer"
+
+    def __init__(self, cfg: Any, fields: Any, x_active: np.ndarray,
+                 topology: Topology | None = None, keep_subgroups: np.ndarray | None = None):
+        self.cfg = cfg
+        self.fields = fields
+        if topology is None:
+            topology = build_topology(x_active, cfg.N0, keep_subgroups=keep_subgroups)
+        if topology.n != x_active.shape[0]:
+            raise ValueError(f"topology: covers {topology.n} UAVs, the swarm has "
+                             f"{x_active.shape[0]} active")
+        self.topology = topology
+        self.n_layers = L = topology.n_layers
+        self.r_layer = cfg.layer_distances(L)
+        self.sizes = [topology.level_size(m) for m in range(L + 1)]   # index 0: UAVs
+        off = [0, 0]
+        for m in range(1, L + 1):
+            off.append(off[-1] + self.sizes[m])
+        self.level_off = off            # level m nodes: off[m]:off[m+1]
+        self.n_sub = off[2] if L >= 1 else 0
+        self.pairs_per_level = [int((np.diff(cp) * (np.diff(cp) - 1) // 2).sum())
+                                for cp in topology.child_ptr]
+        self._upload_graph()
+        self._pair_lists: list[np.ndarray] | None = None
+
+    # -- the interface ----------------------------------------------------------
+    def slot_order(self) -> np.ndarray:
+        return self.topology.order
+
+    def group_of_slots(self) -> np.ndarray:
+        if self.n_layers == 0:
+            return np.zeros(self.topology.n, np.int64)
+        return self.topology.ancestor_of_slots(1)
+
+    def damping(self) -> float:
+        return self.cfg.model.k1
+
+    def n_parallel(self, lev_lo: int, lev_hi: int) -> int:
+        """Levels lev_lo:lev_hi that get parallel loops of their own (kernels/levels.py)."""
+        from taichi_swarm.kernels.levels import n_parallel
+
+        return n_parallel(self.sizes[lev_lo: lev_hi])
+
+    def forces(self, n: int, n_active: int, with_metrics: bool) -> None:
+        from taichi_swarm.kernels import forces as K
+        from taichi_swarm.kernels import levels as S
+
+        f = self.fields
+        sw, gr, gd, od = f.swarm, f.graph, f.grid, f.obstacles
+        m = self.cfg.model
+        L, off = self.n_layers, self.level_off
+        if L >= 1:
+            K.centroids_level1(sw, gr, self.n_sub)
+            if L >= 2:
+                if L >= 3:                       # levels 2..L-1
+                    S.sweep_up(gr, S.CENTROID, 2, L, self.n_parallel(2, L), 0, 0)
+                K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, m.d_clamp)
+                S.sweep_down(gr, S.PUSH, 1, L, self.n_parallel(1, L), L - 1, 0)
+        c = CollisionParams.of(self.cfg, n_active, self.n_discs).kwargs()
+        K.formation_forces(sw, gr, gd, od, n_sub=self.n_sub, n_layers=L, zeta=m.zeta,
+                           with_metrics=with_metrics, **c)
+        first = n_active if self.n_sub > 0 else 0
+        if first < n:
+            K.loose_uav_forces(sw, gd, od, first=first, n=n, with_metrics=with_metrics, **c)
+        if with_metrics and L >= 1:
+            from taichi_swarm.kernels import metrics as KM
+
+            KM.layer_metrics(sw, gr, f.metrics, self.n_node_blocks, m.zeta, m.d_clamp)
+            KM.err_hist_reduce(f.metrics, L)
+
+    def metric_columns(self) -> list[str]:
+        return [layer_column(s, m) for m in range(1, self.n_layers + 1) for s in LAYER_STATS]
+
+    def metric_values(self) -> dict[str, Any]:
+        from taichi_swarm.kernels import metrics as KM
+
+        mp, L = self.fields.metrics, self.n_layers
+        row: dict[str, Any] = {"potential": 0.0}
+        if not L:
+            return row
+        node = mp.node.to_numpy()[: self.n_node_blocks]     # left by forces(with_metrics)
+        hist = mp.err_hist.to_numpy()
+        first = self.level_blocks
+        pot = 0.0
+        for m in range(1, L + 1):
+            blk = node[first[m]: first[m + 1]]
+            row[layer_column("max", m)] = float(blk[:, KM.EMAX].max())
+            row[layer_column("mean", m)] = float(blk[:, KM.ESUM].sum()
+                                                 / max(self.pairs_per_level[m - 1], 1))
+            row[layer_column("p50", m)] = hist_percentile(hist[m], 0.5)
+            row[layer_column("p95", m)] = hist_percentile(hist[m], 0.95)
+            pot += float(blk[:, KM.ENERGY].sum())
+        row["potential"] = pot
+        return row
+
+    def describe(self) -> dict[str, Any]:
+        return {"n_layers": self.n_layers, "layer_distances": list(self.r_layer)}
+
+    # -- small-run logs (pairs.csv) ---------------------------------------------
+    def pair_distances(self, x_slots: np.ndarray) -> np.ndarray:
+        """Distance of every sibling pair of every layer [m], in :meth:`pair_names` order;
+        x_slots (n_active, 2) [m] in slot order."""
+        return pair_distances(self.topology, x_slots, self._pairs())
+
+    def pair_names(self) -> list[str]:
+        return pair_names(self.topology, self._pairs())
+
+    def _pairs(self) -> list[np.ndarray]:
+        if self._pair_lists is None:
+            self._pair_lists = sibling_pairs(self.topology)
+        return self._pair_lists
+
+    # -- set-up -----------------------------------------------------------------
+    @property
+    def n_discs(self) -> int:
+        return len(self.cfg.obstacles.discs)
+
+    def _upload_graph(self) -> None:
+        topo, L, off = self.topology, self.n_layers, self.level_off
+        cap = self.fields.cap
+        ft = np.float32 if self.cfg.precision == "f32" else np.float64
+        clo = np.zeros(cap, np.int32)
+        chi = np.zeros(cap, np.int32)
+        parent = np.full(cap, -1, np.int32)
+        size = np.ones(cap, np.float64)
+        r = np.ones(cap, np.float64)
+        level = np.zeros(cap, np.int32)
+        for m in range(1, L + 1):
+            cp = topo.child_ptr[m - 1]
+            base = off[m - 1] if m >= 2 else 0
+            sl = slice(off[m], off[m + 1])
+            clo[sl] = base + cp[:-1]
+            chi[sl] = base + cp[1:]
+            r[sl] = self.r_layer[m - 1]
+            level[sl] = m
+            size[sl] = np.diff(topo.uav_ptr(m))
+            if m < L:
+                parent[sl] = off[m + 1] + topo.parent(m + 1)
+        g = self.fields.graph
+        lo = np.zeros(g.level_off.shape[0], np.int32)
+        lo[: L + 2] = off
+        lo[L + 2:] = off[-1]
+        g.level_off.from_numpy(lo)
+        g.clo.from_numpy(clo)
+        g.chi.from_numpy(chi)
+        g.parent.from_numpy(parent)
+        g.level.from_numpy(level)
+        g.size.from_numpy(size.astype(ft))
+        g.r.from_numpy(r.astype(ft))
+        self._upload_metric_blocks()
+
+    def _upload_metric_blocks(self) -> None:
+        """The node blocks of the layer metrics: BLOCK nodes of one level each."""
+        mp, off, L = self.fields.metrics, self.level_off, self.n_layers
+        B = mp.BLOCK
+        lo, hi, lev, first = [], [], [], [0, 0]
+        for m in range(1, L + 1):
+            starts = np.arange(off[m], off[m + 1], B)
+            lo.append(starts)
+            hi.append(np.minimum(starts + B, off[m + 1]))
+            lev.append(np.full(starts.size, m))
+            first.append(first[-1] + starts.size)
+        self.n_node_blocks = first[-1]
+        nbn = mp.max_node_blocks
+        for fld, parts in ((mp.blk_lo, lo), (mp.blk_hi, hi), (mp.blk_level, lev)):
+            buf = np.zeros(nbn, np.int32)
+            if parts:
+                buf[: self.n_node_blocks] = np.concatenate(parts)
+            fld.from_numpy(buf)
+        lb = np.zeros(mp.level_blk.shape[0], np.int32)
+        lb[: len(first)] = first
+        lb[len(first):] = first[-1]
+        mp.level_blk.from_numpy(lb)
+        self.level_blocks = first            # level m: blocks first[m]:first[m+1]

@@ -1,0 +1,192 @@
+"""The run directory's contents while a run writes them (layout: the README).
+
+:class:`RunOutputs` opens the CSV logs (``metrics.csv``; for small runs
+``pairs.csv`` and ``yaws.csv``), the frame and trajectory writers, and writes
+the state, topology and manifest files; :func:`load_run` reads a run back.
+The directory itself (exclusive creation, the lock) is :mod:`.rundir`'s.
+Every whole file is written atomically (:mod:`.io`); CSVs grow by whole rows.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import platform
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .io import CsvLog, overwrite_in_place, read_csv, read_json, save_npz, save_state, write_json
+
+
+class RunOutputs:
+    """The files of one run in ``out`` (None: a run without files; every method is then
+    a no-op)."""
+
+    def __init__(self, out: Path | None, cfg: Any):
+        self.out, self.cfg = out, cfg
+        self.logs: dict[str, CsvLog] = {}
+        self.frames: Any = None
+        self.trajectory: Any = None
+
+    def open(self, engine: Any, columns: list[str], small: bool,
+             trajectory_frames: int | None = None) -> None:
+        """Open (or, resuming, append to) the logs and writers the config asks for."""
+        if self.out is None:
+            return
+        o = self.cfg.output
+        if o.trajectory_every:
+            from .trajectory import FILE_NAME, TrajectoryWriter
+
+            self.trajectory = TrajectoryWriter(self.out / FILE_NAME, trajectory_frames)
+        if o.frame_every:
+            from .frames import FrameWriter
+
+            self.frames = FrameWriter(self.out, o.frame_size, o.frame_color_level,
+                                      self.cfg.obstacles.discs)
+        self.logs["metrics"] = CsvLog(self.out / "metrics.csv", columns)
+        if small:
+            if hasattr(engine.controller, "pair_names"):
+                self.logs["pairs"] = CsvLog(self.out / "pairs.csv",
+                                            ["step"] + engine.controller.pair_names())
+            self.logs["yaws"] = CsvLog(self.out / "yaws.csv",
+                                       ["step"] + [f"yaw_{i}" for i in range(self.cfg.n)])
+
+    def stop_pairs(self) -> None:
+        """The sibling pairs changed (a fault): pairs.csv ends here."""
+        if "pairs" in self.logs:
+            self.logs.pop("pairs").close()
+
+    def write_row(self, row: dict[str, Any], engine: Any) -> None:
+        """One logged step: the metrics row (exactly the declared columns), the sibling
+        distances and the yaws by UAV id."""
+        k = int(row["step"])
+        if "metrics" in self.logs:
+            self.logs["metrics"].write(row)
+        if "pairs" in self.logs:
+            self.logs["pairs"].write_values(
+                [k] + list(engine.controller.pair_distances(engine.slot_positions())))
+        if "yaws" in self.logs:
+            psi = np.full(self.cfg.n, np.nan)
+            psi[engine.ids] = engine.state().psi
+            self.logs["yaws"].write_values([k] + ["" if np.isnan(p) else p for p in psi])
+
+    def flush(self) -> None:
+        for lg in self.logs.values():
+            lg.flush()
+
+    def log_sizes(self) -> dict[str, int]:
+        return {k: lg.size() for k, lg in self.logs.items()}
+
+    def close(self) -> str:
+        """Close every log and writer; the first error as one line ('' if none)."""
+        err = ""
+        for obj in list(self.logs.values()) + ([self.trajectory] if self.trajectory else []):
+            try:
+                obj.close()
+            except OSError as exc:
+                err = err or one_line(exc)
+        return err
+
+    # -- whole files ----------------------------------------------------------
+    def save_state(self, name: str, engine: Any) -> None:
+        """A state file, only of a finite state (a diverged state is never written)."""
+        if self.out is None:
+            return
+        st = engine.state()
+        if not (np.all(np.isfinite(st.x)) and np.all(np.isfinite(st.v))
+                and np.all(np.isfinite(st.psi))):
+            raise FloatingPointError(f"{name}: the state is not finite; not written")
+        save_state(self.out / name, st, id=engine.ids, frozen=engine.frozen)
+
+    def save_topology(self, engine: Any) -> None:
+        """topology.npz: the layer graph in force, by UAV id (none for a flat controller)."""
+        if self.out is None or engine.topology is None:
+            return
+        d = engine.topology.to_npz_dict()
+        active_ids = engine.ids[~engine.frozen]
+        d["order"] = active_ids[d["order"]]             # slot -> UAV id
+        if "parent_1" in d:                             # by UAV id, -1 for removed/frozen
+            p1 = np.full(self.cfg.n, -1, np.int64)
+            p1[active_ids] = d["parent_1"]
+            d["parent_1"] = p1
+        save_npz(self.out / "topology.npz", **d)
+
+    def write_manifest(self, man: dict[str, Any]) -> str:
+        """manifest.json; when the disk is full, a short one written in place. Returns
+        '' or what went wrong (one line)."""
+        if self.out is None:
+            return ""
+        try:
+            write_json(self.out / "manifest.json", man)
+            return ""
+        except OSError as exc:
+            msg = f"manifest.json cut short ({one_line(exc)})"
+            try:
+                overwrite_in_place(self.out / "manifest.json", json.dumps(
+                    {"package": "taichi_swarm", "status": "failed",
+                     "message": (man.get("message", "") + "; " + msg)[:300],
+                     "steps": man.get("steps")}))
+            except OSError:
+                msg += "; manifest.json could not be written at all"
+            return msg
+
+
+def manifest_base(cfg: Any, backend: Any, arch: str, start_iso: str, status: str,
+                  config_sha: str, describe: dict[str, Any]) -> dict[str, Any]:
+    """The manifest's fixed fields: versions, backend, run, provenance."""
+    import taichi as ti
+
+    man = {
+        "package": "taichi_swarm", "version": __version__,
+        "taichi": ".".join(map(str, ti.__version__)), "python": platform.python_version(),
+        "numpy": np.__version__, "arch": arch, "threads": backend.threads,
+        "precision": cfg.precision, "seed": cfg.seed, "n": cfg.n,
+    }
+    man.update(describe)
+    man.update({"host": platform.node(), "start": start_iso, "status": status,
+                "config_sha256": config_sha, "source_revision": source_revision()})
+    return man
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception as one line: its type and the first line of its message."""
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+@functools.lru_cache(maxsize=1)
+def source_revision() -> str | None:
+    """The git revision of the code when it runs from a git checkout (``+dirty`` when
+    tracked files differ from it), else None."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return None
+    try:
+        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (rev + ("+dirty" if dirty else "")) if rev else None
+
+
+def load_run(run_dir: str | Path) -> dict[str, Any]:
+    """A run directory: manifest, metrics columns, and the small-run logs if present."""
+    run_dir = Path(run_dir)
+    man_path = run_dir / "manifest.json"
+    if not man_path.is_file():
+        raise ValueError(f"run: {run_dir} is not a run directory (no manifest.json)")
+    out: dict[str, Any] = {"manifest": read_json(man_path, "run"),
+                           "metrics": read_csv(run_dir / "metrics.csv")}
+    for name in ("pairs", "yaws"):
+        p = run_dir / f"{name}.csv"
+        if p.is_file():
+            out[name] = read_csv(p)
+    return out
