@@ -124,6 +124,23 @@ class MetricFields:
         self.yaw_hist = ti.field(ti.i32, HIST_BINS)
 
 
+class ProximityFields:
+    """The proximity-graph metrics (kernels/proximity.py): block partials and the
+    union-find labels of the connected components."""
+
+    def __init__(self, cap: int):
+        self.BLOCK = metric_block(cap)
+        self.part = ti.Vector.field(4, ti.f64, cap // self.BLOCK + 1)
+        self.labels = ti.field(ti.i32, cap)
+
+
+class HeadingFields:
+    """The flat heading schedules' buffer: the next yaw of every slot (a synchronous update)."""
+
+    def __init__(self, cap: int):
+        self.psi_next = ti.field(float, cap)
+
+
 class ObstacleFields:
     """Static discs: (cx, cy, radius) rows."""
 

@@ -11,8 +11,8 @@ from .fastmath import sincos_f
 from .forces import layer_pair
 
 # columns of the per-UAV partials
-KE, W, DMIN, NEAR, KEMAX, VX, VY, SIN, COS, ACTIVE, VDEV, YDEV = range(12)
-N_UAV_COLS = 12
+KE, W, DMIN, NEAR, KEMAX, VX, VY, SIN, COS, ACTIVE, VDEV, YDEV, VDEV2 = range(13)
+N_UAV_COLS = 13
 # columns of the per-level node partials
 EMAX, ESUM, ENERGY = range(3)
 # histograms: 4 bins per octave, read off a float32's exponent and top two
@@ -75,10 +75,12 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
 @ti.kernel
 def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32,
                            vmx: ti.f64, vmy: ti.f64, mean_yaw: ti.f64):
-    """Block maxima of |v - mean v| and of |wrap(psi - mean yaw)| (second pass),
+    """Block maxima of |v - mean v| and of |wrap(psi - mean yaw)|, the sum of
+    |v - mean v|^2 (second pass),
     and per block the histogram of the yaw deviations [deg] (mp.uav_hist rows)."""
     for b in range((n + B - 1) // B):
         vdev = ti.cast(0.0, ti.f64)
+        vdev2 = ti.cast(0.0, ti.f64)
         ydev = ti.cast(0.0, ti.f64)
         for q in range(mp.uav_hist.shape[1]):
             mp.uav_hist[b, q] = 0
@@ -88,12 +90,14 @@ def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: t
                 dx = ti.cast(v[0], ti.f64) - vmx
                 dy = ti.cast(v[1], ti.f64) - vmy
                 vdev = ti.max(vdev, ti.sqrt(dx * dx + dy * dy))
+                vdev2 += dx * dx + dy * dy
                 yd = ti.abs(wrap(ti.cast(sw.psi[i], ti.f64) - mean_yaw))
                 ydev = ti.max(ydev, yd)
                 q = hist_bin(yd * 57.29577951308232, mp.uav_hist.shape[1])
                 mp.uav_hist[b, q] = mp.uav_hist[b, q] + 1    # row b is this thread's
         mp.uav[b, VDEV] = vdev
         mp.uav[b, YDEV] = ydev
+        mp.uav[b, VDEV2] = vdev2
 
 
 @ti.kernel

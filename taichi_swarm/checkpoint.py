@@ -56,6 +56,7 @@ def write_checkpoint(path: Path, engine: Any, ls: LoopState, config_sha: str,
         "log_sizes": np.asarray(json.dumps(log_sizes)),
         "trajectory_frames": np.int64(trajectory_frames),
         "n_layers_start": np.int64(n_layers_start),
+        "controller_state": np.asarray(json.dumps(engine.controller.state_dict())),
     }
     for m, cp in enumerate(topo.child_ptr, start=1):
         arrays[f"child_ptr_{m}"] = cp

@@ -5,7 +5,8 @@ the largest deviation from that target before the update [rad]; the phase
 machine (:mod:`.phases`) decides when a stage is done. Stages: the sequential
 schedule runs layer 1, 2, ..., L in turn (stage = the active layer); the
 concurrent one has a single stage 0 (every level at once, toward the mean of
-means).
+means); the Vicsek schedule (flat, any controller) has a single stage 0: every
+UAV turns toward the circular mean of the yaws within ``consensus.radius``.
 
 A new schedule is a class with ``first_stage``, ``last_stage``, ``available``
 and ``step(stage)``, registered in :func:`make_headings`.
@@ -16,7 +17,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-SCHEDULES = ("sequential", "concurrent")
+from .config import SCHEDULES
 
 
 class LayeredHeadings:
@@ -75,9 +76,45 @@ class LayeredHeadings:
         return float(sw.max_yaw_dev[None])
 
 
-def make_headings(cfg: Any, fields: Any, controller: Any) -> Any:
+class VicsekHeadings:
+    """The flat baseline: a synchronous Vicsek step over the UAVs within the radius
+    (``consensus.radius``, default 1.2 r_1), the same gain and rate limit as the
+    layered schedules. Its neighbours come from a grid built on the current positions."""
+
+    available = True
+    first_stage = 0
+    last_stage = 0
+
+    def __init__(self, cfg: Any, fields: Any, controller: Any):
+        from taichi_swarm.kernels.fields import HeadingFields
+
+        self.cfg, self.fields, self.ctl = cfg, fields, controller
+        self.buf = fields.extra("headings", HeadingFields)
+        self.radius = cfg.consensus.radius or 1.2 * cfg.model.r0
+        self.n_active = 0
+
+    def invalidate(self) -> None:
+        pass
+
+    def step(self, stage: int) -> float:
+        from taichi_swarm.kernels import flocking as KF
+        from taichi_swarm.kernels import grid as G
+
+        f, c = self.fields, self.cfg.consensus
+        G.grid_build(f.swarm, f.grid, self.n_active, max(self.radius, self.ctl.grid_cell()))
+        max_turn = math.radians(c.omega_max_deg) * self.cfg.model.dt
+        KF.vicsek_step(f.swarm, f.grid, self.buf.psi_next, self.n_active, self.radius, c.kappa,
+                       max_turn)
+        return float(f.swarm.max_yaw_dev[None])
+
+
+def make_headings(cfg: Any, fields: Any, controller: Any, n_active: int) -> Any:
     """The schedule ``cfg.consensus.schedule`` names, for this controller."""
     name = cfg.consensus.schedule
+    if name == "vicsek":
+        h = VicsekHeadings(cfg, fields, controller)
+        h.n_active = n_active
+        return h
     if name in ("sequential", "concurrent"):
         return LayeredHeadings(cfg, fields, controller)
     raise ValueError(f"consensus.schedule: must be one of {', '.join(SCHEDULES)}, got {name!r}")

@@ -32,6 +32,9 @@ LAYER_STATS = ("max", "mean", "p50", "p95")
 SWARM_COLUMNS = ["min_dist", "near_miss", "kinetic", "potential", "energy", "max_speed",
                  "vel_disagreement", "yaw_spread_deg", "yaw_dev_p50_deg", "yaw_dev_p95_deg",
                  "polarization"]
+#: the proximity graph's columns (pairs closer than r = range_ratio d), for every controller
+PROXIMITY_COLUMNS = ["vel_mismatch", "deviation_energy", "proximity_pairs", "components",
+                     "comm_mean", "comm_max"]
 
 
 def layer_column(stat: str, m: int) -> str:
@@ -50,7 +53,7 @@ def layer_of_column(name: str) -> tuple[str, int] | None:
 def columns(n_layers: int) -> list[str]:
     """The metrics.csv header of a multi-layer run with ``n_layers`` layers."""
     return (RUN_COLUMNS + [layer_column(s, m) for m in range(1, n_layers + 1) for s in LAYER_STATS]
-            + SWARM_COLUMNS)
+            + SWARM_COLUMNS + PROXIMITY_COLUMNS)
 
 
 def hist_percentile(counts: np.ndarray, q: float) -> float:
@@ -108,14 +111,16 @@ class MetricsRecorder:
 
     engine: the :class:`taichi_swarm.simulation.Engine` whose last
     ``compute_forces(with_metrics=True)`` left the per-UAV terms in its fields.
-    Columns: :data:`RUN_COLUMNS`, the controller's own, :data:`SWARM_COLUMNS`.
+    Columns: :data:`RUN_COLUMNS`, the controller's own, :data:`SWARM_COLUMNS`,
+    :data:`PROXIMITY_COLUMNS`.
     """
 
     def __init__(self, engine: "Engine"):
         self.engine = engine
 
     def columns(self) -> list[str]:
-        return RUN_COLUMNS + self.engine.controller.metric_columns() + SWARM_COLUMNS
+        return (RUN_COLUMNS + self.engine.controller.metric_columns() + SWARM_COLUMNS
+                + PROXIMITY_COLUMNS)
 
     def values(self) -> dict[str, Any]:
         """Every column but the run's own (step, time, phase, consensus_layer).
@@ -154,7 +159,46 @@ class MetricsRecorder:
         row["yaw_dev_p95_deg"] = hist_percentile(yh, 0.95)
         row["polarization"] = (float(np.hypot(part[:, KM.SIN].sum(), part[:, KM.COS].sum()) / act)
                                if act else 1.0)
+        row["vel_mismatch"] = float(part[:, KM.VDEV2].sum() / max(act, 1.0))
+        row.update(self.proximity() if self.with_proximity else
+                   {c: "" for c in PROXIMITY_COLUMNS[1:]})     # declared, not computed
         return row
+
+    @property
+    def with_proximity(self) -> bool:
+        cfg = self.engine.cfg
+        mode = cfg.output.proximity
+        return mode == "yes" or (mode == "auto" and (cfg.n <= 131072
+                                                     or cfg.controller != "multilayer"))
+
+    def proximity(self) -> dict[str, Any]:
+        """The proximity graph's columns (docs/model.md section 6): the deviation energy
+        (mean of (D - d)^2 / d^2 over the pairs closer than r), their number, the graph's
+        connected components, and the values each UAV receives per step (mean, max):
+        the controller's fixed count, or one per neighbour within r."""
+        from taichi_swarm.kernels import proximity as KP
+        from taichi_swarm.kernels.fields import ProximityFields
+
+        eng = self.engine
+        pf = eng.fields.extra("proximity", ProximityFields)
+        d, r = eng.controller.proximity()
+        na, B = eng.n_active, pf.BLOCK
+        nb = (na + B - 1) // B
+        KP.proximity_partials(eng.fields.swarm, eng.fields.grid, pf.part, na, B, d, r)
+        part = pf.part.to_numpy()[:nb]
+        pairs = float(part[:, 1].sum())
+        KP.components_init(pf.labels, na)
+        while KP.components_hook(eng.fields.swarm, eng.fields.grid, pf.labels, na, r):
+            pass
+        comm = eng.controller.comm_counts()
+        if comm is None:
+            c_mean, c_max = float(part[:, 2].sum() / max(na, 1)), int(part[:, 3].max())
+        else:
+            c_mean, c_max = float(comm.mean()), int(comm.max())
+        return {"deviation_energy": float(part[:, 0].sum() / pairs) if pairs else 0.0,
+                "proximity_pairs": int(pairs),
+                "components": int(KP.components_count(pf.labels, na)),
+                "comm_mean": c_mean, "comm_max": c_max}
 
 
 # -- per-pair data for small runs (figure 2) ---------------------------------

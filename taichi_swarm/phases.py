@@ -19,7 +19,8 @@ advances, read top to bottom:
 
 A phase that is disabled (consensus without ``consensus.enabled`` or with
 nothing to agree over, migration without ``migration.enabled``) is skipped.
-Settling steps of every criterion (:data:`CRITERIA`) are recorded here too
+For a flat controller (no layers) the formation ends when the swarm is at
+rest. Settling steps of every criterion (:data:`CRITERIA`) are recorded here too
 (:meth:`PhaseMachine.record`; the rule: :mod:`.settling`).
 """
 
@@ -34,8 +35,8 @@ from . import settling
 from .metrics import layer_column
 
 ORDER = ("formation", "consensus", "migration", "done")
-CRITERIA = ("layer1_err_2pct", "all_layers_err_2pct", "at_rest", "yaw_spread_3deg",
-            "yaw_spread_0.1deg")
+CRITERIA = ("layer1_err_2pct", "all_layers_err_2pct", "lattice_dev_1e-2", "at_rest",
+            "yaw_spread_3deg", "yaw_spread_0.1deg")
 
 
 @dataclass
@@ -189,6 +190,7 @@ class PhaseMachine:
                                  for s0, ok in zip(ls.settled_layers, per_layer)]
             tests = {"layer1_err_2pct": per_layer[0] if per_layer else True,
                      "all_layers_err_2pct": all(per_layer),
+                     "lattice_dev_1e-2": row["deviation_energy"] < 0.01,
                      "at_rest": k > 0 and at_rest(self.cfg, row, engine.r_layer)}
         if "consensus" in ls.phase_start and k >= ls.phase_start["consensus"]:
             tests["yaw_spread_3deg"] = row["yaw_spread_deg"] < 3.0

@@ -209,6 +209,8 @@ class Runner:
         topo = Topology(order=ck["order"], child_ptr=tuple(ck["child_ptr"]), g=cfg.g)
         state = InitialState(ck["x"], ck["v"], ck["psi"], int(ck["step"]))
         eng = self.engine = Engine(cfg, state, ids=ck["id"], topology=topo, frozen=ck["frozen"])
+        if "controller_state" in ck:
+            eng.controller.load_state_dict(json.loads(str(ck["controller_state"])))
         ls = LoopState.from_json(str(ck["loop"]))
         ls.resumed_at.append(int(ck["step"]))
         for name, size in json.loads(str(ck["log_sizes"])).items():   # rows after the

@@ -61,7 +61,7 @@ class Engine:
         self.slot_rows = np.concatenate([active[self.controller.slot_order()],
                                          np.nonzero(self.frozen)[0]]).astype(np.int64)
         self.slot_ids = self.ids[self.slot_rows]
-        self.headings = make_headings(cfg, self.fields, self.controller)
+        self.headings = make_headings(cfg, self.fields, self.controller, self.n_active)
         self.recorder = MetricsRecorder(self)
         self._upload_slots()
         self.set_state(state.x, state.v, state.psi)
@@ -127,7 +127,7 @@ class Engine:
         metrics, the per-UAV terms the recorder reduces)."""
         from taichi_swarm.kernels import grid as G
 
-        G.grid_build(self.fields.swarm, self.fields.grid, self.n, self.cfg.model.r0)
+        G.grid_build(self.fields.swarm, self.fields.grid, self.n, self.controller.grid_cell())
         self.controller.forces(self.n, self.n_active, with_metrics)
 
     def integrate(self, v_cruise: float = 0.0) -> None:
@@ -138,6 +138,7 @@ class Engine:
         D.integrate(self.fields.swarm, self.n, self.controller.damping(), m.dt, v_cruise,
                     m.a_max, m.v_max)
         self.step_count += 1
+        self.controller.advance(m.dt, v_cruise, self)
 
     def heading_step(self, stage: int) -> float:
         """One heading-consensus update of the schedule's ``stage``; the largest

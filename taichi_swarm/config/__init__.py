@@ -14,13 +14,13 @@ from .run import Config
 from .sections import *  # noqa: F401,F403
 from .sections import (CLOSING_FACTOR, COLLISION_LAWS, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_GAIN, MAX_N0,
                        MAX_STEPS, PAPER_N, PAPER_SIDE, R_RULES, ConfigError, ConsensusConfig,
-                       FaultConfig, FormationConfig, MigrationConfig, ModelConfig, ObstacleConfig,
-                       OutputConfig, expected_layers, overlapping_layers, polygon_circumradius,
+                       FaultConfig, FlockingConfig, FormationConfig, MigrationConfig, ModelConfig, ObstacleConfig,
+                       OutputConfig, SCHEDULES, expected_layers, overlapping_layers, polygon_circumradius,
                        precision_warnings)
 from .toml import (RENAMED, apply_overrides, config_fields, config_from_dict, config_to_toml,
                    load_config, parse_value, same_config, set_value)
 
-__all__ = ["Config", "ConfigError", "ConsensusConfig", "FaultConfig", "FormationConfig",
+__all__ = ["Config", "ConfigError", "ConsensusConfig", "FaultConfig", "FlockingConfig", "FormationConfig",
            "MigrationConfig", "ModelConfig", "ObstacleConfig", "OutputConfig", "RENAMED",
            "apply_overrides", "config_fields", "config_from_dict", "config_to_toml",
            "expected_layers", "load_config", "overlapping_layers", "parse_value",

@@ -10,10 +10,14 @@ from pathlib import Path
 from typing import Any
 
 from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_N0, MAX_STEPS, PAPER_N,
+                       FlockingConfig,
                        PAPER_SIDE, ConsensusConfig, FaultConfig, FormationConfig,
                        MigrationConfig, ModelConfig, ObstacleConfig, OutputConfig, _check,
                        _coerce, _to_plain, expected_layers, overlapping_layers,
                        precision_warnings)
+
+
+SECTIONS = ("model", "formation", "consensus", "flocking", "migration", "obstacles", "output")
 
 
 @dataclass(frozen=True)
@@ -38,10 +42,12 @@ class Config:
     precision: str = "f32"
     """'f32' or 'f64' for the kernels"""
     controller: str = "multilayer"
-    """the force law: 'multilayer' (the paper's)"""
+    """the force law: 'multilayer' (the paper's) or 'olfati_saber' (flat flocking,
+    section [flocking])"""
     model: ModelConfig = field(default_factory=ModelConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
     consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
+    flocking: FlockingConfig = field(default_factory=FlockingConfig)
     migration: MigrationConfig = field(default_factory=MigrationConfig)
     obstacles: ObstacleConfig = field(default_factory=ObstacleConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
@@ -66,7 +72,7 @@ class Config:
                    f"{'an integer' if tp is int else 'a string'}"
                    + (" (a file name; pass arrays as Simulation(cfg, init=...))"
                       if name == "init" else ""), type(val).__name__ if name == "init" else val)
-        for name in ("model", "formation", "consensus", "migration", "obstacles", "output"):
+        for name in SECTIONS:
             want = typing.get_type_hints(Config)[name]
             sec = getattr(self, name)
             _check(isinstance(sec, want), name, f"a {want.__name__}", type(sec).__name__)
@@ -97,9 +103,13 @@ class Config:
         _check(self.precision in ("f32", "f64"), "precision", "'f32' or 'f64'", self.precision)
         _check(self.controller in CONTROLLERS, "controller",
                " or ".join(repr(c) for c in CONTROLLERS), self.controller)
+        if self.controller != "multilayer":
+            _check(self.consensus.schedule == "vicsek", "consensus.schedule",
+                   f"'vicsek' with controller = {self.controller!r} (the layered schedules "
+                   "need the layer graph)", self.consensus.schedule)
         if self.init and check_files:
             _check(Path(self.init).is_file(), "init", "an existing state file", self.init)
-        for sec in ("model", "formation", "consensus", "migration", "obstacles", "output"):
+        for sec in SECTIONS:
             getattr(self, sec).validate()
         _check(self.formation.min_steps <= self.formation_max_steps, "formation.min_steps",
                f"<= formation.max_steps = {self.formation_max_steps}", self.formation.min_steps)

@@ -18,7 +18,8 @@ MAX_COORD = 1e7            # |position| [m]: squared distances stay finite in fl
 MAX_N0 = 1024
 MAX_GAIN = 1e9             # gains and dt: a collision term eta r0 / d_min stays finite
 R_RULES = ("separated", "geometric")
-CONTROLLERS = ("multilayer",)
+CONTROLLERS = ("multilayer", "olfati_saber")
+SCHEDULES = ("sequential", "concurrent", "vicsek")
 COLLISION_LAWS = ("paper", "continuous")
 #: closing time of the top layer from a scatter, t = CLOSING_FACTOR k1 r_L / zeta
 #: (measured on this engine: the log potential is weak near its target)
@@ -193,7 +194,10 @@ class ConsensusConfig:
 
     enabled: bool = True
     schedule: str = "sequential"
-    """'sequential' (the paper: layer by layer) or 'concurrent' (baseline)"""
+    """'sequential' (the paper: layer by layer), 'concurrent' (every layer at once) or
+    'vicsek' (flat: toward the mean yaw of the UAVs within ``radius``)"""
+    radius: float = 0.0
+    """the Vicsek schedule's neighbourhood radius [m]; 0 = 1.2 r_1"""
     kappa: float = 0.1
     """fraction of the yaw error corrected per step (1 = the paper's eq. 23)"""
     omega_max_deg: float = 180.0
@@ -204,14 +208,66 @@ class ConsensusConfig:
     max_steps: int = 2000
 
     def validate(self) -> None:
-        _check(self.schedule in ("sequential", "concurrent"), "consensus.schedule",
-               "'sequential' or 'concurrent'", self.schedule)
+        _check(self.schedule in SCHEDULES, "consensus.schedule",
+               ", ".join(repr(x) for x in SCHEDULES), self.schedule)
+        _check(0 <= self.radius <= MAX_COORD, "consensus.radius",
+               f"in [0, {MAX_COORD:g}] m (0 = 1.2 r_1)", self.radius)
         _check(0 < self.kappa <= 1, "consensus.kappa", "in (0, 1]", self.kappa)
         _check(self.omega_max_deg >= 0, "consensus.omega_max_deg", ">= 0 (0 = no limit)",
                self.omega_max_deg)
         _check(0 < self.tol_deg < 180, "consensus.tol_deg", "in (0, 180)", self.tol_deg)
         _check(0 <= self.max_steps <= MAX_STEPS, "consensus.max_steps", f"in [0, {MAX_STEPS:g}]",
                self.max_steps)
+
+
+@dataclass(frozen=True)
+class FlockingConfig:
+    """The Olfati-Saber flocking controller (``controller = "olfati_saber"``): R.
+    Olfati-Saber, IEEE TAC 51(3), 2006, algorithm 2 (docs/model.md section 8)."""
+
+    d: float = 0.0
+    """desired distance of the alpha-lattice [m]; 0 = r_1 (model.r[0])"""
+    range_ratio: float = 1.2
+    """interaction range r = range_ratio * d"""
+    epsilon: float = 0.1
+    """of the sigma-norm"""
+    a: float = 5.0
+    b: float = 5.0
+    """of the action function phi (0 < a <= b)"""
+    h_alpha: float = 0.2
+    h_beta: float = 0.9
+    """of the bump functions of the lattice and of the obstacles"""
+    c1_alpha: float = 3.0
+    c2_alpha: float = 3.4641016151377544
+    """gains of the lattice term (gradient, velocity consensus) [1/s^2 scale]"""
+    c1_beta: float = 20.0
+    c2_beta: float = 8.94427190999916
+    """gains of the obstacle term"""
+    c1_gamma: float = 1.0
+    c2_gamma: float = 2.0
+    """gains of the navigational feedback toward the reference point"""
+    d_beta_ratio: float = 0.6
+    """obstacle distance d' = d_beta_ratio * d; its range is 1.2 d'"""
+    reference: tuple[float, ...] = ()
+    """(x, y) of the reference point [m]; () = the centroid of the start. It is
+    at rest until migration, then moves at migration.speed along the circular
+    mean yaw of the swarm at the migration's start"""
+
+    def validate(self) -> None:
+        for k in ("d", "range_ratio", "epsilon", "a", "b", "h_alpha", "h_beta", "c1_alpha",
+                  "c2_alpha", "c1_beta", "c2_beta", "c1_gamma", "c2_gamma", "d_beta_ratio"):
+            v = getattr(self, k)
+            _check(0 <= v <= MAX_GAIN, f"flocking.{k}", f"in [0, {MAX_GAIN:g}]", v)
+        _check(self.range_ratio > 1, "flocking.range_ratio", "> 1", self.range_ratio)
+        _check(self.epsilon > 0, "flocking.epsilon", "> 0", self.epsilon)
+        _check(0 < self.a <= self.b, "flocking.a", f"in (0, b = {self.b:g}]", self.a)
+        for k in ("h_alpha", "h_beta"):
+            _check(0 < getattr(self, k) < 1, f"flocking.{k}", "in (0, 1)", getattr(self, k))
+        _check(self.d_beta_ratio > 0, "flocking.d_beta_ratio", "> 0", self.d_beta_ratio)
+        _check(len(self.reference) in (0, 2), "flocking.reference", "[] or [x, y] in m",
+               list(self.reference))
+        _check(all(abs(c) <= MAX_COORD for c in self.reference), "flocking.reference",
+               f"coordinates within +-{MAX_COORD:g} m", list(self.reference))
 
 
 @dataclass(frozen=True)
@@ -279,6 +335,10 @@ class OutputConfig:
     """steps between metric rows"""
     safety_distance: float = 0.0
     """near-miss distance [m]; 0 means 0.25 * r[0]"""
+    proximity: str = "auto"
+    """proximity-graph columns (deviation energy, components, communication): 'yes',
+    'no' (the columns stay empty) or 'auto' (yes up to 131072 UAVs or for a flat
+    controller; at 10^6 they cost a few hundred ms per logged step)"""
     log_pairs: str = "auto"
     """log every neighbour-pair distance and yaw: 'auto' (n <= 200), 'yes', 'no'"""
     guard_every: int = 10
@@ -299,6 +359,8 @@ class OutputConfig:
     def validate(self) -> None:
         _check(self.log_every >= 1, "output.log_every", ">= 1", self.log_every)
         _check(self.safety_distance >= 0, "output.safety_distance", ">= 0", self.safety_distance)
+        _check(self.proximity in ("auto", "yes", "no"), "output.proximity",
+               "'auto', 'yes' or 'no'", self.proximity)
         _check(self.log_pairs in ("auto", "yes", "no"), "output.log_pairs",
                "'auto', 'yes' or 'no'", self.log_pairs)
         _check(self.guard_every >= 1, "output.guard_every", ">= 1", self.guard_every)

@@ -1,7 +1,7 @@
 """Controllers: what computes each UAV's formation force (see :mod:`.base`).
 
 ``controller = "multilayer"`` (the paper's, :mod:`.multilayer`) is the
-default. A new controller is one module with a class that follows
+default; ``"olfati_saber"`` (:mod:`.olfati_saber`) is the flat flocking baseline. A new controller is one module with a class that follows
 :class:`.base.Controller`, registered in :data:`CONTROLLERS`; the engine, the
 runner and the phase machine do not change.
 """
@@ -28,6 +28,10 @@ def make_controller(cfg: Any, fields: Any, x_active: np.ndarray, **kwargs: Any) 
         from .multilayer import MultiLayerController
 
         return MultiLayerController(cfg, fields, x_active, **kwargs)
+    if name == "olfati_saber":
+        from .olfati_saber import OlfatiSaberController
+
+        return OlfatiSaberController(cfg, fields, x_active, **kwargs)
     raise ValueError(f"controller: must be one of {', '.join(CONTROLLERS)}, got {name!r}")
 
 

@@ -37,6 +37,10 @@ class Controller(Protocol):
         """k1 [1/s] of the integration: 0 when :meth:`forces` damps on its own."""
         ...
 
+    def grid_cell(self) -> float:
+        """The neighbour grid's smallest cell side [m]: the largest radius its kernels query."""
+        ...
+
     def forces(self, n: int, n_active: int, with_metrics: bool) -> None:
         """The force of every slot ``0:n`` (frozen ones ``n_active:n`` too) into
         ``fields.swarm.f``; with metrics also the per-UAV terms (ke, w_obs, dmin, near)."""
@@ -49,6 +53,27 @@ class Controller(Protocol):
     def metric_values(self) -> dict[str, Any]:
         """Those columns' values after ``forces(with_metrics=True)``, and ``potential``:
         the controller's share of the potential energy."""
+        ...
+
+    def advance(self, dt: float, v_cruise: float, engine: Any) -> None:
+        """After each integration step (``v_cruise`` > 0 during migration): move whatever
+        the controller keeps besides the UAVs (a reference point)."""
+        ...
+
+    def comm_counts(self) -> np.ndarray | None:
+        """(n_active,) values each slot receives per step when the graph fixes them; None:
+        one per neighbour within the interaction range (counted each logged step)."""
+        ...
+
+    def proximity(self) -> tuple[float, float]:
+        """(d, r) [m]: the lattice distance and the range of the proximity-graph metrics."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """JSON-able state a checkpoint must hold besides the UAVs (to resume bit for bit)."""
+        ...
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
         ...
 
     def describe(self) -> dict[str, Any]:

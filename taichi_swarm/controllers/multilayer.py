@@ -95,6 +95,37 @@ class MultiLayerController:
     def damping(self) -> float:
         return self.cfg.model.k1
 
+    def grid_cell(self) -> float:
+        """The grid's smallest cell side: the collision range r0."""
+        return self.cfg.model.r0
+
+    def advance(self, dt: float, v_cruise: float, engine: Any) -> None:
+        """Nothing moves but the UAVs (migration is the cruise term of the integration)."""
+
+    def comm_counts(self) -> np.ndarray:
+        """(n_active,) values each slot receives per step: at every level, one per sibling
+        (a UAV's at layer 1, a sibling group's centroid above)."""
+        topo = self.topology
+        out = np.zeros(topo.n, np.int64)
+        for m in range(1, self.n_layers + 1):
+            kids = np.diff(topo.child_ptr[m - 1])
+            out += kids[topo.ancestor_of_slots(m)] - 1
+        return out
+
+    def proximity(self) -> tuple[float, float]:
+        """(d, r) of the proximity-graph metrics: the flocking lattice's (d = r_1 unless
+        flocking.d is set), so every controller is measured alike."""
+        from .olfati_saber import flocking_distance
+
+        d = flocking_distance(self.cfg)
+        return d, self.cfg.flocking.range_ratio * d
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        pass
+
     def n_parallel(self, lev_lo: int, lev_hi: int) -> int:
         """Levels lev_lo:lev_hi that get parallel loops of their own (kernels/levels.py)."""
         from taichi_swarm.kernels.levels import n_parallel

@@ -1,0 +1,180 @@
+"""The Olfati-Saber flocking controller's forces (R. Olfati-Saber, IEEE TAC 51(3),
+2006, algorithm 2; docs/model.md section 8), and the Vicsek heading step.
+
+u_i = u_alpha (lattice: gradient of the pair potential and velocity consensus
+over the neighbours within r) + u_beta (disc obstacles as beta agents) +
+u_gamma (navigational feedback toward a reference point). Sums over neighbours
+run in 64-bit fixed point (units ``1 / fx``), so the result does not depend on
+the order in which the grid hands the candidates over. The neighbour walk is
+:func:`kernels.grid.gather`; the parameters travel as one ``ti.Struct``
+(:func:`params`).
+"""
+
+import taichi as ti
+
+from .consensus import wrap_near
+from .fastmath import atan2_f, sincos_f
+from .grid import gather, grid_view, reach
+
+PI = 3.141592653589793
+
+
+@ti.func
+def params(eps: float, a: float, b: float, c: float, h_a: float, h_b: float, d_a: float,
+           r_a: float, r: float, c1a: float, c2a: float, c1b: float, c2b: float, d_b: float,
+           r_b: float, c1g: float, c2g: float, qr, pr, with_gamma: ti.i32, fx: float,
+           n_active: ti.i32, n_discs: ti.i32, r0: float, safety: float):
+    """The controller's parameters as one block (d_a, r_a, d_b: sigma-norms of d, r, d';
+    r, r_b: the lattice's and the obstacles' ranges in metres)."""
+    return ti.Struct(eps=eps, a=a, b=b, c=c, h_a=h_a, h_b=h_b, d_a=d_a, r_a=r_a, r2=r * r,
+                     c1a=c1a, c2a=c2a, c1b=c1b, c2b=c2b, d_b=d_b, rb2=r_b * r_b, c1g=c1g,
+                     c2g=c2g, qr=qr, pr=pr, with_gamma=with_gamma, fx=fx, n_active=n_active,
+                     n_discs=n_discs, r0=r0, r0sq=r0 * r0, safety=safety)
+
+
+@ti.func
+def bump(s, h):
+    """rho_h(s): 1 on [0, h), a cosine down to 0 on [h, 1], 0 beyond."""
+    res = 0.0
+    if s < h:
+        res = 1.0
+    elif s <= 1.0:
+        res = 0.5 * (1.0 + ti.cos(PI * (s - h) / (1.0 - h)))
+    return res
+
+
+@ti.func
+def sigma1(z):
+    return z / ti.sqrt(1.0 + z * z)
+
+
+@ti.func
+def phi(z, a, b, c):
+    """The action function: ((a + b) sigma_1(z + c) + (a - b)) / 2."""
+    return 0.5 * ((a + b) * sigma1(z + c) + (a - b))
+
+
+@ti.func
+def alpha_pair(ctx, acc, j, xj, opts: ti.template()):
+    """:func:`kernels.grid.gather` work: neighbour j's lattice and velocity-consensus
+    terms on UAV ``ctx.i`` (``opts`` = (swarm container, with metrics?))."""
+    p = ctx.p
+    if j != ctx.i:
+        diff = xj - ctx.xi
+        d2 = diff.norm_sqr()
+        if d2 < p.r2:
+            sq = ti.sqrt(1.0 + p.eps * d2)
+            s = (sq - 1.0) / p.eps                     # ||q_j - q_i||_sigma
+            rho = bump(s / p.r_a, p.h_a)
+            g = p.c1a * rho * phi(s - p.d_a, p.a, p.b, p.c) / sq     # phi_alpha n_ij / diff
+            f = g * diff + (p.c2a * rho) * (opts[0].v[j] - ctx.vi)
+            acc.fo += ti.cast(f * p.fx, ti.i64)
+            if ti.static(opts[1]):
+                if d2 < p.r0sq and not (ctx.i >= p.n_active and j >= p.n_active):
+                    dist = ti.sqrt(d2)
+                    acc.dmn = ti.min(acc.dmn, dist)
+                    if j > ctx.i and dist < p.safety:
+                        acc.near += 1
+    return acc
+
+
+@ti.func
+def beta_terms(xi, vi, od: ti.template(), p):
+    """The disc obstacles as beta agents: the closest point of each disc's boundary
+    and its projected velocity."""
+    f = ti.Vector([0.0, 0.0])
+    for q in range(p.n_discs):
+        d3 = od.disc[q]
+        y = ti.Vector([d3[0], d3[1]])
+        rad = d3[2]
+        diff0 = xi - y
+        dist0 = diff0.norm()
+        if dist0 > rad:
+            mu = rad / dist0
+            ak = diff0 / dist0
+            qhat = mu * xi + (1.0 - mu) * y
+            phat = mu * (vi - ak * ak.dot(vi))
+            dq = qhat - xi
+            d2 = dq.norm_sqr()
+            if d2 < p.rb2:
+                sq = ti.sqrt(1.0 + p.eps * d2)
+                s = (sq - 1.0) / p.eps
+                rho = bump(s / p.d_b, p.h_b)
+                f += (p.c1b * rho * (sigma1(s - p.d_b) - 1.0) / sq) * dq \
+                    + (p.c2b * rho) * (phat - vi)
+    return f
+
+
+@ti.kernel
+def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: ti.i32,
+                    eps: float, a: float, b: float, c: float, h_a: float, h_b: float,
+                    d_a: float, r_a: float, r: float, c1a: float, c2a: float, c1b: float,
+                    c2b: float, d_b: float, r_b: float, c1g: float, c2g: float, qx: float,
+                    qy: float, px: float, py: float, with_gamma: ti.i32, fx: float,
+                    n_active: ti.i32, n_discs: ti.i32, r0: float, safety: float,
+                    with_metrics: ti.template()):
+    """u_alpha + u_beta + u_gamma of every slot 0..n-1 into ``sw.f`` (call with keyword
+    arguments; see :func:`params`). With metrics: ke, w_obs = 0 (the lattice potential
+    has no closed form), the minimum distance to any UAV within r0 (r0 if none) and
+    the near misses (pairs once)."""
+    p = params(eps, a, b, c, h_a, h_b, d_a, r_a, r, c1a, c2a, c1b, c2b, d_b, r_b, c1g, c2g,
+               ti.Vector([qx, qy]), ti.Vector([px, py]), with_gamma, fx, n_active, n_discs,
+               r0, safety)
+    for i in range(n):
+        gm, inv = grid_view(gd)
+        xi = sw.x[i]
+        vi = sw.v[i]
+        c0, c1 = reach(gm, inv, xi, r)
+        acc = gather(gd, sw.x, gm, inv, c0, c1, alpha_pair, ti.Struct(p=p, i=i, xi=xi, vi=vi),
+                     ti.Struct(fo=ti.Vector([0, 0], ti.i64), dmn=r0, near=0),
+                     (sw, with_metrics))
+        f = ti.cast(acc.fo, float) * (1.0 / fx) + beta_terms(xi, vi, od, p)
+        if with_gamma == 1:
+            e = xi - p.qr
+            f += -c1g * e / ti.sqrt(1.0 + e.norm_sqr()) - c2g * (vi - p.pr)
+        sw.f[i] = f
+        if ti.static(with_metrics):
+            sw.ke[i] = 0.5 * vi.norm_sqr()
+            sw.w_obs[i] = 0.0
+            sw.dmin[i] = acc.dmn
+            sw.near[i] = acc.near
+
+
+@ti.func
+def vicsek_pair(ctx, acc, j, xj, opts: ti.template()):
+    """:func:`kernels.grid.gather` work: the yaw of j (i itself included) within the
+    radius, as (sin, cos) in fixed point."""
+    if (xj - ctx.xi).norm_sqr() < ctx.r2:
+        s, c = sincos_f(opts[0].psi[j])
+        acc += ti.cast(ti.Vector([s, c]) * ctx.fx, ti.i64)
+    return acc
+
+
+VICSEK_FX = 2.0 ** 40     # (sin, cos) fixed point: 2^20 neighbours fit in 61 bits
+
+
+@ti.kernel
+def vicsek_step(sw: ti.template(), gd: ti.template(), psi_next: ti.template(),
+                n_active: ti.i32, radius: float, kappa: float, max_turn: float):
+    """One synchronous Vicsek step of the active UAVs: each turns toward the circular
+    mean of the yaws within ``radius`` (itself included) by kappa times the error,
+    at most ``max_turn`` (<= 0: no limit). max_yaw_dev = the largest |error| before
+    the step. The grid must be built on the current positions."""
+    sw.max_yaw_dev[None] = 0.0
+    for i in range(n_active):
+        gm, inv = grid_view(gd)
+        xi = sw.x[i]
+        c0, c1 = reach(gm, inv, xi, radius)
+        S = gather(gd, sw.x, gm, inv, c0, c1, vicsek_pair,
+                   ti.Struct(xi=xi, r2=radius * radius, fx=VICSEK_FX),
+                   ti.Vector([0, 0], ti.i64), (sw, False))
+        Sf = ti.cast(S, float) * (1.0 / VICSEK_FX)
+        psi = sw.psi[i]
+        err = wrap_near(atan2_f(Sf[0], Sf[1]) - psi)
+        step = kappa * err
+        if max_turn > 0:
+            step = ti.min(ti.max(step, -max_turn), max_turn)
+        psi_next[i] = wrap_near(psi + step)
+        ti.atomic_max(sw.max_yaw_dev[None], ti.abs(err))
+    for i in range(n_active):
+        sw.psi[i] = psi_next[i]

@@ -1,0 +1,105 @@
+"""The flat baselines against their float64 numpy references (taichi_swarm.reference_flocking):
+the Olfati-Saber forces, one Vicsek step, and the proximity-graph metrics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from taichi_swarm import reference_flocking as rf
+from taichi_swarm.config import ConfigError, config_from_dict
+from taichi_swarm.simulation import Engine
+from taichi_swarm.state import SwarmState
+
+DISCS = [[60.0, 80.0, 3.0], [200.0, 150.0, 5.0]]
+
+
+def _swarm(n: int, seed: int = 1):
+    side = np.sqrt(n) * 1.7                       # about 2 neighbours within r = 2.4 m
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0, side, (n, 2))
+    for cx, cy, rad in DISCS:                      # nobody starts inside a disc
+        inside = np.hypot(x[:, 0] - cx, x[:, 1] - cy) < rad + 0.2
+        x[inside, 0] += 2 * rad + 1.0
+    return x, rng.normal(0, 0.5, (n, 2)), rng.uniform(-np.pi, np.pi, n)
+
+
+def _engine(n: int, **over):
+    x, v, psi = _swarm(n)
+    data = {"n": n, "controller": "olfati_saber", "consensus": {"schedule": "vicsek"},
+            "obstacles": {"discs": DISCS}}
+    data.update(over)
+    return Engine(config_from_dict(data), SwarmState(x, v, psi, 0)), x, v, psi
+
+
+def _by_row(eng, field) -> np.ndarray:
+    a = field.to_numpy()[: eng.n].astype(np.float64)
+    out = np.empty_like(a)
+    out[eng.slot_rows] = a
+    return out
+
+
+def test_olfati_saber_forces_match_the_float64_reference(backend):
+    eng, x, v, _ = _engine(30000)
+    try:
+        eng.compute_forces(with_metrics=True)
+        got = _by_row(eng, eng.fields.swarm.f)
+        f = eng.cfg.flocking
+        want = rf.olfati_saber_accel(x, v, 2.0, c_alpha=f.c1_alpha, c_alpha_v=f.c2_alpha,
+                                     c_beta=f.c1_beta, c_beta_v=f.c2_beta,
+                                     discs=np.asarray(DISCS), q_r=x.mean(axis=0),
+                                     c1=f.c1_gamma, c2=f.c2_gamma, chunk=4000)
+        scale = np.abs(want).max()
+        assert np.abs(got - want).max() < 1e-4 * scale     # float32 positions (f64: 2e-9)
+        near_disc = np.hypot(x[:, 0] - 60.0, x[:, 1] - 80.0) < 3.0 + 1.44
+        assert near_disc.any()                     # the beta term was exercised
+    finally:
+        eng.release()
+
+
+def test_proximity_metrics_match_brute_force(backend):
+    eng, x, v, _ = _engine(20000)
+    try:
+        eng.compute_forces(with_metrics=True)
+        row = eng.metrics()
+        assert row["components"] == rf.connected_components(x, 2.4, chunk=4000)
+        nc = rf.neighbour_counts(x, 2.4, chunk=4000)
+        assert row["comm_max"] == nc.max()
+        assert row["comm_mean"] == pytest.approx(nc.mean(), rel=1e-12)
+        assert row["proximity_pairs"] == nc.sum() // 2
+        assert row["deviation_energy"] == pytest.approx(rf.deviation_energy(x, 2.0, 2.4, chunk=4000),
+                                                        rel=1e-5)
+        assert row["vel_mismatch"] == pytest.approx(rf.velocity_mismatch(v), rel=1e-5)
+    finally:
+        eng.release()
+
+
+def test_vicsek_step_matches_the_float64_reference(backend):
+    eng, x, _, psi = _engine(20000)
+    try:
+        dev = eng.heading_step(0)
+        want, want_dev = rf.vicsek_step(x, psi, 2.4, 0.1, np.radians(180.0) * 0.02)
+        got = eng.state().psi
+        assert np.abs(rf.wrap_angle(got - want)).max() < 1e-5
+        assert dev == pytest.approx(want_dev, abs=1e-5)
+    finally:
+        eng.release()
+
+
+def test_multilayer_comm_counts_siblings_at_every_level(backend):
+    from taichi_swarm.initial import initial_state
+
+    cfg = config_from_dict({"n": 81, "N0": 2})
+    eng = Engine(cfg, initial_state(cfg))
+    try:
+        eng.compute_forces(with_metrics=True)
+        row = eng.metrics()
+        assert row["comm_mean"] == 2 * eng.L and row["comm_max"] == 2 * eng.L   # 81 = 3^4
+    finally:
+        eng.release()
+
+
+@pytest.mark.parametrize("schedule", ["sequential", "concurrent"])
+def test_a_flat_controller_refuses_the_layered_schedules(schedule):
+    with pytest.raises(ConfigError, match="consensus.schedule: must be 'vicsek'"):
+        config_from_dict({"controller": "olfati_saber", "consensus": {"schedule": schedule}})
