@@ -49,7 +49,7 @@ def test_yaw_step_matches_reference(backend, n, layer):
             pytest.skip("fewer layers")
         psi = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
         want, want_dev = ref.yaw_step(sim.topology, psi, layer, 0.3, math.radians(4))
-        dev = sim.yaw_step(layer)
+        dev = sim.heading_step(layer)
         got = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
         assert np.abs(M.wrap_angle(got - want)).max() < 2e-5
         assert dev == pytest.approx(want_dev, abs=2e-5)
@@ -61,7 +61,7 @@ def test_gain_one_agrees_in_one_step(backend):
     """The paper's eq. 23: with kappa = 1 and no rate limit, layer 1 agrees at once."""
     sim = make(27, 2, consensus__kappa=1.0, consensus__omega_max_deg=0.0)
     try:
-        sim.yaw_step(1)
+        sim.heading_step(1)
         psi = sim.fields.swarm.psi.to_numpy()[:27].astype(np.float64)
         sub = sim.topology.ancestor_of_slots(1)
         for k in range(sim.topology.level_size(1)):
@@ -143,7 +143,7 @@ def test_deviation_from_the_group_target_never_grows_within_a_layer(backend, see
     try:
         layer, prev, seen = 1, None, set()
         for _ in range(600):
-            dev = sim.yaw_step(layer)
+            dev = sim.heading_step(layer)
             if prev is not None:
                 assert dev <= prev + 1e-5, (layer, prev, dev)
             prev = dev
@@ -163,10 +163,10 @@ def test_yaw_step_matches_reference_on_a_large_graph(backend, layer):
     n = 30000
     sim = make(n, 2, consensus__kappa=0.3, consensus__omega_max_deg=200.0)
     try:
-        assert sim._n_par(1, sim.L) >= 2 and layer <= sim.L
+        assert sim.controller.n_parallel(1, sim.L) >= 2 and layer <= sim.L
         psi = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
         want, want_dev = ref.yaw_step(sim.topology, psi, layer, 0.3, math.radians(4))
-        dev = sim.yaw_step(layer)
+        dev = sim.heading_step(layer)
         got = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
         assert np.abs(M.wrap_angle(got - want)).max() < 2e-5
         assert dev == pytest.approx(want_dev, abs=2e-5)

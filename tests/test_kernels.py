@@ -334,11 +334,12 @@ def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
             srt[lo:hi] = perm
         assert moved > 10
         gd.sorted.from_numpy(srt)
-        m, L = sim.cfg.model, sim.L
-        fx, wx = K.fixed_point_scales(m.eta, m.r0, m.d_clamp)
+        from taichi_swarm.controllers.multilayer import CollisionParams
+
+        m, ctl = sim.cfg.model, sim.controller
+        c = CollisionParams.of(sim.cfg, sim.n_active, ctl.n_discs).kwargs()
         K.formation_forces(sim.fields.swarm, sim.fields.graph, gd, sim.fields.obstacles,
-                           sim.level_off[2], sim.n_active, L, sim.n_discs, m.zeta, m.eta,
-                           0.0, m.r0, m.d_clamp, sim.cfg.safety, fx, wx, True)
+                           n_sub=ctl.n_sub, n_layers=sim.L, zeta=m.zeta, with_metrics=True, **c)
         np.testing.assert_array_equal(sim.fields.swarm.f.to_numpy(), f_a)
         np.testing.assert_array_equal(sim.fields.swarm.w_obs.to_numpy(), w_a)
     finally:
@@ -353,7 +354,7 @@ def test_large_graph_forces_and_energy_match_numpy(backend):
     x = scatter(n, 25.0 * np.sqrt(n / 27), 77)
     sim = make_sim(x)
     try:
-        assert sim._n_par(2, sim.L) >= 1 and sim.level_off[3] - sim.level_off[2] >= PAR_MIN
+        assert sim.controller.n_parallel(2, sim.L) >= 1 and sim.controller.level_off[3] - sim.controller.level_off[2] >= PAR_MIN
         m = sim.cfg.model
         st = ref.NumpyStepper(sim.topology, sim.r_layer, m.zeta, m.eta, m.r0, m.k1, m.dt, m.d_clamp)
         xs = slots(sim, sim.fields.swarm.x)

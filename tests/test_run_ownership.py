@@ -141,7 +141,7 @@ def test_interrupt_checkpoint_is_guarded(backend, tmp_path, monkeypatch):
         orig(self, v_cruise)
         if self.step_count == 23:
             self.fields.swarm.v[2] = [float("inf"), 0.0]
-            runner._stop = "SIGINT"            # a signal arrives between two guards
+            runner.stop_signal = "SIGINT"            # a signal arrives between two guards
 
     monkeypatch.setattr(simmod.Engine, "integrate", poisoned)
     from taichi_swarm.runner import Runner
