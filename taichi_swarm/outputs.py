@@ -64,7 +64,13 @@ class RunOutputs:
         distances and the yaws by UAV id."""
         k = int(row["step"])
         if "metrics" in self.logs:
-            self.logs["metrics"].write(row)
+            from .metrics import layer_of_column
+
+            lg = self.logs["metrics"]
+            # a fault can leave fewer layers than the header's: those columns are empty
+            gone = {c: "" for c in lg.columns if c not in row and layer_of_column(c)
+                    and layer_of_column(c)[1] > engine.L}
+            lg.write({**row, **gone})
         if "pairs" in self.logs:
             self.logs["pairs"].write_values(
                 [k] + list(engine.controller.pair_distances(engine.slot_positions())))
