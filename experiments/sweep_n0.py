@@ -1,6 +1,7 @@
 """Sweep N0 in {2, 3, 4} and n up to 10^4; plot formation convergence steps against n.
 
-    python experiments/sweep_n0.py [--executor local|dask|ray] [--workers 2]
+    python experiments/sweep_n0.py [--executor local|dask|ray] [--workers 2] [--out DIR]
+                                   [--sweep FILE]
 
 Runs ``experiments/sweep_n0.toml`` (resumable: finished runs are skipped) and
 writes ``sweep_n0.png`` next to its ``sweep.csv``: steps until the swarm is at
@@ -70,8 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--address", default=None)
     ap.add_argument("--workers", type=int, default=0)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--sweep", default=str(HERE / "sweep_n0.toml"),
+                    help="the sweep file (default: experiments/sweep_n0.toml; a smaller grid "
+                         "for a quick check)")
     args = ap.parse_args(argv)
-    csv_path = run_sweep(HERE / "sweep_n0.toml", args.executor, args.address, args.workers,
+    csv_path = run_sweep(args.sweep, args.executor, args.address, args.workers,
                          out=args.out, on_row=lambda r: print(r["name"], r["status"], flush=True))
     print(csv_path, plot(csv_path))
     return 0

@@ -10,8 +10,7 @@ import pytest
 
 import taichi_swarm as ts
 
-from test_cli import PAPER, cli
-from test_reliability import LONG, wait_for_rows
+from conftest import LONG, PAPER, TOL, cli, wait_for_rows
 
 
 def paper(*sets):
@@ -59,7 +58,7 @@ def test_state_set_state_metrics_callback(backend):
         x = st.x.copy()
         x[7] += [50.0, 0.0]                          # move one UAV 50 m
         sim.set_state(x=x)
-        np.testing.assert_allclose(sim.state().x[7], x[7], rtol=1e-6)
+        np.testing.assert_allclose(sim.state().x[7], x[7], rtol=TOL[cfg.precision]["positions"])
         row = sim.metrics()
         assert row["step"] == 300 and row["max_speed"] >= 0
         seen = []
@@ -77,7 +76,7 @@ def test_init_from_arrays(backend):
     x = np.random.default_rng(0).uniform(0, 25, (27, 2))
     cfg = paper("formation.max_steps=5", "consensus.enabled=false", "migration.enabled=false")
     sim = ts.Simulation(cfg, init={"x": x})
-    np.testing.assert_allclose(sim.state().x, x, rtol=1e-6)
+    np.testing.assert_allclose(sim.state().x, x, rtol=TOL[cfg.precision]["positions"])
     sim.close()
     with pytest.raises(ValueError, match="init: 5 UAVs but n = 27"):
         ts.Simulation(cfg, init={"x": x[:5]})

@@ -8,17 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = ROOT / "experiments" / "paper_n27.toml"
-
-
-def cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "taichi_swarm", *map(str, args)],
-                          capture_output=True, text=True, cwd=cwd, timeout=600)
-
-
-QUICK = ["--set", "formation.max_steps=60", "--set", "consensus.max_steps=40",
-         "--set", "migration.duration=0.4", "--quiet"]
+from conftest import PAPER, QUICK, TOL, cli
 
 
 def test_run_writes_a_complete_run_directory(tmp_path):
@@ -211,5 +201,6 @@ def test_float64_run_agrees_with_float32(tmp_path):
     a, b = runs["f32"], runs["f64"]
     assert a.shape == b.shape
     for col in ("err_max_l1", "err_max_l2", "err_max_l3", "energy", "yaw_spread_deg"):
-        np.testing.assert_allclose(b[col], a[col], rtol=2e-3, atol=2e-3)
+        tol = TOL["f32"]["run_metrics"]            # the f32 run against the f64 one
+        np.testing.assert_allclose(b[col], a[col], rtol=tol, atol=tol)
     assert b["yaw_spread_deg"][-1] < 3.0 < b["yaw_spread_deg"][0]

@@ -11,7 +11,7 @@ from taichi_swarm import reference as ref
 from taichi_swarm.runner import initial_state
 from taichi_swarm.simulation import Engine
 
-from conftest import small_config
+from conftest import TOL, small_config
 
 
 def test_circular_mean_across_the_cut():
@@ -40,19 +40,35 @@ def make(n, seed, **over):
     return Engine(cfg, st)
 
 
+def check_heading_step(sim, layer):
+    """One heading step of stage ``layer`` against ref.yaw_step (kappa 0.3, 4 deg per step)."""
+    n, tol = sim.n, TOL[sim.cfg.precision]["angles"]
+    psi = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
+    want, want_dev = ref.yaw_step(sim.topology, psi, layer, 0.3, math.radians(4))
+    dev = sim.heading_step(layer)
+    got = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
+    assert np.abs(M.wrap_angle(got - want)).max() < tol
+    assert dev == pytest.approx(want_dev, abs=tol)
+
+
 @pytest.mark.parametrize("n", [9, 27, 28, 100])
 @pytest.mark.parametrize("layer", [0, 1, 2, 3])
-def test_yaw_step_matches_reference(backend, n, layer):
+def test_heading_step_matches_reference(backend, n, layer):
     sim = make(n, 1, consensus__kappa=0.3, consensus__omega_max_deg=200.0)   # 4 deg per step
     try:
         if layer > sim.L:
             pytest.skip("fewer layers")
-        psi = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
-        want, want_dev = ref.yaw_step(sim.topology, psi, layer, 0.3, math.radians(4))
-        dev = sim.heading_step(layer)
-        got = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
-        assert np.abs(M.wrap_angle(got - want)).max() < 2e-5
-        assert dev == pytest.approx(want_dev, abs=2e-5)
+        check_heading_step(sim, layer)
+    finally:
+        sim.release()
+
+
+@pytest.mark.parametrize("layer", [0, 1, 3])
+def test_heading_step_matches_reference_at_both_precisions(precise_backend, layer):
+    sim = make(28, 1, consensus__kappa=0.3, consensus__omega_max_deg=200.0,
+               precision=precise_backend.precision)
+    try:
+        check_heading_step(sim, layer)
     finally:
         sim.release()
 
@@ -158,17 +174,12 @@ def test_deviation_from_the_group_target_never_grows_within_a_layer(backend, see
 
 
 @pytest.mark.parametrize("layer", [0, 1, 3, 6])
-def test_yaw_step_matches_reference_on_a_large_graph(backend, layer):
+def test_heading_step_matches_reference_on_a_large_graph(backend, layer):
     # levels of >= 2048 nodes: the sweeps' parallel loops, then their serial tail
     n = 30000
     sim = make(n, 2, consensus__kappa=0.3, consensus__omega_max_deg=200.0)
     try:
         assert sim.controller.n_parallel(1, sim.L) >= 2 and layer <= sim.L
-        psi = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
-        want, want_dev = ref.yaw_step(sim.topology, psi, layer, 0.3, math.radians(4))
-        dev = sim.heading_step(layer)
-        got = sim.fields.swarm.psi.to_numpy()[:n].astype(np.float64)
-        assert np.abs(M.wrap_angle(got - want)).max() < 2e-5
-        assert dev == pytest.approx(want_dev, abs=2e-5)
+        check_heading_step(sim, layer)
     finally:
         sim.release()

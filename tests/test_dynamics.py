@@ -1,13 +1,94 @@
-"""Energy (Lyapunov) monotonicity and the paper's formation figures."""
+"""kernels/dynamics.py: the integration step, actuator limits and the divergence guard;
+energy (Lyapunov) monotonicity and the paper's formation figures."""
 
 import numpy as np
 import pytest
 
 import taichi_swarm as ts
 from taichi_swarm.runner import initial_state
-from taichi_swarm.simulation import Engine
+from taichi_swarm.simulation import Engine, InitialState
 
-from conftest import small_config
+from conftest import TOL, make_sim, scatter, slots, small_config
+
+
+def check_integration(sim):
+    """One step against semi-implicit Euler in float64 from the state the kernels saw."""
+    m = sim.cfg.model
+    tol = TOL[sim.cfg.precision]
+    xs, vs = slots(sim, sim.fields.swarm.x), slots(sim, sim.fields.swarm.v)
+    psi = slots(sim, sim.fields.swarm.psi)
+    sim.compute_forces()
+    f = slots(sim, sim.fields.swarm.f)
+    vc = 1.5
+    sim.integrate(v_cruise=vc)
+    head = np.stack([np.cos(psi), np.sin(psi)], 1)
+    v1 = vs + m.dt * (f - m.k1 * (vs - vc * head))
+    x1 = xs + m.dt * v1
+    np.testing.assert_allclose(slots(sim, sim.fields.swarm.v), v1, rtol=tol["velocities"],
+                               atol=tol["velocities"])
+    np.testing.assert_allclose(slots(sim, sim.fields.swarm.x), x1, rtol=tol["positions"],
+                               atol=tol["positions_abs"])
+
+
+def test_integrator_matches_semi_implicit_euler(precise_backend):
+    n = 27
+    x = scatter(n, 25.0, 3)
+    v = np.random.default_rng(1).normal(0, 1, (n, 2))
+    sim = make_sim(x, v=v, psi=np.random.default_rng(2).uniform(-3, 3, n),
+                   precision=precise_backend.precision)
+    try:
+        check_integration(sim)
+    finally:
+        sim.release()
+
+
+def test_actuator_limits(backend):
+    n = 27
+    x = scatter(n, 25.0, 4)
+    sim = make_sim(x, model__a_max=1.0, model__v_max=0.01)
+    try:
+        for _ in range(5):
+            sim.compute_forces()
+            sim.integrate()
+        speed = np.linalg.norm(slots(sim, sim.fields.swarm.v), axis=1)
+        assert speed.max() <= 0.01 * (1 + 1e-5)
+    finally:
+        sim.release()
+
+
+def test_frozen_uavs_stay_in_place(backend):
+    n = 40
+    x = scatter(n, 12.0, 5)
+    frozen = np.zeros(n, bool)
+    frozen[[3, 17, 30]] = True
+    sim = Engine(small_config(n=n), InitialState(x, np.zeros((n, 2)), np.zeros(n)), frozen=frozen)
+    try:
+        x0 = sim.state().x
+        for _ in range(10):
+            sim.compute_forces()
+            sim.integrate(v_cruise=2.0)
+        st = sim.state()
+        np.testing.assert_array_equal(st.x[frozen], x0[frozen])
+        assert np.all(st.v[frozen] == 0) and np.all(np.any(st.x[~frozen] != x0[~frozen], axis=1))
+    finally:
+        sim.release()
+
+
+def test_guard_counts_non_finite_and_huge_states(backend):
+    n = 30
+    v = np.zeros((n, 2))
+    v[4] = [3.0, 4.0]                                 # the fastest: 5 m/s
+    sim = make_sim(scatter(n, 20.0, 6), v=v)
+    try:
+        assert sim.guard() == (pytest.approx(5.0), 0)
+        sw = sim.fields.swarm
+        sw.x[2] = [float("nan"), 0.0]
+        sw.v[7] = [0.0, float("-inf")]
+        sw.x[9] = [2e30, 1.0]                         # beyond 1e30 counts as diverged
+        vmax, bad = sim.guard()
+        assert bad == 3 and vmax == pytest.approx(5.0)
+    finally:
+        sim.release()
 
 
 @pytest.mark.parametrize("n,seed,law", [(27, 0, "paper"), (27, 3, "paper"), (81, 1, "paper"),

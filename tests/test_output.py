@@ -9,8 +9,7 @@ import pytest
 import taichi_swarm as ts
 from taichi_swarm.sweep import load_sweep, summary_row
 
-from conftest import small_config
-from test_cli import PAPER, cli
+from conftest import PAPER, cli, small_config
 
 
 def five_frames(tmp_path):

@@ -44,8 +44,6 @@ def configs(draw):
          "consensus": {"max_steps": draw(st.integers(0, 15))},
          "migration": {"duration": draw(st.sampled_from([0.0, 0.1]))},
          "output": {"log_every": draw(st.integers(1, 5))}}
-    steps = d["formation"]["max_steps"] + d["consensus"]["max_steps"] + \
-        int(round(d["migration"]["duration"] / 0.02))
     if draw(st.integers(0, 7)) != 0:
         d["n"] = draw(good_n)
     else:
@@ -77,6 +75,9 @@ def configs(draw):
         model["zetta"] = 1.0               # a typo: unknown key
         valid = False
     d["model"] = model
+    dt = model["dt"] if isinstance(model["dt"], float) and model["dt"] > 0 else 0.02
+    steps = d["formation"]["max_steps"] + d["consensus"]["max_steps"] + \
+        int(round(d["migration"]["duration"] / dt))
     if kind == 4:
         d["consensus"]["schedule"] = "random"
         valid = False

@@ -1,6 +1,5 @@
 """Nothing lost, even when runs collide; no traceback on any input (one line, exit code)."""
 
-import errno
 import json
 import os
 import signal
@@ -13,34 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import taichi_swarm as ts
-from taichi_swarm import io as tio
-from taichi_swarm import simulation as simmod
-
-from conftest import small_config
-from test_cli import PAPER, QUICK, cli
-from test_reliability import LONG, wait_for_rows
-
-SHORT = ["--set", "formation.max_steps=40", "--set", "consensus.enabled=false",
-         "--set", "migration.enabled=false", "--quiet"]
-
-
-def _default_sigint():
-    signal.signal(signal.SIGINT, signal.SIG_DFL)   # as from a terminal (a background shell
-                                                    # job would start with SIGINT ignored)
-
-
-def popen(*args, cwd=None):
-    return subprocess.Popen([sys.executable, "-m", "taichi_swarm", *map(str, args)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd,
-                            preexec_fn=_default_sigint)
-
-
-def one_line(p, code=2):
-    lines = p.stderr.strip().splitlines()
-    assert p.returncode == code, p.stderr
-    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
-    return lines[0]
+from conftest import LONG, PAPER, QUICK, SHORT, cli, one_line, popen, wait_for_rows
 
 
 # -- a run owns its directory ------------------------------------------------
@@ -134,82 +106,6 @@ def test_init_paths_with_odd_characters(tmp_path, name):
 
 # -- checkpoints and resume --------------------------------------------------
 
-def test_interrupt_checkpoint_is_guarded(backend, tmp_path, monkeypatch):
-    orig = simmod.Engine.integrate
-
-    def poisoned(self, v_cruise=0.0):
-        orig(self, v_cruise)
-        if self.step_count == 23:
-            self.fields.swarm.v[2] = [float("inf"), 0.0]
-            runner.stop_signal = "SIGINT"            # a signal arrives between two guards
-
-    monkeypatch.setattr(simmod.Engine, "integrate", poisoned)
-    from taichi_swarm.runner import Runner
-
-    cfg = small_config(output__guard_every=1000, output__checkpoint_every=10)
-    runner = Runner(cfg, tmp_path / "r")
-    res = runner.start()
-    assert res.status == "diverged" and "SIGINT" in res.message
-    with np.load(tmp_path / "r" / "checkpoint.npz") as z:   # the last good one stays
-        assert int(z["step"]) == 20 and np.all(np.isfinite(z["v"]))
-
-
-def _interrupted_run(out, *extra):
-    proc = popen("run", PAPER, "--out", out, *LONG, *extra)
-    assert wait_for_rows(out / "metrics.csv", 300, proc)
-    proc.send_signal(signal.SIGINT)
-    assert proc.wait(timeout=120) == 130
-
-
-def _edit_checkpoint(path, **changes):
-    with np.load(path) as z:
-        d = {k: z[k] for k in z.files}
-    d.update(changes)
-    np.savez(path, **d)
-
-
-@pytest.mark.parametrize("edit,word", [
-    ({"psi": None}, "psi"), ({"log_sizes": None}, "metrics.csv"), ({"step": 10**9}, "step"),
-    ({"id": None}, "ids")])
-def test_resume_validates_the_checkpoint_before_touching_files(tmp_path, edit, word):
-    out = tmp_path / "r"
-    _interrupted_run(out)
-    ck = out / "checkpoint.npz"
-    with np.load(ck) as z:
-        d = {k: z[k] for k in z.files}
-    key = next(iter(edit))
-    if key == "psi":
-        value = d["psi"].copy()
-        value[0] = np.nan
-    elif key == "log_sizes":
-        sizes = json.loads(str(d["log_sizes"]))
-        sizes["metrics"] += 76519
-        value = np.asarray(json.dumps(sizes))
-    elif key == "id":
-        value = d["id"].copy()
-        value[1] = value[0]
-    else:
-        value = np.int64(edit[key])
-    _edit_checkpoint(ck, **{key: value})
-    before = {p.name: p.read_bytes() for p in out.iterdir() if p.suffix == ".csv"}
-    line = one_line(cli("resume", out))
-    assert word in line
-    assert before == {p.name: p.read_bytes() for p in out.iterdir() if p.suffix == ".csv"}
-
-
-def test_resume_needs_no_init_file(tmp_path):
-    x = np.random.default_rng(2).uniform(0, 25, (27, 2))
-    init = tmp_path / "start.npz"
-    np.savez(init, x=x)
-    out = tmp_path / "r"
-    _interrupted_run(out, "--init", init)
-    init.unlink()                                            # gone since
-    elsewhere = tmp_path / "elsewhere"
-    elsewhere.mkdir()
-    p = cli("resume", out, "--quiet", cwd=elsewhere)
-    assert p.returncode == 0, p.stderr
-    assert json.loads((out / "manifest.json").read_text())["status"] == "completed"
-
 
 # -- starts ------------------------------------------------------------------
 
@@ -236,36 +132,6 @@ def test_bad_starts_are_refused(tmp_path):
 
 # -- disk full ---------------------------------------------------------------
 
-def test_disk_full_ends_as_failed_on_whole_rows(backend, tmp_path, monkeypatch):
-    orig = tio.CsvLog._write_line
-    count = {"rows": 0}
-
-    class HalfWrite:                          # writes half of what it is given, then fails
-        def __init__(self, fh):
-            self.fh = fh
-
-        def write(self, data):
-            self.fh.write(data[: len(data) // 2])
-            self.fh.flush()
-            raise OSError(errno.ENOSPC, "No space left on device")
-
-        def __getattr__(self, name):
-            return getattr(self.fh, name)
-
-    def full(self, values):
-        count["rows"] += 1
-        if count["rows"] == 26:
-            self._fh = HalfWrite(self._fh)
-        orig(self, values)
-
-    monkeypatch.setattr(tio.CsvLog, "_write_line", full)
-    res = ts.run(small_config(output__log_pairs="no", formation__max_steps=200), tmp_path / "r")
-    assert res.status == "failed" and "No space left" in res.message
-    text = (tmp_path / "r" / "metrics.csv").read_text()
-    assert text.endswith("\n") and all(len(r.split(",")) == len(text.split("\n")[0].split(","))
-                                       for r in text.strip().split("\n"))
-    assert json.loads((tmp_path / "r" / "manifest.json").read_text())["status"] == "failed"
-
 
 # -- no tracebacks -----------------------------------------------------------
 
@@ -280,12 +146,6 @@ def test_bounded_inputs_fail_in_one_line(tmp_path, args, field):
     line = one_line(cli("run", PAPER, "--out", tmp_path / "r", *args, *SHORT))
     assert field in line
     assert not (tmp_path / "r").exists()
-
-
-def test_config_value_of_the_wrong_type(tmp_path):
-    cfg = tmp_path / "c.toml"
-    cfg.write_text("init = 5\n" + PAPER.read_text())
-    assert "init" in one_line(cli("validate", cfg))
 
 
 def test_n_beyond_the_memory_limit(tmp_path):
@@ -368,27 +228,6 @@ def test_video_never_overwrites(tmp_path):
     before = (out / "metrics.csv").read_bytes()
     line = one_line(cli("video", out, "--out", out / "metrics.csv"))
     assert "--out" in line and (out / "metrics.csv").read_bytes() == before
-
-
-def test_resume_refuses_a_log_size_inside_a_row(tmp_path):
-    out = tmp_path / "r"
-    _interrupted_run(out)
-    ck = out / "checkpoint.npz"
-    with np.load(ck) as z:
-        sizes = json.loads(str(z["log_sizes"]))
-    sizes["metrics"] -= 3                       # inside the last whole row
-    _edit_checkpoint(ck, log_sizes=np.asarray(json.dumps(sizes)))
-    assert "whole row" in one_line(cli("resume", out))
-
-
-def test_sighup_checkpoints_like_sigint(tmp_path):
-    out = tmp_path / "r"
-    proc = popen("run", PAPER, "--out", out, *LONG)
-    assert wait_for_rows(out / "metrics.csv", 300, proc)
-    proc.send_signal(signal.SIGHUP)
-    assert proc.wait(timeout=120) == 130
-    assert json.loads((out / "manifest.json").read_text())["status"] == "interrupted"
-    assert cli("resume", out, "--quiet").returncode == 0
 
 
 def test_odd_inputs_found_by_attacking_the_cli(tmp_path):

@@ -1,4 +1,5 @@
-"""Scale-related behaviour that fits in CI: outliers, large areas, n = 1e5."""
+"""Scale-related behaviour that fits in CI: far outliers, n = 1e5 (the grid modes of
+huge sparse and dense swarms: test_grid.py)."""
 
 import numpy as np
 import pytest
@@ -7,7 +8,7 @@ import taichi_swarm as ts
 from taichi_swarm.simulation import InitialState, Engine
 
 from conftest import scatter, small_config
-from test_kernels import check_forces
+from test_forces import check_forces
 
 
 @pytest.mark.parametrize("far", [1e3, 1e6])
@@ -24,29 +25,6 @@ def test_far_outlier_runs_and_matches_reference(backend, far):
             sim.integrate()
         st = sim.state()
         assert np.all(np.isfinite(st.x)) and np.all(np.isfinite(st.v))
-    finally:
-        sim.release()
-
-
-def test_huge_sparse_area_uses_folded_grid(backend):
-    n = 2000
-    x = scatter(n, 5e5, 4)                       # ~1 UAV per 10^8 m^2: cells would be too coarse
-    sim = Engine(small_config(n=n), InitialState(x, np.zeros((n, 2)), np.zeros(n)))
-    try:
-        sim.compute_forces(with_metrics=True)
-        assert int(sim.fields.grid.meta[0]) == 2     # folded (cells of r_1, modulo T)
-        assert np.all(np.isfinite(sim.fields.swarm.f.to_numpy()[:n]))
-    finally:
-        sim.release()
-
-
-def test_dense_swarm_uses_dense_grid(backend):
-    n = 2000
-    x = scatter(n, 60.0, 4)
-    sim = Engine(small_config(n=n), InitialState(x, np.zeros((n, 2)), np.zeros(n)))
-    try:
-        sim.compute_forces()
-        assert int(sim.fields.grid.meta[0]) == 1
     finally:
         sim.release()
 

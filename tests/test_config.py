@@ -1,0 +1,119 @@
+"""taichi_swarm/config/: validation on construction, TOML round trips, layer-distance rules,
+the scatter square."""
+
+import math
+
+import numpy as np
+import pytest
+
+import taichi_swarm as ts
+from taichi_swarm.config import (Config, ConfigError, ModelConfig, config_fields,
+                                 config_from_dict, config_to_toml, load_config,
+                                 overlapping_layers, polygon_circumradius, same_config)
+
+from conftest import PAPER, cli, one_line, small_config
+
+# r = [2, 4] continued by the separated rule with margin 0.25 for triangles, by hand:
+# R_1 = 2/sqrt(3), R_2 = 4/sqrt(3) + R_1, r_3 = 2 R_2 + 2.5, R_3 = r_3/sqrt(3) + R_2, ...
+SEPARATED_2_4 = [2, 4, 9.43, 20.3, 43.8, 94.3, 203, 438, 944, 2033]
+
+
+# -- validation and round trips ------------------------------------------------------
+
+@pytest.mark.parametrize("build,field", [
+    (lambda: Config(n=0), "n:"),
+    (lambda: Config(N0=0), "N0"),
+    (lambda: Config(model=ModelConfig(dt=-0.1)), "model.dt"),
+    (lambda: Config(model=ModelConfig(r=(2.0, -4.0))), "model.r[1]"),
+    (lambda: config_from_dict({"model": {"zta": 3}}), "model.zta"),
+    (lambda: config_from_dict({"formation": {"tol": 1e-3}}), "formation.tol"),
+    (lambda: config_from_dict({"model": 3}), "model"),
+    (lambda: config_from_dict({"n": 10, "side": 5.0, "density": 1.0}), "density"),
+])
+def test_configs_are_validated_on_construction_in_one_line(build, field):
+    with pytest.raises(ConfigError) as exc:
+        build()
+    msg = str(exc.value)
+    assert field in msg and "\n" not in msg
+
+
+def test_toml_round_trip_gives_the_same_config(tmp_path):
+    cfg = load_config(PAPER, ["n=100", "seed=3", "model.r=[2.0, 4.5]",
+                              'consensus.schedule="concurrent"', "obstacles.discs=[[1, 2, 0.5]]"])
+    cfg = ts.config_from_dict({**cfg.to_dict(), "faults": [{"step": 5, "count": 2}]})
+    path = tmp_path / "config.toml"
+    path.write_text(config_to_toml(cfg))
+    again = load_config(path)
+    assert again == cfg and same_config(path, cfg)
+    assert not same_config(path, cfg.replace(seed=4))
+    assert again.faults[0].count == 2 and again.obstacles.discs == cfg.obstacles.discs
+    # every settable key is written ([[faults]] as tables)
+    text = config_to_toml(cfg)
+    for key in config_fields():
+        assert (key.split(".")[-1] + " = " in text) or (key == "faults" and "[[faults]]" in text), key
+
+
+def test_replace_validates_like_construction():
+    cfg = small_config(n=81)
+    assert cfg.replace(N0=3).N0 == 3 and cfg.N0 == 2          # frozen: a copy
+    with pytest.raises(ConfigError, match="N0"):
+        cfg.replace(N0=0)
+
+
+def test_config_value_of_the_wrong_type(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("init = 5\n" + PAPER.read_text())
+    assert "init" in one_line(cli("validate", cfg))
+
+
+# -- layer distances -----------------------------------------------------------------
+
+def test_separated_rule_matches_the_hand_computed_list():
+    r = small_config(n=3 ** 10).layer_distances()
+    assert len(r) == 10
+    np.testing.assert_allclose(r, SEPARATED_2_4, rtol=2e-3)
+    c = 1 / math.sqrt(3)
+    R2 = 4 * c + 2 * c                          # R_1 = 2 c
+    assert r[2] == pytest.approx(2 * R2 + 2 * 1.25, rel=1e-12)
+    assert r[3] == pytest.approx(2 * (r[2] * c + R2) + 2.5, rel=1e-12)
+    # every distance the rule adds leaves room between neighbouring groups
+    assert [m for m, _, _ in overlapping_layers(r, 3)] == [2]     # only the paper's r_2
+
+
+def test_rules_margins_and_group_sizes():
+    geo = small_config(n=3 ** 6, model__r_rule="geometric").layer_distances()
+    assert geo == [2, 4, 8, 16, 32, 64]
+    m0 = small_config(n=3 ** 4, model__r_margin=0.0).layer_distances()
+    assert m0[2] == pytest.approx(2 * 6 / math.sqrt(3) + 2, rel=1e-12)
+    # one listed distance, squares (N0 = 3): r_2 = 2 * sqrt(2) + 2.5
+    sq = small_config(n=4 ** 3, N0=3, model__r=[2.0]).layer_distances()
+    assert sq[1] == pytest.approx(2 * math.sqrt(2) + 2.5, rel=1e-12)
+    assert polygon_circumradius(2) == 0.5
+    assert polygon_circumradius(3) == pytest.approx(1 / math.sqrt(3))
+    assert polygon_circumradius(4) == pytest.approx(1 / math.sqrt(2))
+    assert polygon_circumradius(5) == pytest.approx(0.85065, abs=1e-5)
+    # the builder's layer count is what the config predicts
+    from taichi_swarm.topology import build_topology
+
+    for n, N0 in ((27, 2), (28, 2), (1000, 3), (999, 1), (5, 4)):
+        x = np.random.default_rng(n).uniform(0, 30, (n, 2))
+        assert build_topology(x, N0).n_layers == small_config(n=n, N0=N0).n_layers
+
+
+def test_paper_r2_is_reported_as_overlapping(tmp_path):
+    cfg = small_config()
+    (w,) = cfg.layer_warnings()
+    assert "r_2 = 4 m" in w and "4.309" in w
+    assert small_config(model__r=[2.0, 4.5]).layer_warnings() == []
+
+
+# -- the scatter square ----------------------------------------------------------------
+
+def test_density_and_side_set_the_square():
+    assert small_config(n=1000, density=0.1).scatter_side == pytest.approx(100.0)
+    assert small_config(n=6561, side=25.0).scatter_density == pytest.approx(6561 / 625)
+    with pytest.raises(ts.ConfigError, match="density"):
+        small_config(n=10, side=5.0, density=1.0)
+    # a dense start warns, the paper's density does not
+    assert small_config(n=6561, side=25.0).start_warnings()
+    assert small_config(n=6561).start_warnings() == []

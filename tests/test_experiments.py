@@ -1,0 +1,145 @@
+"""Smoke tests of the experiment scripts (experiments/*.py): each runs at a tiny size in a
+child process, exits 0 and writes what its docstring says (experiments/baselines.py has
+its own owner and is not covered here)."""
+
+import csv
+import json
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from conftest import ROOT
+
+EXPERIMENTS = ROOT / "experiments"
+NOT_HERE = {"baselines.py"}
+
+
+def script(name, *args, cwd):
+    p = subprocess.run([sys.executable, str(EXPERIMENTS / name), *map(str, args)],
+                       capture_output=True, text=True, cwd=cwd, timeout=600)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-4000:]
+    return p
+
+
+def rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def completed(run_dir):
+    return json.loads((run_dir / "manifest.json").read_text())["status"] == "completed"
+
+
+def toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def check_fault_recovery(tmp_path):
+    out = tmp_path / "faults"
+    p = script("fault_recovery.py", "--n", 81, "--fractions", 0.1, "--fault-step", 50,
+               "--steps", 150, "--out", out, cwd=tmp_path)
+    (row,) = rows(out / "fault_recovery.csv")
+    assert row["removed"] == "8" and row["left"] == "73" and row["status"] == "completed"
+    assert completed(out / "remove10")
+    assert "| 8 (10%) | 73 |" in p.stdout
+
+
+def check_layer_rules(tmp_path):
+    out = tmp_path / "lr"
+    script("layer_rules.py", "--n", 27, "--seeds", 0, "--variants", "separated", "geometric",
+           "--starts", "paper", "--out", out, cwd=tmp_path)
+    for v in ("separated", "geometric"):
+        assert completed(out / v / "paper" / "n=27" / "seed=0")
+    assert {(r["variant"], r["n"]) for r in rows(out / "layer_rules.csv")} == {
+        ("separated", "27"), ("geometric", "27")}
+    (tmp_path / "lr" / "layer_rules_summary.csv").unlink()
+    script("layer_rules.py", "--table-only", "--out", out, cwd=tmp_path)     # from the runs
+    assert len(rows(out / "layer_rules_summary.csv")) == 2
+
+
+def check_scaling(tmp_path):
+    out = tmp_path / "sc"
+    p = script("scaling.py", "--n", 27, "--seeds", 0, "--max-formation-steps", 100, "--out",
+               out, "--markdown", cwd=tmp_path)
+    assert completed(out / "N0=2" / "n=27" / "seed=0")
+    (row,) = rows(out / "scaling.csv")
+    assert row["n"] == "27" and row["N0"] == "2"
+    assert rows(out / "scaling_fit.csv") and (out / "scaling.png").stat().st_size > 1000
+    assert "| 27 | 1 |" in p.stdout                     # the markdown table
+
+
+def check_paper_figures(tmp_path):
+    out, figs = tmp_path / "paper", tmp_path / "figs"
+    p = script("paper_figures.py", "--seeds", 1, "--out", out, "--figures", figs, cwd=tmp_path)
+    assert completed(out / "seed0") and completed(out / "formation-seed0")
+    for name in ("fig2_distances.png", "fig3_yaw.png", "energy.png", "formation.png"):
+        assert (figs / name).stat().st_size > 1000, name
+    assert "| 800 |" in p.stdout and "| 0 |" in p.stdout
+
+
+def check_benchmark(tmp_path):
+    out = tmp_path / "bench"
+    script("benchmark.py", "--n", 81, "--reps", 2, "--no-reference", "--no-greedy", "--out",
+           out, cwd=tmp_path)
+    (row,) = rows(out / "benchmark.csv")
+    assert row["n"] == "81" and float(row["ms_step"]) > 0 and row["first_step_cold_s"]
+    assert (out / "benchmark.png").stat().st_size > 1000
+
+
+def check_sweep_n0(tmp_path):
+    # the script's own sweep (its [set]), on a grid of tiny swarms
+    sw = tomllib.loads((EXPERIMENTS / "sweep_n0.toml").read_text())
+    lines = [f"base = {toml_value(str(EXPERIMENTS / sw['base']))}", "seeds = [0]",
+             "threads_per_worker = 1", "", "[set]"]
+    lines += [f"{toml_value(k)} = {toml_value(v)}" for k, v in sw["set"].items()]
+    lines += ["", "[grid]", "N0 = [2, 3]", "n = [27]"]
+    (tmp_path / "tiny.toml").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "sw"
+    script("sweep_n0.py", "--sweep", tmp_path / "tiny.toml", "--out", out, "--workers", 1,
+           cwd=tmp_path)
+    got = rows(out / "sweep.csv")
+    assert sorted((r["N0"], r["n"]) for r in got) == [("2", "27"), ("3", "27")]
+    assert all(r["status"] == "completed" for r in got)
+    assert (out / "sweep_n0.png").stat().st_size > 1000
+
+
+SMOKE = {"fault_recovery.py": check_fault_recovery, "layer_rules.py": check_layer_rules,
+         "scaling.py": check_scaling, "paper_figures.py": check_paper_figures,
+         "benchmark.py": check_benchmark, "sweep_n0.py": check_sweep_n0}
+
+
+def test_every_experiment_script_has_a_smoke_test():
+    scripts = {p.name for p in EXPERIMENTS.glob("*.py")} - NOT_HERE
+    assert scripts == set(SMOKE)
+
+
+SLOW = {"paper_figures.py"}         # about 10-20 s: the whole paper case twice, and plots
+
+
+@pytest.mark.parametrize("name", [pytest.param(k, marks=pytest.mark.slow) if k in SLOW else k
+                                  for k in sorted(SMOKE)])
+def test_experiment_runs_small_and_writes_its_outputs(tmp_path, name):
+    SMOKE[name](tmp_path)
+
+
+KNOWN_BUG = "ModelConfig.layer_distances() missing 1 required positional argument"
+
+
+def test_benchmark_reference_step_runs(tmp_path):
+    # the numpy + cKDTree step that the default benchmark compares against (one worker)
+    p = subprocess.run([sys.executable, str(EXPERIMENTS / "benchmark.py"), "--worker", "81",
+                        "--mode", "reference", "--log-every", "10"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    if p.returncode != 0 and KNOWN_BUG in p.stderr:
+        pytest.xfail("experiments/benchmark.py reference_worker calls "
+                     "cfg.model.layer_distances(L) without its group_size (a known bug)")
+    assert p.returncode == 0, p.stderr[-4000:]
+    assert float(json.loads(p.stdout.strip().splitlines()[-1])["ref_ms_step"]) > 0

@@ -1,0 +1,142 @@
+"""kernels/forces.py (and the level sweeps it uses): the formation forces against float64
+numpy brute force (taichi_swarm.reference)."""
+
+import numpy as np
+import pytest
+
+from taichi_swarm import reference as ref
+
+from conftest import TOL, make_sim, scatter, slots
+
+
+def check_forces(sim, discs=None):
+    """The engine's formation forces against the brute-force reference (layers plus
+    collision avoidance and discs), at the tolerance of its precision; returns the
+    positions the kernels saw."""
+    cfg = sim.cfg
+    m = cfg.model
+    tol = TOL[cfg.precision]["forces"]
+    sim.compute_forces(with_metrics=True)
+    x = slots(sim, sim.fields.swarm.x)           # the positions the kernels saw
+    got = slots(sim, sim.fields.swarm.f)
+    want = ref.layer_forces(sim.topology, x, sim.r_layer, m.zeta, m.d_clamp)
+    want += ref.obstacle_repulsion(sim.topology, x, m.eta, m.r0, m.d_clamp, discs,
+                                   law=m.collision)
+    scale = max(1.0, np.abs(want).max())
+    np.testing.assert_allclose(got, want, rtol=tol, atol=tol * scale)
+    return x
+
+
+@pytest.mark.parametrize("n", [2, 5, 10, 27, 28, 50, 82, 200])
+@pytest.mark.parametrize("N0", [1, 2, 4])
+def test_total_force_matches_reference(backend, n, N0):
+    x = scatter(n, 25.0 * np.sqrt(n / 27), seed=100 + n)
+    sim = make_sim(x, N0)
+    try:
+        check_forces(sim)
+    finally:
+        sim.release()
+
+
+@pytest.mark.parametrize("n,N0", [(27, 2), (82, 2), (200, 4)])
+def test_total_force_matches_reference_at_both_precisions(precise_backend, n, N0):
+    x = scatter(n, 25.0 * np.sqrt(n / 27), seed=100 + n)
+    sim = make_sim(x, N0, precision=precise_backend.precision)
+    try:
+        check_forces(sim)
+    finally:
+        sim.release()
+
+
+def test_numpy_stepper_agrees_with_kernels(backend):
+    n = 243
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 12)
+    sim = make_sim(x)
+    try:
+        m = sim.cfg.model
+        tol = TOL[sim.cfg.precision]["forces"]
+        st = ref.NumpyStepper(sim.topology, sim.r_layer, m.zeta, m.eta, m.r0, m.k1, m.dt, m.d_clamp)
+        xs = slots(sim, sim.fields.swarm.x)
+        sim.compute_forces()
+        got = slots(sim, sim.fields.swarm.f)
+        want = st.forces(xs)
+        np.testing.assert_allclose(got, want, rtol=tol, atol=tol * np.abs(want).max())
+    finally:
+        sim.release()
+
+
+def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
+    # the grid's count uses atomics, so members of a cell come in any order: the
+    # gathers must give the same bits whatever that order is
+    from taichi_swarm.controllers.multilayer import CollisionParams
+    from taichi_swarm.kernels import forces as K
+
+    n = 400
+    x = scatter(n, 12.0, 8)                       # dense: many candidates per cell
+    v = np.random.default_rng(1).normal(0, 1, (n, 2))
+    sim = make_sim(x, v=v)
+    try:
+        sim.compute_forces(with_metrics=True)
+        f_a = sim.fields.swarm.f.to_numpy()
+        w_a = sim.fields.swarm.w_obs.to_numpy()
+        gd = sim.fields.grid
+        start, srt = gd.start.to_numpy(), gd.sorted.to_numpy()
+        rng = np.random.default_rng(5)
+        moved = 0
+        for c in np.nonzero(np.diff(start) >= 2)[0]:
+            lo, hi = start[c], start[c + 1]
+            perm = srt[lo:hi][::-1] if rng.random() < 0.5 else rng.permutation(srt[lo:hi])
+            moved += int(np.any(perm != srt[lo:hi]))
+            srt[lo:hi] = perm
+        assert moved > 10
+        gd.sorted.from_numpy(srt)
+        ctl, m = sim.controller, sim.cfg.model
+        c = CollisionParams.of(sim.cfg, sim.n_active, ctl.n_discs).kwargs()
+        K.formation_forces(sim.fields.swarm, sim.fields.graph, gd, sim.fields.obstacles,
+                           n_sub=ctl.n_sub, n_layers=sim.L, zeta=m.zeta, with_metrics=True, **c)
+        np.testing.assert_array_equal(sim.fields.swarm.f.to_numpy(), f_a)
+        np.testing.assert_array_equal(sim.fields.swarm.w_obs.to_numpy(), w_a)
+    finally:
+        sim.release()
+
+
+def test_large_graph_forces_and_energy_match_numpy(backend):
+    # enough UAVs that the level sweeps run their parallel loops (levels of >= 2048 nodes)
+    from taichi_swarm.kernels.levels import PAR_MIN
+
+    n = 30000
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 77)
+    sim = make_sim(x)
+    try:
+        ctl = sim.controller
+        assert ctl.n_parallel(2, sim.L) >= 1 and ctl.level_off[3] - ctl.level_off[2] >= PAR_MIN
+        m = sim.cfg.model
+        tol = TOL[sim.cfg.precision]
+        st = ref.NumpyStepper(sim.topology, sim.r_layer, m.zeta, m.eta, m.r0, m.k1, m.dt, m.d_clamp)
+        xs = slots(sim, sim.fields.swarm.x)
+        sim.compute_forces(with_metrics=True)
+        got = slots(sim, sim.fields.swarm.f)
+        want = st.forces(xs)
+        np.testing.assert_allclose(got, want, rtol=tol["forces"],
+                                   atol=tol["forces"] * np.abs(want).max())
+        # the potential, vectorised (ref.energy is brute force): layers, then obstacles
+        from scipy.spatial import cKDTree
+
+        from taichi_swarm import metrics as M
+
+        topo, pot = sim.topology, 0.0
+        cents = M.level_centroids(topo, xs)
+        for lev, p in enumerate(M.sibling_pairs(topo), start=1):
+            size = np.diff(topo.uav_ptr(lev - 1)).astype(float)
+            D = np.maximum(np.linalg.norm(cents[lev - 1][p[:, 1]] - cents[lev - 1][p[:, 0]], axis=1),
+                           m.d_clamp)
+            rm = sim.r_layer[lev - 1]
+            pot += (0.5 * (size[p[:, 0]] + size[p[:, 1]]) * m.zeta * (D * np.log(D / rm) - D + rm)).sum()
+        pr = cKDTree(xs).query_pairs(m.r0, output_type="ndarray")
+        sub = topo.ancestor_of_slots(1)
+        pr = pr[sub[pr[:, 0]] != sub[pr[:, 1]]]
+        d = np.maximum(np.linalg.norm(xs[pr[:, 1]] - xs[pr[:, 0]], axis=1), m.d_clamp)
+        pot += (-m.eta * m.r0 * np.log(d / m.r0)).sum()
+        assert sim.metrics()["potential"] == pytest.approx(pot, rel=tol["energies"])
+    finally:
+        sim.release()

@@ -1,0 +1,91 @@
+"""kernels/grid.py: the neighbour grid (dense or folded) and its one loop, gather,
+against brute force."""
+
+import numpy as np
+import pytest
+
+from conftest import TOL, make_sim, scatter, slots
+
+
+def border_outlier_cloud():
+    r0 = 2.0
+    lattice = np.stack(np.meshgrid(np.arange(6), np.arange(6)), -1).reshape(-1, 2) * (r0 / 2)
+    x = np.concatenate([lattice, scatter(60, 12.0, 9), [[1e5, -3e4], [-7e4, 2e4]],
+                        [[3.0, 3.0]] * 3, [[-0.0, 4.0], [4.0, -1e-7]]])
+    return x
+
+
+def brute_neighbours(x, radius):
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    near = d < radius
+    ids = (np.arange(x.shape[0]) + 1) ** 2
+    return near.sum(1), (near * ids[None]).sum(1), d
+
+
+def clumps(k, spread, step, seed):
+    """k clumps of 9 UAVs (a 3 x 3 patch of spacing ``step``) scattered over ``spread``."""
+    rng = np.random.default_rng(seed)
+    patch = np.stack(np.meshgrid(np.arange(3), np.arange(3)), -1).reshape(-1, 2) * step
+    return (rng.uniform(0, spread, (k, 1, 2)) + patch[None] * rng.uniform(0.8, 1.2)).reshape(-1, 2)
+
+
+GRID_CASES = {   # name: (positions, config overrides, grid mode: 1 dense, 2 folded)
+    "borders_outliers_coincident": (border_outlier_cloud, {}, 2),
+    "random": (lambda: scatter(400, 30.0, 21), {}, 1),
+    "clumps_over_40_km": (lambda: clumps(60, 4e4, 1.5, 5), {}, 2),
+    "clumps_clamped_cells": (lambda: clumps(40, 5e6, 1.5e-3, 6),   # cell indices clamped
+                             {"model__r": [2e-3, 4e-3], "output__safety_distance": 5e-4}, 2),
+}
+
+
+@pytest.mark.parametrize("case", list(GRID_CASES))
+def test_grid_neighbour_sets_equal_brute_force(backend, case):
+    from taichi_swarm.kernels import grid as G
+
+    make_x, over, mode = GRID_CASES[case]
+    x = make_x()
+    sim = make_sim(x, **over)
+    try:
+        sim.compute_forces(with_metrics=True)
+        assert int(sim.fields.grid.meta[0]) == mode
+        r0 = sim.cfg.model.r0
+        tol = TOL[sim.cfg.precision]["distances"]
+        xs = slots(sim, sim.fields.swarm.x)
+        for radius in (r0, 0.7 * r0):
+            cnt = np.zeros(sim.n, np.int32)
+            ids = np.zeros(sim.n, np.int64)
+            G.grid_neighbours(sim.fields.swarm, sim.fields.grid, sim.n, radius, cnt, ids)
+            want_cnt, want_ids, d = brute_neighbours(xs, radius)
+            np.testing.assert_array_equal(cnt, want_cnt)
+            np.testing.assert_array_equal(ids, want_ids)
+        # the metrics pass: nearest UAV within r0 and near-miss pairs
+        dmin = slots(sim, sim.fields.swarm.dmin)
+        np.testing.assert_allclose(dmin, np.minimum(d.min(1), r0), rtol=tol, atol=tol)
+        safety = sim.cfg.safety
+        assert int(sim.fields.swarm.near.to_numpy()[: sim.n].sum()) == int(np.triu(d < safety).sum())
+    finally:
+        sim.release()
+
+
+def test_huge_sparse_area_uses_folded_grid(backend):
+    n = 2000
+    x = scatter(n, 5e5, 4)                       # ~1 UAV per 10^8 m^2: cells would be too coarse
+    sim = make_sim(x)
+    try:
+        sim.compute_forces(with_metrics=True)
+        assert int(sim.fields.grid.meta[0]) == 2     # folded (cells of r_1, modulo T)
+        assert np.all(np.isfinite(sim.fields.swarm.f.to_numpy()[:n]))
+    finally:
+        sim.release()
+
+
+def test_dense_swarm_uses_dense_grid(backend):
+    n = 2000
+    x = scatter(n, 60.0, 4)
+    sim = make_sim(x)
+    try:
+        sim.compute_forces()
+        assert int(sim.fields.grid.meta[0]) == 1
+    finally:
+        sim.release()

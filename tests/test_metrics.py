@@ -1,0 +1,116 @@
+"""kernels/metrics.py and the recorder's columns (taichi_swarm/metrics.py): energies,
+percentiles, minimum distance and near misses against float64 numpy."""
+
+import numpy as np
+import pytest
+
+from taichi_swarm import reference as ref
+from taichi_swarm.simulation import Engine, InitialState
+
+from conftest import TOL, make_sim, scatter, slots, small_config
+
+
+@pytest.mark.parametrize("law", ["paper", "continuous"])
+def test_energy_terms_match_reference(backend, law):
+    x = scatter(81, 10.0, 6)           # dense: obstacle pairs present
+    n = x.shape[0]
+    v = np.random.default_rng(3).normal(0, 0.5, (n, 2))
+    sim = make_sim(x, v=v, model__collision=law)
+    try:
+        check_energy(sim, law)
+    finally:
+        sim.release()
+
+
+def test_energy_terms_match_reference_at_both_precisions(precise_backend):
+    x = scatter(81, 10.0, 6)
+    v = np.random.default_rng(3).normal(0, 0.5, x.shape)
+    sim = make_sim(x, v=v, precision=precise_backend.precision)
+    try:
+        check_energy(sim, "paper")
+    finally:
+        sim.release()
+
+
+def check_energy(sim, law):
+    sim.compute_forces(with_metrics=True)
+    row = sim.metrics()
+    m = sim.cfg.model
+    e = ref.energy(sim.topology, slots(sim, sim.fields.swarm.x), slots(sim, sim.fields.swarm.v),
+                   sim.r_layer, m.zeta, m.eta, m.r0, m.d_clamp, law)
+    for k in ("kinetic", "potential", "energy"):
+        assert row[k] == pytest.approx(e[k], rel=TOL[sim.cfg.precision]["energies"])
+
+
+def test_percentile_columns_match_numpy(backend):
+    from taichi_swarm import metrics as M
+
+    n = 3000
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 31)
+    psi = np.random.default_rng(4).normal(0.3, 0.2, n)
+    sim = make_sim(x, psi=psi)
+    try:
+        sim.compute_forces(with_metrics=True)
+        row = sim.metrics()
+        xs = slots(sim, sim.fields.swarm.x)
+        pairs = M.sibling_pairs(sim.topology)
+        d = M.pair_distances(sim.topology, xs, pairs)
+        start = 0
+        for m, p in enumerate(pairs, start=1):
+            err = np.abs(d[start:start + len(p)] - sim.r_layer[m - 1])
+            start += len(p)
+            for q, col in ((50, f"err_p50_l{m}"), (95, f"err_p95_l{m}")):
+                # the sample quantile (no interpolation) lies in the reported bin: 4 per octave
+                want = np.percentile(err, q, method="inverted_cdf")
+                assert want / 1.1181 <= row[col] <= want * 1.1181, (col, row[col], want)
+        dev = np.degrees(np.abs(M.wrap_angle(psi - M.circular_mean(psi))))
+        for q, col in ((50, "yaw_dev_p50_deg"), (95, "yaw_dev_p95_deg")):
+            want = np.percentile(dev, q, method="inverted_cdf")
+            assert want / 1.1181 <= row[col] <= want * 1.1181, (col, row[col], want)
+    finally:
+        sim.release()
+
+
+@pytest.mark.parametrize("n_frozen", [0, 7])
+def test_min_distance_and_near_misses_match_brute_force(backend, n_frozen):
+    # every pair counts (siblings too), each once; pairs of two frozen UAVs do not
+    n = 120
+    x = scatter(n, 9.0, 21)
+    frozen = np.zeros(n, bool)
+    frozen[np.random.default_rng(2).choice(n, n_frozen, replace=False)] = True
+    cfg = small_config(n=n, output__safety_distance=0.8)
+    sim = Engine(cfg, InitialState(x, np.zeros((n, 2)), np.zeros(n)), frozen=frozen)
+    try:
+        sim.compute_forces(with_metrics=True)
+        row = sim.metrics()
+        xs = sim.state().x
+        d = np.linalg.norm(xs[:, None] - xs[None], axis=2)
+        iu = np.triu_indices(n, 1)
+        keep = ~(frozen[iu[0]] & frozen[iu[1]])
+        dp = d[iu][keep]
+        r0 = cfg.model.r0
+        assert row["min_dist"] == pytest.approx(min(dp.min(), r0),
+                                                rel=TOL[cfg.precision]["min_distance"])
+        assert row["near_miss"] == int((dp < 0.8).sum()) > 0
+    finally:
+        sim.release()
+
+
+def test_recorder_row_has_exactly_the_declared_columns(backend):
+    # MetricsRecorder owns the columns: the run's own first, the controller's, the swarm's
+    from taichi_swarm.metrics import LAYER_STATS, RUN_COLUMNS, SWARM_COLUMNS, columns, layer_column
+
+    x = scatter(81, 20.0, 3)
+    sim = make_sim(x)
+    try:
+        sim.compute_forces(with_metrics=True)
+        cols = sim.columns()
+        assert sim.L == 4 and cols == columns(sim.L) and len(set(cols)) == len(cols)
+        assert cols[: len(RUN_COLUMNS)] == RUN_COLUMNS
+        assert set(sim.controller.metric_columns()) == {
+            layer_column(s, m) for m in range(1, 5) for s in LAYER_STATS}
+        assert set(SWARM_COLUMNS) <= set(cols)
+        row = sim.metrics()
+        assert sorted(row) == sorted(c for c in cols if c not in RUN_COLUMNS)
+    finally:
+        sim.release()
