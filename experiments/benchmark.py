@@ -107,7 +107,7 @@ def reference_worker(n: int, log_every: int) -> dict:
     topo = build_topology(st.x, cfg.N0)
     L = topo.n_layers
     m = cfg.model
-    r = m.layer_distances(L)
+    r = cfg.layer_distances(L)
     stp = ref.NumpyStepper(topo, r, m.zeta, m.eta, m.r0, m.k1, m.dt, m.d_clamp)
     x = st.x[topo.order].copy()
     v = np.zeros_like(x)

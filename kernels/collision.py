@@ -158,9 +158,9 @@ def fixed_point_scales(eta: float, r0: float, dmin: float) -> tuple[float, float
     2^20 terms of the largest size (eta r0 / dmin for a force, eta r0 ln(r0 / dmin)
     for an energy) fit in 62 bits.
 
-    Every collision term is at least eta (at distance r0), and the config keeps
-    dmin >= 1e-6 r0, so a term's resolution 1/fx is at most 2^-22 of the smallest
-    term (float32 rounding); with the defaults it is 2^-29 m/s^2.
+    Every collision term is at least eta (at distance r0) and the config keeps
+    dmin >= 1e-6 r0, so a term's resolution 1/fx is about 2^-21 of the smallest term
+    or finer (near float32 rounding, 2^-24); with the defaults it is 2^-29 m/s^2.
     """
     def scale(biggest: float) -> float:
         return 2.0 ** min(32, math.floor(62 - MAX_TERMS_LOG2 - math.log2(max(biggest, 1e-30))))

@@ -2,7 +2,7 @@
 
 In float32 (the default precision) these are short polynomials, several times
 faster than the library calls on the CPU, with errors at float32 rounding
-level (sin/cos below 3e-7, atan2 below 3e-7 rad; tests/test_kernels.py
+level (sin/cos below 3e-7, atan2 below 3e-7 rad; tests/test_fastmath.py
 checks them against numpy). In float64 they are ``ti.sin``/``ti.cos``/``ti.atan2``.
 (``ti.log`` needs no replacement: the library's is as fast as a polynomial.)
 The choice is made when a kernel compiles, from the backend's default float

@@ -72,8 +72,11 @@ def load_checkpoint(path: Path, cfg: Config, run_dir: Path | None = None) -> dic
     ``child_ptr`` is the list of the graph's levels, ``frozen`` a bool array."""
     try:
         return _read_checkpoint(path, cfg, run_dir)
-    except ValueError:
-        raise
+    except ValueError as exc:
+        if str(exc).startswith("resume:"):
+            raise
+        raise ValueError(f"resume: {path} is damaged ({type(exc).__name__}: {exc})"
+                         .splitlines()[0]) from None
     except Exception as exc:   # a damaged file: missing arrays, wrong types or shapes
         raise ValueError(f"resume: {path} is damaged ({type(exc).__name__}: {exc})"
                          .splitlines()[0]) from None
@@ -117,6 +120,14 @@ def _read_checkpoint(path: Path, cfg: Config, run_dir: Path | None) -> dict[str,
         raise ValueError(f"resume: {path} holds step {step}, outside this run's "
                          f"[0, {cfg.max_total_steps}]")
     _check_log_sizes(path, d, run_dir)
+    if "controller_state" in d:
+        state = json.loads(str(d["controller_state"]))
+        if not isinstance(state, dict) or not all(
+                isinstance(v, list) and len(v) == 2
+                and all(isinstance(c, float) and np.isfinite(c) for c in v)
+                for v in state.values()) or (cfg.controller == "olfati_saber"
+                                             and set(state) != {"q_r", "p_r"}):
+            raise ValueError(f"resume: {path} holds an invalid controller state")
     d["child_ptr"] = [d[f"child_ptr_{m}"] for m in range(1, int(d["n_levels"]) + 1)]
     topo = Topology(order=d["order"], child_ptr=tuple(d["child_ptr"]), g=cfg.g)
     try:
