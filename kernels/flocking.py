@@ -178,3 +178,27 @@ def vicsek_step(sw: ti.template(), gd: ti.template(), psi_next: ti.template(),
         ti.atomic_max(sw.max_yaw_dev[None], ti.abs(err))
     for i in range(n_active):
         sw.psi[i] = psi_next[i]
+
+
+@ti.kernel
+def yaw_sum_partials(sw: ti.template(), part: ti.template(), n_active: ti.i32, B: ti.i32):
+    """part[b] = (sum sin psi, sum cos psi) of the active slots of block b (float64, in order)."""
+    for b in range((n_active + B - 1) // B):
+        s = ti.cast(0.0, ti.f64)
+        c = ti.cast(0.0, ti.f64)
+        for i in range(b * B, ti.min(n_active, (b + 1) * B)):
+            sp, cp = sincos_f(sw.psi[i])
+            s += ti.cast(sp, ti.f64)
+            c += ti.cast(cp, ti.f64)
+        part[b] = ti.Vector([s, c, 0.0, 0.0], ti.f64)
+
+
+@ti.kernel
+def yaw_max_deviation(sw: ti.template(), n_active: ti.i32, mean: ti.f64) -> ti.f64:
+    """max_i |wrap(psi_i - mean)| over the active slots (a max: order-free)."""
+    dev = ti.cast(0.0, ti.f64)
+    for i in range(n_active):
+        e = ti.cast(sw.psi[i], ti.f64) - mean
+        e = e - 6.283185307179586 * ti.floor((e + PI) / 6.283185307179586)
+        ti.atomic_max(dev, ti.abs(e))
+    return dev

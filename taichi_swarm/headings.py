@@ -17,6 +17,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
+
 from .config import SCHEDULES
 
 
@@ -97,15 +99,25 @@ class VicsekHeadings:
         pass
 
     def step(self, stage: int) -> float:
+        """One step; returns the largest distance of a yaw from the swarm's circular mean
+        before it [rad] (a global test: local agreement alone can hold while the yaws
+        wind slowly across the swarm)."""
         from taichi_swarm.kernels import flocking as KF
         from taichi_swarm.kernels import grid as G
+        from taichi_swarm.kernels.fields import ProximityFields
 
         f, c = self.fields, self.cfg.consensus
+        pf = f.extra("proximity", ProximityFields)
+        B = pf.BLOCK
+        KF.yaw_sum_partials(f.swarm, pf.part, self.n_active, B)
+        part = pf.part.to_numpy()[: (self.n_active + B - 1) // B]
+        spread = KF.yaw_max_deviation(f.swarm, self.n_active,
+                                      float(np.arctan2(part[:, 0].sum(), part[:, 1].sum())))
         G.grid_build(f.swarm, f.grid, self.n_active, max(self.radius, self.ctl.grid_cell()))
         max_turn = math.radians(c.omega_max_deg) * self.cfg.model.dt
         KF.vicsek_step(f.swarm, f.grid, self.buf.psi_next, self.n_active, self.radius, c.kappa,
                        max_turn)
-        return float(f.swarm.max_yaw_dev[None])
+        return float(spread)
 
 
 def make_headings(cfg: Any, fields: Any, controller: Any, n_active: int) -> Any:

@@ -81,7 +81,10 @@ def test_vicsek_step_matches_the_float64_reference(backend):
         want, want_dev = rf.vicsek_step(x, psi, 2.4, 0.1, np.radians(180.0) * 0.02)
         got = eng.state().psi
         assert np.abs(rf.wrap_angle(got - want)).max() < 1e-5
-        assert dev == pytest.approx(want_dev, abs=1e-5)
+        mean = np.arctan2(np.sin(psi).sum(), np.cos(psi).sum())      # the global test
+        # (uniform random yaws: their mean direction is ill-conditioned, hence 1e-3)
+        assert dev == pytest.approx(np.abs(rf.wrap_angle(psi - mean)).max(), abs=1e-3)
+        assert want_dev > 0.5                                        # the local errors are large too
     finally:
         eng.release()
 

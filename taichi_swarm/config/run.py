@@ -192,11 +192,18 @@ class Config:
     def closing_steps(self) -> int:
         """Predicted steps for the top layer to close from a scatter:
         CLOSING_FACTOR k1 r_L / (zeta dt) (about 6.9 steps per metre of r_L at the
-        default gains)."""
+        default gains). For the Olfati-Saber controller: the time to cross half the
+        scatter's diagonal at the gamma agent's terminal speed c1_gamma / c2_gamma."""
+        m = self.model
+        if self.controller == "olfati_saber":    # the gamma agent's pull at terminal speed
+            f = self.flocking                   # from the scatter's corner to its centre
+            speed = f.c1_gamma / f.c2_gamma if f.c1_gamma > 0 and f.c2_gamma > 0 else 0.0
+            if speed <= 0:
+                return 0
+            return int(math.ceil(self.scatter_side / math.sqrt(2) / (speed * m.dt)))
         r = self.layer_distances()
         if not r:
             return 0
-        m = self.model
         return int(math.ceil(CLOSING_FACTOR * m.k1 * r[-1] / (m.zeta * m.dt)))
 
     @property

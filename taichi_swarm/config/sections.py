@@ -243,9 +243,11 @@ class FlockingConfig:
     c1_beta: float = 20.0
     c2_beta: float = 8.94427190999916
     """gains of the obstacle term"""
-    c1_gamma: float = 1.0
-    c2_gamma: float = 2.0
-    """gains of the navigational feedback toward the reference point"""
+    c1_gamma: float = 0.3
+    c2_gamma: float = 0.3
+    """gains of the navigational feedback toward the reference point: a terminal speed
+    c1/c2 = 1 m/s; at n = 2000 c1_gamma = 1 crushed the flock's centre (the pull of every
+    UAV adds up toward the reference point, the lattice's push is bounded)"""
     d_beta_ratio: float = 0.6
     """obstacle distance d' = d_beta_ratio * d; its range is 1.2 d'"""
     reference: tuple[float, ...] = ()
@@ -258,7 +260,8 @@ class FlockingConfig:
                   "c2_alpha", "c1_beta", "c2_beta", "c1_gamma", "c2_gamma", "d_beta_ratio"):
             v = getattr(self, k)
             _check(0 <= v <= MAX_GAIN, f"flocking.{k}", f"in [0, {MAX_GAIN:g}]", v)
-        _check(self.range_ratio > 1, "flocking.range_ratio", "> 1", self.range_ratio)
+        _check(1 < self.range_ratio <= 10, "flocking.range_ratio", "in (1, 10]",
+               self.range_ratio)
         _check(self.epsilon > 0, "flocking.epsilon", "> 0", self.epsilon)
         _check(0 < self.a <= self.b, "flocking.a", f"in (0, b = {self.b:g}]", self.a)
         for k in ("h_alpha", "h_beta"):
