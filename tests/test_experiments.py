@@ -13,7 +13,7 @@ import pytest
 from conftest import ROOT
 
 EXPERIMENTS = ROOT / "experiments"
-NOT_HERE = {"baselines.py"}
+NOT_HERE: set[str] = set()
 
 
 def script(name, *args, cwd):
@@ -111,7 +111,18 @@ def check_sweep_n0(tmp_path):
     assert (out / "sweep_n0.png").stat().st_size > 1000
 
 
-SMOKE = {"fault_recovery.py": check_fault_recovery, "layer_rules.py": check_layer_rules,
+def check_baselines(tmp_path):
+    out = tmp_path / "bl"
+    script("baselines.py", "--n", 27, "--controllers", "multilayer_concurrent", "--out", out,
+           "--threads", 1, "--markdown", cwd=tmp_path)
+    got = rows(out / "baselines.csv")
+    assert [(r["controller"], r["n"], r["status"]) for r in got] == [
+        ("multilayer_concurrent", "27", "completed")]
+    assert int(got[0]["components_end_formation"]) >= 1 and got[0]["comm_max"] == "6"
+    assert (out / "baselines.png").stat().st_size > 1000
+
+
+SMOKE = {"fault_recovery.py": check_fault_recovery, "baselines.py": check_baselines, "layer_rules.py": check_layer_rules,
          "scaling.py": check_scaling, "paper_figures.py": check_paper_figures,
          "benchmark.py": check_benchmark, "sweep_n0.py": check_sweep_n0}
 
@@ -130,16 +141,10 @@ def test_experiment_runs_small_and_writes_its_outputs(tmp_path, name):
     SMOKE[name](tmp_path)
 
 
-KNOWN_BUG = "ModelConfig.layer_distances() missing 1 required positional argument"
-
-
 def test_benchmark_reference_step_runs(tmp_path):
     # the numpy + cKDTree step that the default benchmark compares against (one worker)
     p = subprocess.run([sys.executable, str(EXPERIMENTS / "benchmark.py"), "--worker", "81",
                         "--mode", "reference", "--log-every", "10"],
                        capture_output=True, text=True, cwd=tmp_path, timeout=600)
-    if p.returncode != 0 and KNOWN_BUG in p.stderr:
-        pytest.xfail("experiments/benchmark.py reference_worker calls "
-                     "cfg.model.layer_distances(L) without its group_size (a known bug)")
     assert p.returncode == 0, p.stderr[-4000:]
     assert float(json.loads(p.stdout.strip().splitlines()[-1])["ref_ms_step"]) > 0

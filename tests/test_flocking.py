@@ -11,6 +11,8 @@ from taichi_swarm.config import ConfigError, config_from_dict
 from taichi_swarm.simulation import Engine
 from taichi_swarm.state import SwarmState
 
+from conftest import TOL
+
 DISCS = [[60.0, 80.0, 3.0], [200.0, 150.0, 5.0]]
 
 
@@ -50,7 +52,7 @@ def test_olfati_saber_forces_match_the_float64_reference(backend):
                                      discs=np.asarray(DISCS), q_r=x.mean(axis=0),
                                      c1=f.c1_gamma, c2=f.c2_gamma, chunk=4000)
         scale = np.abs(want).max()
-        assert np.abs(got - want).max() < 1e-4 * scale     # float32 positions (f64: 2e-9)
+        assert np.abs(got - want).max() < TOL[eng.cfg.precision]["forces"] * scale
         near_disc = np.hypot(x[:, 0] - 60.0, x[:, 1] - 80.0) < 3.0 + 1.44
         assert near_disc.any()                     # the beta term was exercised
     finally:
@@ -80,7 +82,7 @@ def test_vicsek_step_matches_the_float64_reference(backend):
         dev = eng.heading_step(0)
         want, want_dev = rf.vicsek_step(x, psi, 2.4, 0.1, np.radians(180.0) * 0.02)
         got = eng.state().psi
-        assert np.abs(rf.wrap_angle(got - want)).max() < 1e-5
+        assert np.abs(rf.wrap_angle(got - want)).max() < TOL[eng.cfg.precision]["angles"]
         mean = np.arctan2(np.sin(psi).sum(), np.cos(psi).sum())      # the global test
         # (uniform random yaws: their mean direction is ill-conditioned, hence 1e-3)
         assert dev == pytest.approx(np.abs(rf.wrap_angle(psi - mean)).max(), abs=1e-3)
