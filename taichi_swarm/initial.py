@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -85,3 +86,24 @@ def check_memory(n: int, precision: str) -> None:
 BASE_BYTES = 150 * 2**20
 BYTES_PER_SLOT = 260
 TAICHI_RESERVE_BYTES = 2**30
+
+
+def start_facts(cfg: Config, row: dict[str, Any], x: np.ndarray, given: bool) -> dict[str, Any]:
+    """The initial configuration, from the first logged row (step 0): the kind of start,
+    its side or extent, density, minimum distance and near misses; x (n, 2) [m] the start
+    positions; given: the state came from the API's arrays."""
+    facts: dict[str, Any] = {"step": int(row["step"])}
+    if cfg.init or given:
+        w, h = np.ptp(x[:, 0]), np.ptp(x[:, 1])
+        facts.update(kind="init file" if cfg.init and not given else "arrays",
+                     init=cfg.init if not given else "",
+                     extent_m=[float(w), float(h)],
+                     density_per_m2=float(cfg.n / (w * h)) if w * h > 0 else None)
+    else:
+        facts.update(kind="lattice" if cfg.init_min_separation else "uniform",
+                     side_m=cfg.scatter_side, density_per_m2=cfg.scatter_density)
+        if cfg.init_min_separation:
+            facts["min_separation_m"] = cfg.init_min_separation
+    facts["min_dist_m"] = row["min_dist"]          # capped at r_1
+    facts["near_miss"] = int(row["near_miss"])
+    return facts

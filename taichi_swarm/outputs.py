@@ -140,6 +140,36 @@ class RunOutputs:
             return msg
 
 
+class PhaseBar:
+    """A tqdm progress bar whose total is the end of the phase now running.
+
+    progress: None (shown on a terminal only) or True (always)."""
+
+    def __init__(self, n: int, phase: str, total: int, initial: int, progress: bool | None):
+        from tqdm import tqdm
+
+        self.n = n
+        self.bar = tqdm(total=total, unit="step", disable=None if progress is None else False,
+                        desc=f"n={n} {phase}", leave=False, initial=initial)
+
+    def enter(self, phase: str, total: int) -> None:
+        self.bar.total = total
+        self.bar.set_description(f"n={self.n} {phase}", refresh=False)
+        self.bar.refresh()
+
+    def row(self, phase: str, row: dict[str, Any], n: int) -> None:
+        rate = (self.bar.format_dict.get("rate") or 0.0) * n
+        self.bar.set_postfix_str(f"{phase} err1={row.get('err_max_l1') or 0:.3g} "
+                                 f"spread={row['yaw_spread_deg']:.3g}deg "
+                                 f"{rate:.3g} UAV-steps/s", refresh=False)
+
+    def update(self, k: int) -> None:
+        self.bar.update(k)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def manifest_base(cfg: Any, backend: Any, arch: str, start_iso: str, status: str,
                   config_sha: str, describe: dict[str, Any]) -> dict[str, Any]:
     """The manifest's fixed fields: versions, backend, run, provenance."""

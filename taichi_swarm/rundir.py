@@ -79,3 +79,32 @@ def new_run_dir(root: Path, stem: str) -> Path:
         except FileExistsError:
             continue
     raise ConfigError(f"--out: could not create a new run directory under {root}")
+
+
+def abandon(out: "Path | None", lock: "RunLock | None", exc: BaseException) -> None:
+    """A run that failed between claiming its directory and its loop: a directory with a
+    manifest is marked failed (with the reason); one without is taken back (the files the
+    run made, and the directory if it created it). Releases the lock."""
+    from .io import read_json, write_json
+    from .outputs import one_line
+
+    if out is not None and (out / "manifest.json").is_file():
+        try:
+            man = read_json(out / "manifest.json")
+            man.update(status="failed", message=one_line(exc))
+            write_json(out / "manifest.json", man)
+        except (OSError, ValueError):
+            pass
+    elif out is not None and lock is not None:        # stopped before the manifest:
+        for name in ("config.toml", ".lock"):        # take back what it made
+            try:
+                (out / name).unlink()
+            except OSError:
+                pass
+        if lock.created:
+            try:
+                out.rmdir()
+            except OSError:
+                pass
+    if lock is not None:
+        lock.release()

@@ -28,12 +28,13 @@ from .checkpoint import FILE_NAME as CHECKPOINT, config_digest, file_digest, loa
     write_checkpoint
 from .config import Config, ConfigError, config_to_toml, load_config
 from .faults import apply_fault, plan_faults, track_recovery
-from .initial import check_memory, initial_state
+from .initial import check_memory, initial_state, start_facts
 from .io import atomic_write_text, read_json, write_json
 from .metrics import columns
-from .outputs import RunOutputs, load_run, manifest_base, one_line
+from .outputs import PhaseBar, RunOutputs, load_run, manifest_base, one_line
 from .phases import LoopState, PhaseMachine
-from .rundir import RunLock, claim_run_dir
+from .rundir import RunLock, abandon, claim_run_dir
+from .signals import install_signal_handlers, restore_signal_handlers
 from .simulation import Engine
 from .state import InitialState, SwarmState
 from .topology import Topology
@@ -99,7 +100,7 @@ class Runner:
     def setup(self) -> None:
         """Check the input, claim the directory, build the swarm, write the first files."""
         cfg = self.cfg
-        self._old_handlers = _install_signal_handlers(self._on_signal)
+        self._old_handlers = install_signal_handlers(self._on_signal)
         try:
             # input errors surface before any file exists
             check_memory(cfg.n, cfg.precision)
@@ -121,7 +122,7 @@ class Runner:
             if self.out is not None:
                 self.lock = claim_run_dir(self.out)
         except BaseException:
-            _restore_signal_handlers(self._old_handlers)
+            restore_signal_handlers(self._old_handlers)
             raise
         try:
             self.start_iso = datetime.now(timezone.utc).isoformat(timespec="seconds")
@@ -135,7 +136,8 @@ class Runner:
             self.outputs.open(eng, eng.columns(), self._small())
             self._begin(PhaseMachine.new_state(cfg, eng.headings), wall0=0.0)
         except BaseException as exc:
-            self._fail_before_loop(exc)
+            restore_signal_handlers(self._old_handlers)
+            abandon(self.out, self.lock, exc)
             raise
 
     def _small(self) -> bool:
@@ -174,7 +176,7 @@ class Runner:
                        threads if threads is not None else m_threads, progress)
             self.lock = lock
             self.config_sha = file_digest(run_dir / "config.toml")
-            self._old_handlers = _install_signal_handlers(self._on_signal)
+            self._old_handlers = install_signal_handlers(self._on_signal)
         except BaseException:
             lock.release()
             raise
@@ -183,13 +185,14 @@ class Runner:
             self.fault_plan = plan_faults(cfg)
             self.backend = init_backend(self.arch, self.threads, cfg.precision, False, cfg.seed)
         except BaseException:
-            _restore_signal_handlers(self._old_handlers)
+            restore_signal_handlers(self._old_handlers)
             lock.release()
             raise
         try:
             self._resume(man, ck)
         except BaseException as exc:
-            self._fail_before_loop(exc)
+            restore_signal_handlers(self._old_handlers)
+            abandon(self.out, self.lock, exc)
             raise
         self.drive()
         return self.finish()
@@ -227,11 +230,14 @@ class Runner:
 
     # -- the loop -----------------------------------------------------------------
     def _begin(self, ls: LoopState, wall0: float) -> None:
-        self.machine = PhaseMachine(self.cfg, ls, on_enter=self._bar_enter)
+        self.machine = PhaseMachine(self.cfg, ls, on_enter=lambda phase, step, limit: (
+            self._bar.enter(phase, step + limit) if self._bar is not None else None))
         self.ls = ls
         self._t0, self._wall0 = time.perf_counter(), wall0
         self.status = "running"
-        self._bar = self._progress_bar(ls)
+        self._bar = None if self.progress is False else PhaseBar(
+            self.cfg.n, ls.phase, ls.phase_start.get(ls.phase, 0) + self.machine.limit(ls.phase),
+            self.engine.step_count, self.progress)
 
     def drive(self, until: Callable[[], bool] | None = None,
               callback: Callable[["Runner"], Any] | None = None, every: int = 1) -> None:
@@ -332,17 +338,14 @@ class Runner:
         """Criteria, recovery and the log rows of one logged step."""
         ls, eng = self.ls, self.engine
         if not ls.start:
-            ls.start = self._start_facts(row)
+            ls.start = start_facts(self.cfg, row, eng.state().x, self.given_state is not None)
         self.machine.record(row, eng)
         track_recovery(self.cfg, ls, row, eng.r_layer)
         self.outputs.write_row(row, eng)
         self.rows.append(row)
         self.last_row = row
         if self._bar is not None:
-            rate = (self._bar.format_dict.get("rate") or 0.0) * eng.n
-            self._bar.set_postfix_str(f"{ls.phase} err1={row.get('err_max_l1') or 0:.3g} "
-                                      f"spread={row['yaw_spread_deg']:.3g}deg "
-                                      f"{rate:.3g} UAV-steps/s", refresh=False)
+            self._bar.row(ls.phase, row, eng.n)
 
     def _guard(self) -> str | None:
         """The divergence guard: what is wrong with the state, or None."""
@@ -373,7 +376,7 @@ class Runner:
         status, message = self.status, self.message
         if status == "running":                     # ended from outside (the API's close)
             status, message = "stopped", f"closed at step {eng.step_count}"
-        _restore_signal_handlers(self._old_handlers)
+        restore_signal_handlers(self._old_handlers)
         if self._bar is not None:
             self._bar.close()
             self._bar = None
@@ -432,92 +435,13 @@ class Runner:
         man.update(extra)
         return man
 
-    def _start_facts(self, row: dict[str, Any]) -> dict[str, Any]:
-        """The initial configuration, from the first logged row (step 0)."""
-        cfg = self.cfg
-        facts: dict[str, Any] = {"step": int(row["step"])}
-        if cfg.init or self.given_state is not None:
-            x = self.engine.state().x
-            w, h = np.ptp(x[:, 0]), np.ptp(x[:, 1])
-            facts.update(kind="init file" if cfg.init and self.given_state is None else "arrays",
-                         init=cfg.init if self.given_state is None else "",
-                         extent_m=[float(w), float(h)],
-                         density_per_m2=float(cfg.n / (w * h)) if w * h > 0 else None)
-        else:
-            facts.update(kind="lattice" if cfg.init_min_separation else "uniform",
-                         side_m=cfg.scatter_side, density_per_m2=cfg.scatter_density)
-            if cfg.init_min_separation:
-                facts["min_separation_m"] = cfg.init_min_separation
-        facts["min_dist_m"] = row["min_dist"]          # capped at r_1
-        facts["near_miss"] = int(row["near_miss"])
-        return facts
-
-    def _fail_before_loop(self, exc: BaseException) -> None:
-        """A failure between claiming the directory and the loop: mark it, unlock it."""
-        _restore_signal_handlers(self._old_handlers)
-        if self.out is not None and (self.out / "manifest.json").is_file():
-            try:
-                man = read_json(self.out / "manifest.json")
-                man.update(status="failed", message=one_line(exc))
-                write_json(self.out / "manifest.json", man)
-            except (OSError, ValueError):
-                pass
-        elif self.out is not None and self.lock is not None:   # stopped before the manifest:
-            for name in ("config.toml", ".lock"):             # take back what it made
-                try:
-                    (self.out / name).unlink()
-                except OSError:
-                    pass
-            if self.lock.created:
-                try:
-                    self.out.rmdir()
-                except OSError:
-                    pass
-        if self.lock is not None:
-            self.lock.release()
-
     def _on_signal(self, signum: int, frame: Any) -> None:
         if self.stop_signal is not None:                   # a second signal: stop now
             raise KeyboardInterrupt
         self.stop_signal = signal.Signals(signum).name
 
-    def _bar_enter(self, phase: str, step: int, limit: int) -> None:
-        bar = self._bar
-        if bar is not None:             # the bar's total: the end of the phase now running
-            bar.total = step + limit
-            bar.set_description(f"n={self.cfg.n} {phase}", refresh=False)
-            bar.refresh()
-
-    def _progress_bar(self, ls: LoopState) -> Any:
-        """A tqdm bar whose total is the end of the running phase (updated at each phase)."""
-        if self.progress is False:
-            return None
-        from tqdm import tqdm
-
-        start = ls.phase_start.get(ls.phase, 0)
-        return tqdm(total=start + self.machine.limit(ls.phase), unit="step",
-                    disable=None if self.progress is None else False,
-                    desc=f"n={self.cfg.n} {ls.phase}", leave=False,
-                    initial=self.engine.step_count)
-
-
 def _int_or(value: Any, default: int) -> int:
     return value if isinstance(value, int) and not isinstance(value, bool) else default
-
-
-def _install_signal_handlers(handler: Any) -> dict[int, Any]:
-    old = {}
-    try:
-        for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            old[s] = signal.signal(s, handler)
-    except ValueError:  # not in the main thread
-        pass
-    return old
-
-
-def _restore_signal_handlers(old: dict[int, Any]) -> None:
-    for s, h in old.items():
-        signal.signal(s, h)
 
 
 def run(cfg: Config, out_dir: str | Path | None = None, *, arch: str = "cpu", threads: int = 0,

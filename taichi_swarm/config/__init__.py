@@ -26,4 +26,4 @@ __all__ = ["Config", "ConfigError", "ConsensusConfig", "FaultConfig", "FlockingC
            "expected_layers", "load_config", "overlapping_layers", "parse_value",
            "polygon_circumradius", "precision_warnings", "same_config", "set_value",
            "CLOSING_FACTOR", "COLLISION_LAWS", "CONTROLLERS", "MAX_COORD", "MAX_DISCS", "MAX_GAIN", "MAX_N0",
-           "MAX_STEPS", "PAPER_N", "PAPER_SIDE", "R_RULES"]
+           "MAX_STEPS", "PAPER_N", "PAPER_SIDE", "R_RULES", "SCHEDULES"]
