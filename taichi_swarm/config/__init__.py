@@ -10,11 +10,12 @@ Units: metres, seconds, radians inside the model; angles given by the user
 in a config are in degrees where the key says so (``*_deg``).
 """
 
+from .flocking import FlockingConfig
 from .run import Config
 from .sections import *  # noqa: F401,F403
 from .sections import (CLOSING_FACTOR, COLLISION_LAWS, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_GAIN, MAX_N0,
                        MAX_STEPS, PAPER_N, PAPER_SIDE, R_RULES, ConfigError, ConsensusConfig,
-                       FaultConfig, FlockingConfig, FormationConfig, MigrationConfig, ModelConfig, ObstacleConfig,
+                       FaultConfig, FormationConfig, MigrationConfig, ModelConfig, ObstacleConfig,
                        OutputConfig, SCHEDULES, expected_layers, overlapping_layers, polygon_circumradius,
                        precision_warnings)
 from .toml import (RENAMED, apply_overrides, config_fields, config_from_dict, config_to_toml,

@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .flocking import FlockingConfig
 from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_N0, MAX_STEPS, PAPER_N,
-                       FlockingConfig,
                        PAPER_SIDE, ConsensusConfig, FaultConfig, FormationConfig,
                        MigrationConfig, ModelConfig, ObstacleConfig, OutputConfig, _check,
                        _coerce, _to_plain, expected_layers, overlapping_layers,
