@@ -22,6 +22,7 @@ run. ``--budget-s`` stops starting new runs once that much wall time is used.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -35,6 +36,7 @@ CONTROLLERS = {
     "multilayer_concurrent": {"controller": "multilayer", "consensus.schedule": "concurrent"},
     "olfati_saber_vicsek": {"controller": "olfati_saber", "consensus.schedule": "vicsek"},
 }
+FINISHED = ("completed", "diverged", "stopped")
 #: n -> (output.log_every, formation.max_steps cap, consensus.max_steps)
 CAPS = {27: (1, 0, 20000), 243: (1, 0, 20000), 2187: (10, 0, 20000), 19683: (10, 30000, 20000),
         177147: (50, 20000, 10000), 1000000: (100, 3000, 2000)}
@@ -174,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
                 if not a.table_only and time.perf_counter() - t0 < a.budget_s:
                     print(f"{name} n={n} seed={seed} ...", flush=True)
                     ensure_run(config_for(name, n, seed), run_dir, threads=a.threads)
-                if (run_dir / "manifest.json").is_file():
+                man = run_dir / "manifest.json"
+                if man.is_file() and json.loads(man.read_text()).get("status") in FINISHED:
                     try:
                         rows.append(facts(name, run_dir))
                     except (KeyError, ValueError, IndexError) as exc:
