@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 
 HERE = Path(__file__).resolve().parent
 PAPER = HERE / "paper_n27.toml"
@@ -77,11 +79,17 @@ def facts(name: str, run_dir: Path) -> dict:
     s = man.get("summary", {})
     met = read_csv(run_dir / "metrics.csv")
     settle = s.get("settling_step", {})
-    shape = (settle.get("lattice_dev_1e-2") if name.startswith("olfati")
-             else settle.get("all_layers_err_2pct"))
+    form_rows = met["phase"] == "formation"
+    if name.startswith("olfati"):       # a connected lattice: deviation energy < 0.01, one component
+        from taichi_swarm.settling import settling_step
+
+        ok = (met["deviation_energy"] < 0.01) & (met["components"] == 1)
+        keep = form_rows | (np.arange(form_rows.size) == int(form_rows.sum()))
+        shape = settling_step(met["step"][keep], ok[keep])
+    else:
+        shape = settle.get("all_layers_err_2pct")
     rest = settle.get("at_rest")
     both = None if shape is None or rest is None else max(shape, rest)
-    form_rows = met["phase"] == "formation"
     last = {k: (met[k][form_rows][-1] if form_rows.any() else met[k][0])
             for k in ("components", "deviation_energy", "comm_mean", "comm_max", "min_dist")}
     return {"controller": name, "n": f["n"], "seed": f["seed"], "status": f["status"],
@@ -92,6 +100,7 @@ def facts(name: str, run_dir: Path) -> dict:
             "components_end_formation": int(last["components"]),
             "deviation_energy_end_formation": float(last["deviation_energy"]),
             "min_dist_over_run_m": f["min_dist_m"],
+            "min_dist_end_formation_m": float(last["min_dist"]),
             "comm_mean": float(last["comm_mean"]), "comm_max": int(last["comm_max"]),
             "max_speed_end_formation": float(met["max_speed"][form_rows][-1]) if form_rows.any()
             else None,
@@ -104,29 +113,31 @@ def plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = [("settle_formation", "formation settled [step]"),
+    keys = [("settle_shape", "shape reached: layers < 2% r / lattice dev. < 0.01 [step]"),
             ("consensus_steps_3deg", "consensus to 3 deg [steps]"),
             ("components_end_formation", "components (end of formation)"),
-            ("min_dist_over_run_m", "min distance over the run [m]"),
+            ("min_dist_end_formation_m", "min distance, end of formation [m] (cap r_1)"),
             ("comm_mean", "values received per UAV per step"),
             ("ms_per_step", "wall time per step [ms]")]
     fig, axes = plt.subplots(2, 3, figsize=(13, 7.5))
     for ax, (k, label) in zip(axes.ravel(), keys):
-        for name in CONTROLLERS:
+        for i, name in enumerate(CONTROLLERS):
             pts = sorted((r["n"], r[k]) for r in rows if r["controller"] == name
                          and r.get(k) not in (None, ""))
             if pts:
-                ax.plot(*zip(*pts), "o-", label=name)
+                ax.plot(*zip(*pts), "o-", color=f"C{i}", label=name)
         ax.set_xscale("log")
-        if k not in ("min_dist_over_run_m",):
+        if k not in ("min_dist_end_formation_m",):
             ax.set_yscale("log")
         ax.set_xlabel("n")
         ax.set_title(label, fontsize=10)
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=8)
+    handles = [plt.Line2D([], [], color=f"C{i}", marker="o", label=name)
+               for i, name in enumerate(CONTROLLERS)]
+    fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=9)
     fig.suptitle("multi-layer graph vs flat baselines, the paper's density (missing: not "
                  "reached within the step budget)", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=110)
     tmp.replace(path)
@@ -137,14 +148,15 @@ def markdown(rows: list[dict]) -> str:
     def v(x, fmt="{}"):
         return "-" if x in (None, "") else fmt.format(x)
 
-    out = ["| controller | n | formation settled | consensus to 3 deg / 0.1 deg | components "
-           "| min dist [m] | dev. energy | comm mean / max | ms/step |",
+    out = ["| controller | n | shape reached / at rest / formation steps | consensus to 3 / 0.1 deg "
+           "| components | min dist [m] | dev. energy | comm mean / max | ms/step |",
            "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in sorted(rows, key=lambda r: (r["n"], list(CONTROLLERS).index(r["controller"]))):
-        out.append(f"| {r['controller']} | {r['n']} | {v(r['settle_formation'])} of "
-                   f"{v(r['formation_steps'])} | {v(r['consensus_steps_3deg'])} / "
+        out.append(f"| {r['controller']} | {r['n']} | {v(r['settle_shape'])} / "
+                   f"{v(r['settle_at_rest'])} / {v(r['formation_steps'])} | "
+                   f"{v(r['consensus_steps_3deg'])} / "
                    f"{v(r['consensus_steps_0.1deg'])} | {r['components_end_formation']} | "
-                   f"{v(r['min_dist_over_run_m'], '{:.3g}')} | "
+                   f"{v(r['min_dist_end_formation_m'], '{:.3g}')} | "
                    f"{r['deviation_energy_end_formation']:.3g} | {r['comm_mean']:.3g} / "
                    f"{r['comm_max']} | {v(r['ms_per_step'], '{:.3g}')} |")
     return "\n".join(out)

@@ -35,7 +35,7 @@ from . import settling
 from .metrics import layer_column
 
 ORDER = ("formation", "consensus", "migration", "done")
-CRITERIA = ("layer1_err_2pct", "all_layers_err_2pct", "lattice_dev_1e-2", "at_rest",
+CRITERIA = ("layer1_err_2pct", "all_layers_err_2pct", "lattice_1e-2", "at_rest",
             "yaw_spread_3deg", "yaw_spread_0.1deg")
 
 
@@ -190,8 +190,9 @@ class PhaseMachine:
                                  for s0, ok in zip(ls.settled_layers, per_layer)]
             tests = {"layer1_err_2pct": per_layer[0] if per_layer else True,
                      "all_layers_err_2pct": all(per_layer),
-                     "lattice_dev_1e-2": (isinstance(row["deviation_energy"], float)
-                                          and row["deviation_energy"] < 0.01),
+                     "lattice_1e-2": (isinstance(row["deviation_energy"], float)
+                                      and row["deviation_energy"] < 0.01
+                                      and row["components"] == 1),
                      "at_rest": k > 0 and at_rest(self.cfg, row, engine.r_layer)}
         if "consensus" in ls.phase_start and k >= ls.phase_start["consensus"]:
             tests["yaw_spread_3deg"] = row["yaw_spread_deg"] < 3.0
