@@ -62,19 +62,23 @@ def alpha_pair(ctx, acc, j, xj, opts: ti.template()):
     if j != ctx.i:
         diff = xj - ctx.xi
         d2 = diff.norm_sqr()
+        if ti.static(opts[1]):
+            if d2 < p.r0sq and not (ctx.i >= p.n_active and j >= p.n_active):
+                dist = ti.sqrt(d2)
+                acc.dmn = ti.min(acc.dmn, dist)
+                if j > ctx.i and dist < p.safety:
+                    acc.near += 1
         if d2 < p.r2:
             sq = ti.sqrt(1.0 + p.eps * d2)
             s = (sq - 1.0) / p.eps                     # ||q_j - q_i||_sigma
             rho = bump(s / p.r_a, p.h_a)
             g = p.c1a * rho * phi(s - p.d_a, p.a, p.b, p.c) / sq     # phi_alpha n_ij / diff
-            f = g * diff + (p.c2a * rho) * (opts[0].v[j] - ctx.vi)
+            f = ti.Vector([0.0, 0.0])
+            if j < p.n_active:
+                f = g * diff + (p.c2a * rho) * (opts[0].v[j] - ctx.vi)
+            elif g < 0:                   # a frozen UAV is an obstacle: it only repels
+                f = g * diff
             acc.fo += ti.cast(f * p.fx, ti.i64)
-            if ti.static(opts[1]):
-                if d2 < p.r0sq and not (ctx.i >= p.n_active and j >= p.n_active):
-                    dist = ti.sqrt(d2)
-                    acc.dmn = ti.min(acc.dmn, dist)
-                    if j > ctx.i and dist < p.safety:
-                        acc.near += 1
     return acc
 
 
@@ -114,7 +118,8 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
                     n_active: ti.i32, n_discs: ti.i32, r0: float, safety: float,
                     with_metrics: ti.template()):
     """u_alpha + u_beta + u_gamma of every slot 0..n-1 into ``sw.f`` (call with keyword
-    arguments; see :func:`params`). With metrics: ke, w_obs = 0 (the lattice potential
+    arguments; see :func:`params`). A frozen UAV (slot >= n_active) is an obstacle to the
+    others: it repels within d and does not attract or enter the velocity consensus. With metrics: ke, w_obs = 0 (the lattice potential
     has no closed form), the minimum distance to any UAV within r0 (r0 if none) and
     the near misses (pairs once)."""
     p = params(eps, a, b, c, h_a, h_b, d_a, r_a, r, c1a, c2a, c1b, c2b, d_b, r_b, c1g, c2g,
@@ -124,7 +129,7 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
         gm, inv = grid_view(gd)
         xi = sw.x[i]
         vi = sw.v[i]
-        c0, c1 = reach(gm, inv, xi, r)
+        c0, c1 = reach(gm, inv, xi, ti.max(r, r0))     # r0: the metrics' reach
         acc = gather(gd, sw.x, gm, inv, c0, c1, alpha_pair, ti.Struct(p=p, i=i, xi=xi, vi=vi),
                      ti.Struct(fo=ti.Vector([0, 0], ti.i64), dmn=r0, near=0),
                      (sw, with_metrics))

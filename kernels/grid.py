@@ -104,7 +104,11 @@ def segment(gd: ti.template(), gm, c0, c1, cy: ti.i32, q: ti.i32):
     else:
         k0 = folded_bucket(c0[0], cy, gm[1], gm[2], gm[3], gm[5])
         end = k0 + (c1[0] - c0[0])                 # last bucket, before wrapping
-        if q == 0:
+        if c1[0] - c0[0] >= gm[5] - 1:             # the row's reach covers every bucket
+            if q == 0:
+                lo = gd.start[0]
+                hi = gd.start[gm[5]]
+        elif q == 0:
             lo = gd.start[k0]
             hi = gd.start[ti.min(end, gm[5] - 1) + 1]
         elif end >= gm[5]:

@@ -72,8 +72,8 @@ class Simulation:
 
     @property
     def topology(self) -> Topology:
-        """The layer graph in force; ``order`` maps hierarchy slots to UAV ids (None for a
-        flat controller)."""
+        """The layer graph in force (a flat controller: its slot order, no level);
+        ``order`` maps slots to UAV ids."""
         import dataclasses
 
         eng = self._r.engine

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import rng, settling
 from .config import Config, ConfigError, FaultConfig
-from .phases import LoopState, at_rest, formation_ok
+from .phases import LoopState, at_rest, shape_ok
 from .simulation import Engine
 from .state import InitialState
 
@@ -74,8 +74,10 @@ def apply_fault(engine: Engine, k: int, f: FaultConfig, hit_ids: np.ndarray,
     new_state = InitialState(st.x[keep], v[keep], st.psi[keep], st.step)
     ids = engine.ids[keep]
     cfg = engine.cfg
+    carried = engine.controller.state_dict()      # a reference point keeps moving
     engine.release()
     new = Engine(cfg, new_state, ids=ids, frozen=frozen[keep], keep_subgroups=keep_sub[keep])
+    new.controller.load_state_dict(carried)
     ls.recovery.append({"step": f.step, "action": f.action, "uavs": int(hit.size),
                         "active_after": new.n_active, "layers_after": new.L,
                         "recovered_step": None, "steps_to_recover": None,
@@ -93,7 +95,7 @@ def track_recovery(cfg: Config, ls: LoopState, row: dict[str, Any], r_layer: lis
     k = int(row["step"])
     if k < rec["step"]:
         return
-    ok = k > rec["step"] and (formation_ok(row, r_layer)[1] or at_rest(cfg, row, r_layer))
+    ok = k > rec["step"] and (shape_ok(row, r_layer) or at_rest(cfg, row, r_layer))
     since = settling.update(rec["recovered_step"], k, ok)
     md, tail = rec["min_dist_during_recovery"], rec.get("min_dist_since_settled")
     if since is None:                  # still recovering: the rows since count too

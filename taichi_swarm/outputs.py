@@ -33,7 +33,11 @@ class RunOutputs:
 
     def open(self, engine: Any, columns: list[str], small: bool,
              trajectory_frames: int | None = None) -> None:
-        """Open (or, resuming, append to) the logs and writers the config asks for."""
+        """Open (or, resuming, append to) the logs and writers the config asks for.
+
+        small: the per-pair and per-UAV logs (pairs.csv for a layer graph, yaws.csv);
+        trajectory_frames: None for a new run, the frames written so far when resuming
+        (then pairs.csv is appended to only if it exists)."""
         if self.out is None:
             return
         o = self.cfg.output
@@ -48,7 +52,9 @@ class RunOutputs:
                                       self.cfg.obstacles.discs)
         self.logs["metrics"] = CsvLog(self.out / "metrics.csv", columns)
         if small:
-            if hasattr(engine.controller, "pair_names"):
+            resuming = trajectory_frames is not None
+            if hasattr(engine.controller, "pair_names") and (
+                    not resuming or (self.out / "pairs.csv").is_file()):
                 self.logs["pairs"] = CsvLog(self.out / "pairs.csv",
                                             ["step"] + engine.controller.pair_names())
             self.logs["yaws"] = CsvLog(self.out / "yaws.csv",

@@ -88,6 +88,19 @@ def formation_ok(row: dict[str, Any], r: list[float], frac: float = 0.02) -> tup
     return (ok[0] if ok else True), all(ok)
 
 
+def lattice_ok(row: dict[str, Any]) -> bool:
+    """A flat controller's shape: a connected lattice (deviation energy < 0.01, one
+    component); False where the proximity columns were not computed."""
+    dev = row.get("deviation_energy")
+    return isinstance(dev, float) and dev < 0.01 and row.get("components") == 1
+
+
+def shape_ok(row: dict[str, Any], r: list[float]) -> bool:
+    """The formation's shape: every layer under 2% of its r, or for a flat controller
+    (no layers) a connected lattice."""
+    return all(layers_ok(row, r)) if r else lattice_ok(row)
+
+
 def at_rest(cfg: Any, row: dict[str, Any], r: list[float]) -> bool:
     """Every UAV slower than formation.speed_tol_rel * r_L per second."""
     scale = r[-1] if r else cfg.model.r0
@@ -190,9 +203,7 @@ class PhaseMachine:
                                  for s0, ok in zip(ls.settled_layers, per_layer)]
             tests = {"layer1_err_2pct": per_layer[0] if per_layer else True,
                      "all_layers_err_2pct": all(per_layer),
-                     "lattice_1e-2": (isinstance(row["deviation_energy"], float)
-                                      and row["deviation_energy"] < 0.01
-                                      and row["components"] == 1),
+                     "lattice_1e-2": lattice_ok(row),
                      "at_rest": k > 0 and at_rest(self.cfg, row, engine.r_layer)}
         if "consensus" in ls.phase_start and k >= ls.phase_start["consensus"]:
             tests["yaw_spread_3deg"] = row["yaw_spread_deg"] < 3.0

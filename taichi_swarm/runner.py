@@ -221,7 +221,7 @@ class Runner:
             if p.is_file():
                 with open(p, "r+b") as fh:
                     fh.truncate(size)
-        self.outputs.open(eng, header, (run_dir / "pairs.csv").is_file(),
+        self.outputs.open(eng, header, (run_dir / "yaws.csv").is_file(),
                           int(ck.get("trajectory_frames", 0)))
         if ls.faults_applied:
             self.outputs.stop_pairs()

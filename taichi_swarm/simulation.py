@@ -79,7 +79,8 @@ class Engine:
 
     @property
     def topology(self) -> Topology | None:
-        """The controller's layer graph (None for a flat controller)."""
+        """The controller's topology: the layer graph, or for a flat controller its slot
+        order with no level."""
         return getattr(self.controller, "topology", None)
 
     # -- setup ----------------------------------------------------------------

@@ -95,8 +95,11 @@ class Topology:
         return d
 
     def check(self) -> None:
-        """Raise AssertionError unless every UAV is in exactly one node per level."""
+        """Raise AssertionError unless every UAV is in exactly one node per level (a flat
+        controller's topology, an order and no level, passes when the order is a permutation)."""
         assert np.array_equal(np.sort(self.order), np.arange(self.n))
+        if not self.child_ptr:
+            return
         below = self.n
         for m, cp in enumerate(self.child_ptr, start=1):
             assert cp[0] == 0 and cp[-1] == below, f"level {m} does not cover level {m - 1}"

@@ -108,3 +108,55 @@ def test_multilayer_comm_counts_siblings_at_every_level(backend):
 def test_a_flat_controller_refuses_the_layered_schedules(schedule):
     with pytest.raises(ConfigError, match="consensus.schedule: must be 'vicsek'"):
         config_from_dict({"controller": "olfati_saber", "consensus": {"schedule": schedule}})
+
+
+def _final(out):
+    with np.load(out / "state_final.npz") as z:
+        return {k: z[k].tobytes() for k in z.files}
+
+
+def test_an_olfati_saber_run_resumes_bit_for_bit_through_faults_and_migration(backend, tmp_path):
+    """A flat run with a fault, resumed from a checkpoint taken during migration (the
+    moving reference point is in the checkpoint), equals the uninterrupted run, yaws.csv
+    included; the fault does not reset the reference point."""
+    import json
+
+    import taichi_swarm as ts
+
+    cfg = config_from_dict({"n": 27, "controller": "olfati_saber", "seed": 4,
+                            "consensus": {"schedule": "vicsek", "max_steps": 300},
+                            "formation": {"max_steps": 400},
+                            "migration": {"duration": 8.0},
+                            "output": {"checkpoint_every": 800},
+                            "faults": [{"step": 850, "count": 3}]})
+    out = tmp_path / "run"
+    assert ts.run(cfg, out).status == "completed"
+    ref_csv, ref_yaws = (out / "metrics.csv").read_bytes(), (out / "yaws.csv").read_bytes()
+    ref = _final(out)
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["summary"]["phase_start"]["migration"] < 800
+    man["status"] = "interrupted"
+    (out / "manifest.json").write_text(json.dumps(man))
+    (out / "state_final.npz").unlink()
+    res = ts.resume(out)
+    assert res.status == "completed"
+    assert (out / "metrics.csv").read_bytes() == ref_csv
+    assert (out / "yaws.csv").read_bytes() == ref_yaws
+    assert _final(out) == ref
+
+
+def test_a_fault_keeps_the_reference_point(backend):
+    from taichi_swarm.faults import apply_fault
+    from taichi_swarm.phases import LoopState
+
+    eng, x, _, _ = _engine(200, flocking={"reference": [5.0, 7.0]})
+    eng.controller.q_r = np.array([1.5, 2.5])
+    eng.controller.p_r = np.array([0.3, -0.4])
+    from taichi_swarm.config import FaultConfig
+
+    new = apply_fault(eng, 0, FaultConfig(step=0, count=5), np.arange(5), LoopState())
+    try:
+        assert new.controller.q_r.tolist() == [1.5, 2.5]
+        assert new.controller.p_r.tolist() == [0.3, -0.4]
+    finally:
+        new.release()

@@ -46,7 +46,8 @@ class FlockingConfig:
         for k in ("d", "range_ratio", "epsilon", "a", "b", "h_alpha", "h_beta", "c1_alpha",
                   "c2_alpha", "c1_beta", "c2_beta", "c1_gamma", "c2_gamma", "d_beta_ratio"):
             v = getattr(self, k)
-            _check(0 <= v <= MAX_GAIN, f"flocking.{k}", f"in [0, {MAX_GAIN:g}]", v)
+            _check(v == 0 or 1e-6 <= v <= MAX_GAIN, f"flocking.{k}",
+                   f"0 or in [1e-6, {MAX_GAIN:g}]", v)
         _check(1 < self.range_ratio <= 10, "flocking.range_ratio", "in (1, 10]",
                self.range_ratio)
         _check(self.epsilon > 0, "flocking.epsilon", "> 0", self.epsilon)
