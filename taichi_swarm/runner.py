@@ -30,7 +30,7 @@ from .config import Config, ConfigError, config_to_toml, load_config
 from .faults import apply_fault, plan_faults, track_recovery
 from .initial import check_memory, initial_state, start_facts
 from .io import atomic_write_text, read_json, write_json
-from .metrics import columns
+from .metrics import PROXIMITY_COLUMNS, columns
 from .outputs import PhaseBar, RunOutputs, load_run, manifest_base, one_line
 from .phases import LoopState, PhaseMachine
 from .rundir import RunLock, abandon, claim_run_dir
@@ -206,7 +206,12 @@ class Runner:
         self.r_layer0 = cfg.layer_distances(self.n_layers0) if self.n_layers0 >= 0 else []
         with open(run_dir / "metrics.csv", newline="") as fh:      # the header it appends to
             header = next(csv.reader(fh), [])
-        if self.n_layers0 < 0 or header != columns(max(self.n_layers0, 0)):
+        want = columns(max(self.n_layers0, 0))
+        if self.n_layers0 >= 0 and header == [c for c in want if c not in PROXIMITY_COLUMNS]:
+            raise ValueError(f"resume: {run_dir}: metrics.csv was written by an earlier version "
+                             "(no proximity columns); resume it with that version, or run it "
+                             "again")
+        if self.n_layers0 < 0 or header != want:
             raise ValueError(f"resume: {run_dir}: metrics.csv's header does not match the "
                              f"run's {self.n_layers0} layers (manifest.json edited?)")
         topo = Topology(order=ck["order"], child_ptr=tuple(ck["child_ptr"]), g=cfg.g)
