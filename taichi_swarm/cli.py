@@ -210,9 +210,14 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
         print(config_to_toml(cfg), end="")
         return 0
-    r = ", ".join(f"{x:.4g}" for x in cfg.layer_distances())
-    print(f"{args.config}: ok (n={cfg.n}, N0={cfg.N0}, seed={cfg.seed}, layers={cfg.n_layers}, "
-          f"r=[{r}] m, formation.max_steps={cfg.formation_max_steps})")
+    if cfg.controller == "multilayer":
+        r = ", ".join(f"{x:.4g}" for x in cfg.layer_distances())
+        what = f"N0={cfg.N0}, layers={cfg.n_layers}, r=[{r}] m"
+    else:
+        d = cfg.flocking.d or cfg.model.r0
+        what = f"controller={cfg.controller}, d={d:.4g} m, r={cfg.flocking.range_ratio * d:.4g} m"
+    print(f"{args.config}: ok (n={cfg.n}, seed={cfg.seed}, {what}, "
+          f"formation.max_steps={cfg.formation_max_steps})")
     return 0
 
 

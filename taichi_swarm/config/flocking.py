@@ -43,14 +43,15 @@ class FlockingConfig:
     mean yaw of the swarm at the migration's start"""
 
     def validate(self) -> None:
-        for k in ("d", "range_ratio", "epsilon", "a", "b", "h_alpha", "h_beta", "c1_alpha",
+        for k in ("d", "range_ratio", "a", "b", "h_alpha", "h_beta", "c1_alpha",
                   "c2_alpha", "c1_beta", "c2_beta", "c1_gamma", "c2_gamma", "d_beta_ratio"):
             v = getattr(self, k)
             _check(v == 0 or 1e-6 <= v <= MAX_GAIN, f"flocking.{k}",
                    f"0 or in [1e-6, {MAX_GAIN:g}]", v)
         _check(1 < self.range_ratio <= 10, "flocking.range_ratio", "in (1, 10]",
                self.range_ratio)
-        _check(self.epsilon > 0, "flocking.epsilon", "> 0", self.epsilon)
+        _check(1e-6 <= self.epsilon <= MAX_GAIN, "flocking.epsilon", f"in [1e-6, {MAX_GAIN:g}]",
+               self.epsilon)
         _check(0 < self.a <= self.b, "flocking.a", f"in (0, b = {self.b:g}]", self.a)
         for k in ("h_alpha", "h_beta"):
             _check(0 < getattr(self, k) < 1, f"flocking.{k}", "in (0, 1)", getattr(self, k))

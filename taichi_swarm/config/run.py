@@ -221,8 +221,11 @@ class Config:
         return self.layer_warnings() + self.start_warnings()
 
     def layer_warnings(self) -> list[str]:
-        """Layer distances in force that break the no-overlap bound."""
-        out = []
+        """Layer distances in force that break the no-overlap bound (none for a flat
+        controller: it has no layers)."""
+        out: list[str] = []
+        if self.controller != "multilayer":
+            return out
         r = self.layer_distances()
         bad = overlapping_layers(r, self.group_size)
         if bad:
