@@ -9,7 +9,8 @@ and reports:
 
 - ``ms_step``: one full step (grid rebuild, every layer, obstacles,
   integration, yaw consensus at the top layer) plus the metrics of a logged
-  step amortised over ``--log-every`` steps, after warm-up;
+  step amortised over ``--log-every`` steps, after warm-up (without the
+  proximity-graph columns, ``output.proximity = "no"``);
 - ``ref_ms_step``: the same step in vectorised numpy + scipy cKDTree
   (``taichi_swarm.reference.NumpyStepper`` and ``reference.yaw_step``);
 - ``topology_s``: building the multi-layer graph; ``tightness`` and
@@ -55,7 +56,7 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     from taichi_swarm.topology import build_topology, subgroup_tightness
 
     be = init_backend(arch, threads)
-    cfg = config_from_dict({"n": n})
+    cfg = config_from_dict({"n": n, "output": {"proximity": "no"}})   # as before the proximity columns
     st = initial_state(cfg)
     t = time.perf_counter()
     topo = build_topology(st.x, cfg.N0)
