@@ -55,6 +55,12 @@ class Config:
     """[[faults]] tables, in step order"""
 
     def __post_init__(self) -> None:
+        # consensus.schedule = "auto": the controller's own (resolved here, so config.toml
+        # says what ran)
+        if isinstance(self.consensus, ConsensusConfig) and self.consensus.schedule == "auto":
+            object.__setattr__(self, "consensus", dataclasses.replace(
+                self.consensus,
+                schedule="sequential" if self.controller == "multilayer" else "vicsek"))
         # built in Python, a config is checked like one read from TOML (the init file's
         # existence is checked where it is read)
         self.validate(check_files=False)

@@ -19,7 +19,7 @@ MAX_N0 = 1024
 MAX_GAIN = 1e9             # gains and dt: a collision term eta r0 / d_min stays finite
 R_RULES = ("separated", "geometric")
 CONTROLLERS = ("multilayer", "olfati_saber")
-SCHEDULES = ("sequential", "concurrent", "vicsek")
+SCHEDULES = ("sequential", "concurrent", "vicsek", "auto")
 COLLISION_LAWS = ("paper", "continuous")
 #: closing time of the top layer from a scatter, t = CLOSING_FACTOR k1 r_L / zeta
 #: (measured on this engine: the log potential is weak near its target)
@@ -193,9 +193,10 @@ class ConsensusConfig:
     """Phase 2: yaw consensus (docs/model.md section 4)."""
 
     enabled: bool = True
-    schedule: str = "sequential"
-    """'sequential' (the paper: layer by layer), 'concurrent' (every layer at once) or
-    'vicsek' (flat: toward the mean yaw of the UAVs within ``radius``)"""
+    schedule: str = "auto"
+    """'sequential' (the paper: layer by layer), 'concurrent' (every layer at once),
+    'vicsek' (flat: toward the mean yaw of the UAVs within ``radius``) or 'auto' (the
+    controller's own: sequential for the multi-layer graph, vicsek for a flat one)"""
     radius: float = 0.0
     """the Vicsek schedule's neighbourhood radius [m]; 0 = 1.2 r_1"""
     kappa: float = 0.1
