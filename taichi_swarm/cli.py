@@ -180,18 +180,24 @@ def _print_summary(res) -> None:
     def at(v):
         return "not reached" if v is None else v
 
-    print("settling step (below from then on): layer-1 error < 2% r1: {}, every layer < 2%: {}, "
-          "at rest: {}, yaw spread < 3 deg: {} (consensus step {}), < 0.1 deg: {} "
-          "(consensus step {})".format(
-              at(fs["layer1_err_2pct"]), at(fs["all_layers_err_2pct"]), at(fs["at_rest"]),
-              at(fs["yaw_spread_3deg"]), at(cs["yaw_spread_3deg"]), at(fs["yaw_spread_0.1deg"]),
-              at(cs["yaw_spread_0.1deg"])))
+    flat = "err_max_l1" not in s.get("final", {"err_max_l1": 0})     # no layer graph
+    shape = (f"connected lattice (deviation energy < 0.01, one component): "
+             f"{at(fs.get('lattice_1e-2'))}" if flat else
+             f"layer-1 error < 2% r1: {at(fs['layer1_err_2pct'])}, every layer < 2%: "
+             f"{at(fs['all_layers_err_2pct'])}")
+    print("settling step (below from then on): {}, at rest: {}, yaw spread < 3 deg: {} "
+          "(consensus step {}), < 0.1 deg: {} (consensus step {})".format(
+              shape, at(fs["at_rest"]), at(fs["yaw_spread_3deg"]), at(cs["yaw_spread_3deg"]),
+              at(fs["yaw_spread_0.1deg"]), at(cs["yaw_spread_0.1deg"])))
     for f in s.get("faults", []):
         print(f"fault at step {f['step']}: {f['action']} {f['uavs']} UAVs -> recovered after "
               f"{f['steps_to_recover']} steps, min distance {f['min_dist_during_recovery']}")
     fin = s.get("final", {})
     errs = ", ".join(f"{k}={v:.3g}" for k, v in fin.items()
                      if k.startswith("err_max_l") and isinstance(v, float))
+    if fin and flat and isinstance(fin.get("deviation_energy"), float):
+        errs = (f"deviation_energy={fin['deviation_energy']:.3g}, "
+                f"components={fin['components']}")
     if fin:
         print(f"final: {errs}, min_dist={fin['min_dist']:.3g} m, "
               f"yaw_spread={fin['yaw_spread_deg']:.3g} deg")
