@@ -12,7 +12,7 @@ the order in which the grid hands the candidates over. The neighbour walk is
 
 import taichi as ti
 
-from .consensus import wrap_near
+from .consensus import wrap, wrap_near
 from .fastmath import atan2_f, sincos_f
 from .grid import gather, grid_view, reach
 
@@ -203,7 +203,5 @@ def yaw_max_deviation(sw: ti.template(), n_active: ti.i32, mean: ti.f64) -> ti.f
     """max_i |wrap(psi_i - mean)| over the active slots (a max: order-free)."""
     dev = ti.cast(0.0, ti.f64)
     for i in range(n_active):
-        e = ti.cast(sw.psi[i], ti.f64) - mean
-        e = e - 6.283185307179586 * ti.floor((e + PI) / 6.283185307179586)
-        ti.atomic_max(dev, ti.abs(e))
+        ti.atomic_max(dev, ti.abs(wrap(ti.cast(sw.psi[i], ti.f64) - mean)))
     return dev

@@ -180,7 +180,10 @@ def _print_summary(res) -> None:
     def at(v):
         return "not reached" if v is None else v
 
-    flat = "err_max_l1" not in s.get("final", {"err_max_l1": 0})     # no layer graph
+    from .metrics import layer_of_column
+
+    fin = s.get("final", {})
+    flat = bool(fin) and not any(layer_of_column(k) for k in fin)     # no layer graph
     shape = (f"connected lattice (deviation energy < 0.01, one component): "
              f"{at(fs.get('lattice_1e-2'))}" if flat else
              f"layer-1 error < 2% r1: {at(fs['layer1_err_2pct'])}, every layer < 2%: "
@@ -192,9 +195,8 @@ def _print_summary(res) -> None:
     for f in s.get("faults", []):
         print(f"fault at step {f['step']}: {f['action']} {f['uavs']} UAVs -> recovered after "
               f"{f['steps_to_recover']} steps, min distance {f['min_dist_during_recovery']}")
-    fin = s.get("final", {})
     errs = ", ".join(f"{k}={v:.3g}" for k, v in fin.items()
-                     if k.startswith("err_max_l") and isinstance(v, float))
+                     if (layer_of_column(k) or ("",))[0] == "max" and isinstance(v, float))
     if fin and flat and isinstance(fin.get("deviation_energy"), float):
         errs = (f"deviation_energy={fin['deviation_energy']:.3g}, "
                 f"components={fin['components']}")

@@ -23,6 +23,7 @@ import numpy as np
 
 from .config import Config, load_config, same_config
 from .io import atomic_write_text, read_csv
+from .metrics import layer_column
 
 
 def ensure_run(cfg: Config, run_dir: str | Path, threads: int = 0) -> Path:
@@ -63,14 +64,15 @@ def run_facts(run_dir: str | Path) -> dict[str, Any]:
     def rel_err(mask: np.ndarray) -> tuple[float | None, float | None]:
         if L == 0 or not mask.any():
             return None, None
-        per = [float(met[f"err_max_l{m}"][mask].max() / r[m - 1]) for m in range(1, L + 1)]
+        per = [float(met[layer_column("max", m)][mask].max() / r[m - 1])
+               for m in range(1, L + 1)]
         return per[0], max(per)
 
     in_form = step <= (end_form if end_form is not None else np.inf)
     at_end = np.zeros(step.shape, bool)          # the last logged row of the formation phase
     if in_form.any():
         at_end[np.nonzero(in_form)[0][-1]] = True
-    top_err_end = (float(met[f"err_max_l{L}"][at_end][0] / r[-1])
+    top_err_end = (float(met[layer_column("max", L)][at_end][0] / r[-1])
                    if L and at_end.any() else None)
     mig = phase == "migration"
     mig_l1, mig_all = rel_err(mig)
@@ -93,7 +95,7 @@ def run_facts(run_dir: str | Path) -> dict[str, Any]:
         "settle_at_rest": settle.get("at_rest"),
         "consensus_steps_3deg": cons.get("yaw_spread_3deg"),
         "consensus_steps_0.1deg": cons.get("yaw_spread_0.1deg"),
-        "formation_end_err_l1_rel": (float(met["err_max_l1"][at_end][0] / r[0])
+        "formation_end_err_l1_rel": (float(met[layer_column("max", 1)][at_end][0] / r[0])
                                      if L and at_end.any() else None),
         "formation_end_err_top_rel": top_err_end,
         "migration_err_l1_rel": mig_l1, "migration_err_max_rel": mig_all,

@@ -19,6 +19,7 @@ import numpy as np
 
 from . import __version__
 from .io import CsvLog, overwrite_in_place, read_csv, read_json, save_npz, save_state, write_json
+from .metrics import layer_column, layer_of_column
 
 
 class RunOutputs:
@@ -70,8 +71,6 @@ class RunOutputs:
         distances and the yaws by UAV id."""
         k = int(row["step"])
         if "metrics" in self.logs:
-            from .metrics import layer_of_column
-
             lg = self.logs["metrics"]
             # a fault can leave fewer layers than the header's: those columns are empty
             gone = {c: "" for c in lg.columns if c not in row and layer_of_column(c)
@@ -165,7 +164,7 @@ class PhaseBar:
 
     def row(self, phase: str, row: dict[str, Any], n: int) -> None:
         rate = (self.bar.format_dict.get("rate") or 0.0) * n
-        self.bar.set_postfix_str(f"{phase} err1={row.get('err_max_l1') or 0:.3g} "
+        self.bar.set_postfix_str(f"{phase} err1={row.get(layer_column('max', 1)) or 0:.3g} "
                                  f"spread={row['yaw_spread_deg']:.3g}deg "
                                  f"{rate:.3g} UAV-steps/s", refresh=False)
 

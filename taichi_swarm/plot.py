@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .metrics import layer_column
 from .runner import load_run
 
 
@@ -134,8 +135,8 @@ def plot_run(run_dir: str | Path, yaw: str = "wrapped") -> list[Path]:
         for m in range(1, L + 1):
             c = cmap((m - 1) / max(L - 1, 1))
             rm = r_layer[m - 1] if m <= len(r_layer) else 1.0
-            for col, ls in ((f"err_max_l{m}", "-"), (f"err_p95_l{m}", "--"),
-                            (f"err_p50_l{m}", ":")):
+            for col, ls in ((layer_column("max", m), "-"), (layer_column("p95", m), "--"),
+                            (layer_column("p50", m), ":")):
                 if col in met:
                     ax.semilogy(steps, np.maximum(met[col] / rm, 1e-9), lw=1, ls=ls, color=c)
         ax.axhline(0.02, color="k", lw=0.8, ls="-.")

@@ -41,6 +41,7 @@ from typing import Any, Callable, Iterable
 
 from .config import ConfigError, config_from_dict, load_config, set_value
 from .io import atomic_write_text
+from .metrics import layer_column, layer_of_column
 
 SWEEP_KEYS = ("base", "out", "seeds", "threads_per_worker", "set", "grid")
 SUMMARY_FIELDS = ["status", "steps", "layer1_err_2pct", "all_layers_err_2pct", "at_rest",
@@ -137,10 +138,11 @@ def summary_row(manifest: dict[str, Any]) -> dict[str, Any]:
     first = s.get("settling_step", {})
     cons = s.get("consensus_steps", {})
     fin = s.get("final", {})
-    errs = [v for k, v in fin.items() if k.startswith("err_max_l") and isinstance(v, float)]
+    errs = [v for k, v in fin.items()
+            if (layer_of_column(k) or ("",))[0] == "max" and isinstance(v, float)]
     r = manifest.get("layer_distances") or []
-    rel = [fin[f"err_max_l{m}"] / rm for m, rm in enumerate(r, start=1)
-           if isinstance(fin.get(f"err_max_l{m}"), float)]
+    rel = [fin[layer_column("max", m)] / rm for m, rm in enumerate(r, start=1)
+           if isinstance(fin.get(layer_column("max", m)), float)]
     return {"status": manifest.get("status"), "steps": manifest.get("steps"),
             "layer1_err_2pct": first.get("layer1_err_2pct"),
             "all_layers_err_2pct": first.get("all_layers_err_2pct"),
@@ -149,7 +151,7 @@ def summary_row(manifest: dict[str, Any]) -> dict[str, Any]:
             "yaw_spread_0.1deg": first.get("yaw_spread_0.1deg"),
             "consensus_steps_3deg": cons.get("yaw_spread_3deg"),
             "consensus_steps_0.1deg": cons.get("yaw_spread_0.1deg"),
-            "final_err_max_l1": fin.get("err_max_l1"),
+            "final_err_max_l1": fin.get(layer_column("max", 1)),
             "final_err_max": max(errs) if errs else None,
             "final_err_max_rel": max(rel) if rel else None,
             "min_dist_over_run": s.get("min_dist_over_run"),
