@@ -9,7 +9,10 @@ result is the same for any thread count. Distances are clamped to
 direction (:func:`pair_dir`).
 
 Parameters travel as one block, :func:`params` (a ``ti.Struct`` built in the
-kernel from its keyword arguments).
+kernel from its keyword arguments). Build it inside the kernel's outer loop, per
+iteration, like :func:`kernels.grid.grid_view`: values made before that loop are
+kept in memory the loop re-reads, values made inside it stay in registers (at
+10^5 UAVs the difference is about 8% of the formation step).
 """
 
 import math

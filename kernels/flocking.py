@@ -122,11 +122,11 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
     others: it repels within d and does not attract or enter the velocity consensus. With metrics: ke, w_obs = 0 (the lattice potential
     has no closed form), the minimum distance to any UAV within r0 (r0 if none) and
     the near misses (pairs once)."""
-    p = params(eps, a, b, c, h_a, h_b, d_a, r_a, r, c1a, c2a, c1b, c2b, d_b, r_b, c1g, c2g,
-               ti.Vector([qx, qy]), ti.Vector([px, py]), with_gamma, fx, n_active, n_discs,
-               r0, safety)
     for i in range(n):
         gm, inv = grid_view(gd)
+        p = params(eps, a, b, c, h_a, h_b, d_a, r_a, r, c1a, c2a, c1b, c2b, d_b, r_b, c1g, c2g,
+                   ti.Vector([qx, qy]), ti.Vector([px, py]), with_gamma, fx, n_active, n_discs,
+                   r0, safety)
         xi = sw.x[i]
         vi = sw.v[i]
         c0, c1 = reach(gm, inv, xi, ti.max(r, r0))     # r0: the metrics' reach

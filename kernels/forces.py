@@ -107,9 +107,9 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     (pairs once). The collision parameters (n_active .. wx) are those of
     :func:`kernels.collision.params`.
     """
-    c = params(n_active, n_discs, eta, eta_lin, r0, dmin, safety, fx, wx)
     for k in range(n_sub):
         gm, inv = grid_view(gd)              # per iteration: locals the inner loops keep in registers
+        c = params(n_active, n_discs, eta, eta_lin, r0, dmin, safety, fx, wx)
         lo, hi = gr.clo[k], gr.chi[k]
         r = gr.r[k]
         fup = ti.Vector([0.0, 0.0])
@@ -167,9 +167,9 @@ def loose_uav_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), fi
     """:func:`formation_forces` for the UAVs ``first:n`` in no subgroup (frozen ones, or
     all when the graph has no layer): collision avoidance and discs only. Its own
     kernel, so runs without such UAVs never compile it. Call with keyword arguments."""
-    c = params(n_active, n_discs, eta, eta_lin, r0, dmin, safety, fx, wx)
     for i in range(first, n):
         gm, inv = grid_view(gd)
+        c = params(n_active, n_discs, eta, eta_lin, r0, dmin, safety, fx, wx)
         xi = sw.x[i]
         c0, c1 = reach(gm, inv, xi, r0)
         acc = gather(gd, sw.x, gm, inv, c0, c1, avoid_pair,
