@@ -39,6 +39,17 @@ def file_digest(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def guard_finding(engine: Any, guard_speed: float) -> str | None:
+    """The divergence guard: what is wrong with the engine's state (non-finite values, a
+    speed over ``guard_speed`` [m/s]), or None. A checkpoint is written only of a state
+    it passes."""
+    vmax, nonfinite = engine.guard()
+    if nonfinite or vmax > guard_speed:
+        return (f"{nonfinite} UAVs with non-finite state" if nonfinite
+                else f"max speed {vmax:.3g} m/s > output.guard_speed")
+    return None
+
+
 def write_checkpoint(path: Path, engine: Any, ls: LoopState, config_sha: str,
                      log_sizes: dict[str, int], trajectory_frames: int,
                      n_layers_start: int) -> None:

@@ -86,6 +86,20 @@ def apply_fault(engine: Engine, k: int, f: FaultConfig, hit_ids: np.ndarray,
     return new
 
 
+def apply_due_faults(engine: Engine, cfg: Config, plan: list[np.ndarray], ls: LoopState,
+                     outputs: Any) -> Engine:
+    """Apply every fault due at the engine's step (``plan``: :func:`plan_faults`); returns
+    the engine after them. The run's pairs.csv ends at the first (the sibling pairs
+    change) and topology.npz is written again after each."""
+    k = engine.step_count
+    while ls.faults_applied < len(cfg.faults) and cfg.faults[ls.faults_applied].step == k:
+        i = ls.faults_applied
+        engine = apply_fault(engine, i, cfg.faults[i], plan[i], ls)
+        outputs.stop_pairs()
+        outputs.save_topology(engine)
+    return engine
+
+
 def track_recovery(cfg: Config, ls: LoopState, row: dict[str, Any], r_layer: list[float]) -> None:
     """Settling step of the last fault's recovery (every layer under 2% of its r,
     or the swarm at rest, from then on) and the minimum distance until then."""

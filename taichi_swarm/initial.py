@@ -1,4 +1,5 @@
-"""A run's start: the initial state from the config, and the memory it will need."""
+"""A run's start: the initial state from the config, the checks before it, the memory it
+will need and the facts about it that the manifest records."""
 
 from __future__ import annotations
 
@@ -52,6 +53,26 @@ def initial_state(cfg: Config) -> InitialState:
         x = np.stack([ux, uy], axis=1) * side
     psi = np.pi - 2 * np.pi * rng.uniform(cfg.seed, rng.STREAM_YAW, i)
     return InitialState(x, np.zeros_like(x), psi, 0)
+
+
+def starting_state(cfg: Config, given: InitialState | None = None) -> InitialState:
+    """The state a new run starts from (``given``, or :func:`initial_state`), after the
+    checks that must fail before any file exists: memory, the trajectory writer's
+    library; a start far from the origin in float32 warns about the precision lost."""
+    check_memory(cfg.n, cfg.precision)
+    if cfg.output.trajectory_every:
+        from .trajectory import require_gsd
+
+        require_gsd()
+    state0 = given if given is not None else initial_state(cfg)
+    if (cfg.init or given is not None) and cfg.precision == "f32":
+        import warnings
+
+        from .config import precision_warnings
+
+        for w in precision_warnings(float(np.abs(state0.x).max()), cfg.model.r0):
+            warnings.warn(w, RuntimeWarning, stacklevel=3)
+    return state0
 
 
 def check_memory(n: int, precision: str) -> None:

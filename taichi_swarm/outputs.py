@@ -22,6 +22,13 @@ from .io import CsvLog, overwrite_in_place, read_csv, read_json, save_npz, save_
 from .metrics import layer_column, layer_of_column
 
 
+def small_logs(cfg: Any) -> bool:
+    """Whether a new run writes the per-pair and per-UAV logs (pairs.csv, yaws.csv):
+    ``output.log_pairs`` yes, or auto and n <= 200."""
+    lp = cfg.output.log_pairs
+    return lp == "yes" or (lp == "auto" and cfg.n <= 200)
+
+
 class RunOutputs:
     """The files of one run in ``out`` (None: a run without files; every method is then
     a no-op)."""
@@ -84,6 +91,17 @@ class RunOutputs:
             psi[engine.ids] = engine.state().psi
             self.logs["yaws"].write_values([k] + ["" if np.isnan(p) else p for p in psi])
 
+    def write_step(self, engine: Any, phase: str, k: int, final: bool,
+                   state_by_id: Any) -> None:
+        """The frame (``frames/frame_<step>.png``) and trajectory frame of step k when due (every
+        ``frame_every`` / ``trajectory_every`` steps, and the final step); state_by_id()
+        gives the trajectory's state in UAV-id order."""
+        o = self.cfg.output
+        if self.frames is not None and (k % o.frame_every == 0 or final):
+            self.frames.write(engine, phase, k * self.cfg.model.dt)
+        if self.trajectory is not None and (k % o.trajectory_every == 0 or final):
+            self.trajectory.append(state_by_id(), engine.group_by_row())
+
     def flush(self) -> None:
         for lg in self.logs.values():
             lg.flush()
@@ -100,6 +118,32 @@ class RunOutputs:
             except OSError as exc:
                 err = err or one_line(exc)
         return err
+
+    def finish(self, engine: Any, status: str, message: str,
+               manifest: Any) -> tuple[str, str]:
+        """Close the run's files: the logs; the final state of a completed or stopped run;
+        the final manifest, ``manifest(status, message)``. An interrupted run with no
+        checkpoint to resume from becomes 'failed'. Returns the (status, message) that
+        the manifest records."""
+        err = self.close()
+        if err:
+            status, message = "failed", err
+        if self.out is None:
+            return status, message
+        from .checkpoint import FILE_NAME as CHECKPOINT
+
+        if status == "interrupted" and not (self.out / CHECKPOINT).is_file():
+            status = "failed"                 # nothing to resume from: say so
+            message += "; no checkpoint was written before it (start the run again)"
+        if status in ("completed", "stopped"):
+            try:
+                self.save_state("state_final.npz", engine)
+            except (OSError, FloatingPointError) as exc:
+                status, message = "failed", one_line(exc)
+        err = self.write_manifest(manifest(status, message))
+        if err:
+            status, message = "failed", f"{message}; {err}"
+        return status, message
 
     # -- whole files ----------------------------------------------------------
     def save_state(self, name: str, engine: Any) -> None:

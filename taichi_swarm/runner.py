@@ -11,12 +11,9 @@ an interrupted run from its checkpoint, bit for bit.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import signal
 import time
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
@@ -24,39 +21,22 @@ from typing import Any, Callable
 import numpy as np
 
 from .backend import init_backend
-from .checkpoint import FILE_NAME as CHECKPOINT, config_digest, file_digest, load_checkpoint, \
-    write_checkpoint
-from .config import Config, ConfigError, config_to_toml, load_config
-from .faults import apply_fault, plan_faults, track_recovery
-from .initial import check_memory, initial_state, start_facts
-from .io import atomic_write_text, read_json, write_json
-from .metrics import PROXIMITY_COLUMNS, columns
-from .outputs import PhaseBar, RunOutputs, load_run, manifest_base, one_line
+from .checkpoint import FILE_NAME as CHECKPOINT, config_digest, guard_finding, write_checkpoint
+from .config import Config, config_to_toml
+from .faults import apply_due_faults, plan_faults, track_recovery
+from .initial import initial_state, start_facts, starting_state
+from .io import atomic_write_text, write_json
+from .outputs import PhaseBar, RunOutputs, load_run, manifest_base, one_line, small_logs
 from .phases import LoopState, PhaseMachine
+from .resuming import reopen, restore
 from .rundir import RunLock, abandon, claim_run_dir
 from .signals import install_signal_handlers, restore_signal_handlers
 from .simulation import Engine
-from .state import InitialState, SwarmState
-from .topology import Topology
+from .state import RunResult, SwarmState
 
 EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 __all__ = ["RunResult", "Runner", "run", "resume", "load_run", "initial_state", "plan_faults"]
-
-
-@dataclass
-class RunResult:
-    """What a run returns: status, metrics columns, final state, summary, run dir."""
-
-    status: str
-    metrics: dict[str, np.ndarray]
-    final_state: InitialState
-    summary: dict[str, Any]
-    run_dir: Path | None = None
-    message: str = ""
-    ids: np.ndarray | None = None
-    traceback: str = ""
-    """for status 'failed': the traceback of what failed"""
 
 
 class Runner:
@@ -101,21 +81,8 @@ class Runner:
         """Check the input, claim the directory, build the swarm, write the first files."""
         cfg = self.cfg
         self._old_handlers = install_signal_handlers(self._on_signal)
-        try:
-            # input errors surface before any file exists
-            check_memory(cfg.n, cfg.precision)
-            if cfg.output.trajectory_every:
-                from .trajectory import require_gsd
-
-                require_gsd()
-            state0 = self.given_state if self.given_state is not None else initial_state(cfg)
-            if (cfg.init or self.given_state is not None) and cfg.precision == "f32":
-                import warnings
-
-                from .config import precision_warnings
-
-                for w in precision_warnings(float(np.abs(state0.x).max()), cfg.model.r0):
-                    warnings.warn(w, RuntimeWarning, stacklevel=2)
+        try:                                  # input errors surface before any file exists
+            state0 = starting_state(cfg, self.given_state)
             self.fault_plan = plan_faults(cfg)
             self.backend = init_backend(self.arch, self.threads, cfg.precision, self.debug,
                                         cfg.seed)
@@ -133,105 +100,44 @@ class Runner:
                 write_json(self.out / "manifest.json", self._manifest("running", {}))
                 self.outputs.save_state("state_initial.npz", eng)
                 self.outputs.save_topology(eng)
-            self.outputs.open(eng, eng.columns(), self._small())
+            self.outputs.open(eng, eng.columns(), small_logs(cfg))
             self._begin(PhaseMachine.new_state(cfg, eng.headings), wall0=0.0)
         except BaseException as exc:
             restore_signal_handlers(self._old_handlers)
             abandon(self.out, self.lock, exc)
             raise
 
-    def _small(self) -> bool:
-        lp = self.cfg.output.log_pairs
-        return lp == "yes" or (lp == "auto" and self.cfg.n <= 200)
-
     # -- resuming -----------------------------------------------------------------
     @classmethod
     def resume(cls, run_dir: str | Path, arch: str | None = None, threads: int | None = None,
                progress: bool | None = None) -> RunResult:
         """Continue a stopped run from its checkpoint (same arch/threads unless given)."""
-        run_dir = Path(run_dir)
-        man_path, ck_path = run_dir / "manifest.json", run_dir / CHECKPOINT
-        if not man_path.is_file():
-            raise ValueError(f"resume: {run_dir} is not a run directory (no manifest.json)")
-        lock = RunLock(run_dir, "resume")
+        r = reopen(run_dir, arch, threads)                  # checked and locked
+        self = cls(r.cfg, r.run_dir, r.arch, r.threads, progress)
+        self.lock, self.config_sha = r.lock, r.config_sha
+        self.start_iso = r.manifest.get("start", "")
         try:
-            man = read_json(man_path, "resume")
-            if man.get("status") == "completed":
-                raise ValueError(f"resume: {run_dir} is already completed")
-            if not ck_path.is_file():
-                raise ValueError(f"resume: {run_dir} has no {CHECKPOINT} to resume from")
-            # the state comes from the checkpoint: the init file need not exist any more
-            cfg = load_config(run_dir / "config.toml", check_files=False)
-            if threads is not None and threads < 0:
-                raise ConfigError(f"--threads: must be >= 0, got {threads}")
-            from .backend import ARCHES
-
-            m_arch, m_threads = man.get("arch", "cpu"), man.get("threads", 0)
-            if arch is None and (not isinstance(m_arch, str) or m_arch not in ARCHES):
-                raise ValueError(f"resume: {man_path} is damaged (arch {m_arch!r})")
-            if threads is None and _int_or(m_threads, -1) < 0:
-                raise ValueError(f"resume: {man_path} is damaged (threads {m_threads!r}); "
-                                 "give --threads")
-            self = cls(cfg, run_dir, arch or m_arch,
-                       threads if threads is not None else m_threads, progress)
-            self.lock = lock
-            self.config_sha = file_digest(run_dir / "config.toml")
             self._old_handlers = install_signal_handlers(self._on_signal)
-        except BaseException:
-            lock.release()
-            raise
-        try:
-            ck = load_checkpoint(ck_path, cfg, run_dir)
-            self.fault_plan = plan_faults(cfg)
-            self.backend = init_backend(self.arch, self.threads, cfg.precision, False, cfg.seed)
+            self.fault_plan = plan_faults(r.cfg)
+            self.backend = init_backend(self.arch, self.threads, r.cfg.precision, False,
+                                        r.cfg.seed)
         except BaseException:
             restore_signal_handlers(self._old_handlers)
-            lock.release()
+            r.lock.release()
             raise
         try:
-            self._resume(man, ck)
+            rs = restore(r)
+            self.engine, self.n_layers0, self.r_layer0 = rs.engine, rs.n_layers0, rs.r_layer0
+            self.outputs.open(rs.engine, rs.header, rs.with_yaws, rs.trajectory_frames)
+            if rs.loop.faults_applied:
+                self.outputs.stop_pairs()
+            self._begin(rs.loop, rs.wall0)
         except BaseException as exc:
             restore_signal_handlers(self._old_handlers)
             abandon(self.out, self.lock, exc)
             raise
         self.drive()
         return self.finish()
-
-    def _resume(self, man: dict[str, Any], ck: dict[str, Any]) -> None:
-        cfg, run_dir = self.cfg, self.out
-        assert run_dir is not None
-        self.start_iso = man.get("start", "")
-        self.n_layers0 = int(ck["n_layers_start"]) if "n_layers_start" in ck else \
-            _int_or(man.get("n_layers"), -1)
-        self.r_layer0 = cfg.layer_distances(self.n_layers0) if self.n_layers0 >= 0 else []
-        with open(run_dir / "metrics.csv", newline="") as fh:      # the header it appends to
-            header = next(csv.reader(fh), [])
-        want = columns(max(self.n_layers0, 0))
-        if self.n_layers0 >= 0 and header == [c for c in want if c not in PROXIMITY_COLUMNS]:
-            raise ValueError(f"resume: {run_dir}: metrics.csv was written by an earlier version "
-                             "(no proximity columns); resume it with that version, or run it "
-                             "again")
-        if self.n_layers0 < 0 or header != want:
-            raise ValueError(f"resume: {run_dir}: metrics.csv's header does not match the "
-                             f"run's {self.n_layers0} layers (manifest.json edited?)")
-        topo = Topology(order=ck["order"], child_ptr=tuple(ck["child_ptr"]), g=cfg.g)
-        state = InitialState(ck["x"], ck["v"], ck["psi"], int(ck["step"]))
-        eng = self.engine = Engine(cfg, state, ids=ck["id"], topology=topo, frozen=ck["frozen"])
-        if "controller_state" in ck:
-            eng.controller.load_state_dict(json.loads(str(ck["controller_state"])))
-        ls = LoopState.from_json(str(ck["loop"]))
-        ls.resumed_at.append(int(ck["step"]))
-        for name, size in json.loads(str(ck["log_sizes"])).items():   # rows after the
-            p = run_dir / f"{name}.csv"                                 # checkpoint go
-            if p.is_file():
-                with open(p, "r+b") as fh:
-                    fh.truncate(size)
-        self.outputs.open(eng, header, (run_dir / "yaws.csv").is_file(),
-                          int(ck.get("trajectory_frames", 0)))
-        if ls.faults_applied:
-            self.outputs.stop_pairs()
-        wall0 = man.get("wall_time_s", 0.0)
-        self._begin(ls, float(wall0) if isinstance(wall0, (int, float)) else 0.0)
 
     # -- the loop -----------------------------------------------------------------
     def _begin(self, ls: LoopState, wall0: float) -> None:
@@ -288,12 +194,7 @@ class Runner:
             self.status, self.message = (("diverged", f"step {k}: {bad} (at {self.stop_signal})")
                                          if bad else ("interrupted", f"{self.stop_signal} at step {k}"))
             return False
-        while ls.faults_applied < len(cfg.faults) and cfg.faults[ls.faults_applied].step == k:
-            i = ls.faults_applied
-            self.engine = apply_fault(self.engine, i, cfg.faults[i], self.fault_plan[i], ls)
-            self.outputs.stop_pairs()                  # the sibling pairs changed
-            self.outputs.save_topology(self.engine)
-        eng = self.engine
+        eng = self.engine = apply_due_faults(self.engine, cfg, self.fault_plan, ls, self.outputs)
         pm.apply_limits(k, eng)
         final = ls.phase == "done"
         with_metrics = k % cfg.output.log_every == 0 or final
@@ -308,11 +209,7 @@ class Runner:
                 self.status, self.message = "diverged", f"step {k}: {bad} is not finite"
                 return False
             self._record(row)
-        o = self.outputs
-        if o.frames is not None and (k % cfg.output.frame_every == 0 or final):
-            o.frames.write(eng, ls.phase, k * cfg.model.dt)
-        if o.trajectory is not None and (k % cfg.output.trajectory_every == 0 or final):
-            o.trajectory.append(self.state_by_id(), eng.group_by_row())
+        self.outputs.write_step(eng, ls.phase, k, final, self.state_by_id)
         if final:
             self.status = "completed"
             return False
@@ -353,27 +250,19 @@ class Runner:
             self._bar.row(ls.phase, row, eng.n)
 
     def _guard(self) -> str | None:
-        """The divergence guard: what is wrong with the state, or None."""
-        vmax, nonfinite = self.engine.guard()
-        if nonfinite or vmax > self.cfg.output.guard_speed:
-            return (f"{nonfinite} UAVs with non-finite state" if nonfinite
-                    else f"max speed {vmax:.3g} m/s > output.guard_speed")
-        return None
+        return guard_finding(self.engine, self.cfg.output.guard_speed)
 
     def _checkpoint(self) -> str | None:
         """Write the checkpoint after the divergence guard; returns the guard's finding
         (and writes nothing) when the state is bad, so the last good checkpoint stays."""
-        if self.out is None:
-            return None
-        bad = self._guard()
-        if bad is not None:
-            return bad
-        o = self.outputs
-        o.flush()
-        write_checkpoint(self.out / CHECKPOINT, self.engine, self.ls, self.config_sha,
-                         o.log_sizes(), o.trajectory.frames if o.trajectory else 0,
-                         self.n_layers0)
-        return None
+        bad = self._guard() if self.out is not None else None
+        if self.out is not None and bad is None:
+            o = self.outputs
+            o.flush()
+            write_checkpoint(self.out / CHECKPOINT, self.engine, self.ls, self.config_sha,
+                             o.log_sizes(), o.trajectory.frames if o.trajectory else 0,
+                             self.n_layers0)
+        return bad
 
     def finish(self) -> RunResult:
         """Close the loop: logs, final state, manifest, lock; the run's result."""
@@ -385,9 +274,6 @@ class Runner:
         if self._bar is not None:
             self._bar.close()
             self._bar = None
-        err = self.outputs.close()
-        if err:
-            status, message = "failed", err
         wall = self._wall0 + time.perf_counter() - self._t0
         final_state = eng.state()
         summary = self.machine.summary(self.last_row, eng.step_count)
@@ -396,23 +282,10 @@ class Runner:
             summary["faults_not_applied"] = skipped
             message = (message + "; " if message else "") + (
                 f"faults at steps {skipped} not applied: the run ended at step {eng.step_count}")
-        if (self.out is not None and status == "interrupted"
-                and not (self.out / CHECKPOINT).is_file()):
-            status = "failed"                 # nothing to resume from: say so
-            message += "; no checkpoint was written before it (start the run again)"
-        if self.out is not None:
-            if status in ("completed", "stopped"):
-                try:
-                    self.outputs.save_state("state_final.npz", eng)
-                except (OSError, FloatingPointError) as exc:
-                    status, message = "failed", one_line(exc)
-            extra = {"end": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                     "wall_time_s": round(wall, 3), "steps": eng.step_count,
-                     "start_state": ls.start, "message": message, "resumed_at": ls.resumed_at,
-                     "summary": summary}
-            err = self.outputs.write_manifest(self._manifest(status, extra))
-            if err:
-                status, message = "failed", f"{message}; {err}"
+        status, message = self.outputs.finish(eng, status, message, lambda st, msg: self._manifest(
+            st, {"end": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                 "wall_time_s": round(wall, 3), "steps": eng.step_count, "start_state": ls.start,
+                 "message": msg, "resumed_at": ls.resumed_at, "summary": summary}))
         if self.lock is not None:
             self.lock.release()
         ids = eng.ids.copy()
@@ -444,10 +317,6 @@ class Runner:
         if self.stop_signal is not None:                   # a second signal: stop now
             raise KeyboardInterrupt
         self.stop_signal = signal.Signals(signum).name
-
-def _int_or(value: Any, default: int) -> int:
-    return value if isinstance(value, int) and not isinstance(value, bool) else default
-
 
 def run(cfg: Config, out_dir: str | Path | None = None, *, arch: str = "cpu", threads: int = 0,
         progress: bool | None = False, debug: bool = False,

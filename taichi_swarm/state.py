@@ -1,4 +1,5 @@
-"""The swarm's state as plain numpy arrays (no Taichi), shared by io, runner and API.
+"""The swarm's state as plain numpy arrays (no Taichi), shared by io, runner and API, and
+the result of a run (:class:`RunResult`).
 
 Rows are UAVs, in the order of ``ids`` (UAV ids; 0..n-1 unless faults removed
 some). Units: metres, m/s, radians.
@@ -7,6 +8,8 @@ some). Units: metres, m/s, radians.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -68,3 +71,18 @@ def state_from_arrays(data: "SwarmState | dict", n: int, what: str = "init") -> 
     if x.shape[0] != n:
         raise ValueError(f"{what}: {x.shape[0]} UAVs but n = {n}")
     return SwarmState(x, v, psi, 0)
+
+
+@dataclass
+class RunResult:
+    """What a run returns: status, metrics columns, final state, summary, run dir."""
+
+    status: str
+    metrics: dict[str, np.ndarray]
+    final_state: SwarmState
+    summary: dict[str, Any]
+    run_dir: Path | None = None
+    message: str = ""
+    ids: np.ndarray | None = None
+    traceback: str = ""
+    """for status 'failed': the traceback of what failed"""
