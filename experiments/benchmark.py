@@ -3,6 +3,7 @@
     python experiments/benchmark.py                       # n = 1e4, 1e5, 1e6 on the CPU
     python experiments/benchmark.py --n 1e4 1e5 --threads 2 --arch cpu
     python experiments/benchmark.py --arch cuda --n 1e6 1e7 --no-reference
+    python experiments/benchmark.py --n 262144 --N0 1 2 3 4 --start paper dense far --no-reference
 
 Each n runs in its own process (so peak memory is that of the whole process)
 and reports:
@@ -19,6 +20,15 @@ and reports:
 - ``first_step_s``: the first step including kernel compilation, with Taichi's
   offline cache cold (an empty cache folder) and warm;
 - ``peak_rss_mb``: peak resident memory of the process.
+
+``--N0`` takes several values (groups of N0 + 1 = 2..5 UAVs), ``--start``
+several starts, each measured at every n: ``paper`` (the paper's density, the
+default), ``dense`` (``--dense-factor`` times the paper's density, 100 by
+default: about 54 UAVs within r_1 of each; its first steps fling UAVs apart, so
+it is timed after ``--dense-warmup`` steps) and ``far`` (the paper's start with
+1% of the UAVs moved ten swarm sides away along the diagonal). A step's cost
+should depend on n and the local density only: ``far`` should cost what
+``paper`` costs, ``dense`` what its density costs.
 
 Writes ``benchmark.csv`` and ``benchmark.png`` (log-log) into ``--out``.
 """
@@ -39,29 +49,49 @@ from pathlib import Path
 
 import numpy as np
 
-FIELDS = ["n", "layers", "ms_step", "uav_steps_per_s", "ref_ms_step", "speedup", "topology_s",
+FIELDS = ["n", "N0", "start", "layers", "ms_step", "uav_steps_per_s", "ref_ms_step", "speedup", "topology_s",
           "tightness", "greedy_tightness", "first_step_cold_s", "first_step_warm_s",
           "peak_rss_mb", "arch", "threads"]
 
 
-def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: bool) -> dict:
+PAPER_DENSITY = 27 / 25.0 ** 2          # UAVs per m^2
+
+
+def start_state(cfg, start: str):
+    """The initial state of a benchmark start (see the module docstring)."""
+    from taichi_swarm.runner import initial_state
+    from taichi_swarm.state import InitialState
+
+    st = initial_state(cfg)
+    if start == "far":
+        x = st.x.copy()
+        x[: max(1, cfg.n // 100)] += 10.0 * cfg.scatter_side
+        st = InitialState(x, st.v, st.psi, 0)
+    return st
+
+
+def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: bool,
+           N0: int = 2, start: str = "paper", dense_factor: float = 100.0,
+           dense_warmup: int = 10) -> dict:
     """Measure one n in this process; returns a row of FIELDS."""
     import taichi as ti
 
     from taichi_swarm import reference as ref
     from taichi_swarm.backend import init_backend
     from taichi_swarm.config import config_from_dict
-    from taichi_swarm.runner import initial_state
     from taichi_swarm.simulation import Engine
     from taichi_swarm.topology import build_topology, subgroup_tightness
 
     be = init_backend(arch, threads)
-    cfg = config_from_dict({"n": n, "output": {"proximity": "no"}})   # as before the proximity columns
-    st = initial_state(cfg)
+    d: dict = {"n": n, "N0": N0, "output": {"proximity": "no"}}   # as before the proximity columns
+    if start == "dense":
+        d["density"] = dense_factor * PAPER_DENSITY
+    cfg = config_from_dict(d)
+    st = start_state(cfg, start)
     t = time.perf_counter()
     topo = build_topology(st.x, cfg.N0)
     topo_s = time.perf_counter() - t
-    row: dict = {"n": n, "layers": topo.n_layers, "topology_s": round(topo_s, 3),
+    row: dict = {"n": n, "N0": N0, "start": start, "layers": topo.n_layers, "topology_s": round(topo_s, 3),
                  "arch": arch, "threads": be.threads}
     row["tightness"] = round(subgroup_tightness(st.x, topo.subgroup_of_ids()), 4)
     if greedy and n <= 100_000:
@@ -80,7 +110,7 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     step(True)
     ti.sync()
     row["first_step_s"] = round(time.perf_counter() - t, 3)
-    for _ in range(3):
+    for _ in range(dense_warmup if start == "dense" else 3):
         step(False)
     ti.sync()
     t = time.perf_counter()
@@ -95,7 +125,7 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     return row
 
 
-def reference_worker(n: int, log_every: int) -> dict:
+def reference_worker(n: int, log_every: int, N0: int = 2) -> dict:
     """The same step in numpy + cKDTree (its own process, so the engine's memory is its own)."""
     from taichi_swarm import reference as ref
     from taichi_swarm.config import config_from_dict
@@ -103,7 +133,7 @@ def reference_worker(n: int, log_every: int) -> dict:
     from taichi_swarm.runner import initial_state
     from taichi_swarm.topology import build_topology
 
-    cfg = config_from_dict({"n": n})
+    cfg = config_from_dict({"n": n, "N0": N0})
     st = initial_state(cfg)
     topo = build_topology(st.x, cfg.N0)
     L = topo.n_layers
@@ -127,13 +157,15 @@ def reference_worker(n: int, log_every: int) -> dict:
     np.arctan2(np.sin(psi).sum(), np.cos(psi).sum())
     metrics_s = time.perf_counter() - t
     return {"ref_ms_step": round((step_s + metrics_s / log_every) * 1e3, 3)}
-def run_worker(n: int, args: argparse.Namespace, cache: str | None, mode: str = "engine") -> dict:
+def run_worker(n: int, args: argparse.Namespace, cache: str | None, mode: str = "engine",
+               N0: int = 2, start: str = "paper") -> dict:
     env = dict(os.environ)
     if cache is not None:
         env["TI_OFFLINE_CACHE_FILE_PATH"] = cache
     cmd = [sys.executable, __file__, "--worker", str(n), "--arch", args.arch, "--threads",
            str(args.threads), "--log-every", str(args.log_every), "--reps", str(args.reps),
-           "--mode", mode]
+           "--mode", mode, "--N0", str(N0), "--start", start, "--dense-factor",
+           str(args.dense_factor), "--dense-warmup", str(args.dense_warmup)]
     if args.no_greedy:
         cmd.append("--no-greedy")
     p = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -151,43 +183,59 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--no-reference", action="store_true")
     ap.add_argument("--no-greedy", action="store_true")
+    ap.add_argument("--N0", nargs="+", type=int, default=[2], help="group sizes N0 + 1")
+    ap.add_argument("--start", nargs="+", default=["paper"], choices=["paper", "dense", "far"])
+    ap.add_argument("--dense-factor", type=float, default=100.0)
+    ap.add_argument("--dense-warmup", type=int, default=10)
     ap.add_argument("--out", default="runs/benchmark")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--mode", default="engine", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker is not None:
         if args.mode == "reference":
-            row = reference_worker(args.worker, args.log_every)
+            row = reference_worker(args.worker, args.log_every, args.N0[0])
         else:
             row = worker(args.worker, args.arch, args.threads, args.log_every, args.reps,
-                         not args.no_greedy)
+                         not args.no_greedy, args.N0[0], args.start[0], args.dense_factor,
+                         args.dense_warmup)
         print(json.dumps(row))
         return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     with tempfile.TemporaryDirectory() as cache:
-        for k, nf in enumerate(args.n):
-            n = int(nf)
-            if k == 0:
-                cold = run_worker(n, args, cache)    # empty cache folder: cold compile
-            row = run_worker(n, args, cache)         # warm cache
-            if not args.no_reference:
-                row.update(run_worker(n, args, None, mode="reference"))
-                row["speedup"] = round(row["ref_ms_step"] / row["ms_step"], 2)
-            row["first_step_cold_s"] = cold["first_step_s"] if k == 0 else ""
-            row["first_step_warm_s"] = row.pop("first_step_s")
-            rows.append(row)
-            print(_fmt_row(row), flush=True)
+        k = 0
+        for N0 in args.N0:
+            for start in args.start:
+                for nf in args.n:
+                    n = int(nf)
+                    if k == 0:                   # empty cache folder: cold compile
+                        cold = run_worker(n, args, cache, N0=N0, start=start)
+                    row = run_worker(n, args, cache, N0=N0, start=start)     # warm cache
+                    if not args.no_reference and start == "paper":
+                        row.update(run_worker(n, args, None, mode="reference", N0=N0))
+                        row["speedup"] = round(row["ref_ms_step"] / row["ms_step"], 2)
+                    row["first_step_cold_s"] = cold["first_step_s"] if k == 0 else ""
+                    row["first_step_warm_s"] = row.pop("first_step_s")
+                    rows.append(row)
+                    k += 1
+                    print(_fmt_row(row), flush=True)
     with open(out / "benchmark.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=FIELDS, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: r.get(k, "") for k in FIELDS})
-    if len(rows) >= 2:
-        for a, b in zip(rows[:-1], rows[1:]):
+    for a, b in zip(rows[:-1], rows[1:]):
+        if (a["N0"], a["start"]) == (b["N0"], b["start"]):
             ratio = (b["ms_step"] / b["n"]) / (a["ms_step"] / a["n"])
-            print(f"time per UAV, n={b['n']:.0e} vs n={a['n']:.0e}: x{ratio:.2f}")
+            print(f"N0={a['N0']} {a['start']}: time per UAV, n={b['n']:.0e} vs "
+                  f"n={a['n']:.0e}: x{ratio:.2f}")
+    for r in rows:
+        base = next((p for p in rows if p["start"] == "paper" and p["n"] == r["n"]
+                     and p["N0"] == r["N0"]), None)
+        if r["start"] != "paper" and base is not None:
+            print(f"N0={r['N0']} n={r['n']:.0e}: {r['start']} start x{r['ms_step'] / base['ms_step']:.2f}"
+                  " the paper start's step")
     _plot(rows, out / "benchmark.png")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cpus; wrote {out}/benchmark.csv, .png")
     return 0
@@ -195,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _fmt_row(r: dict) -> str:
     ref = f"{r['ref_ms_step']:.1f} ms (x{r['speedup']:.1f})" if "ref_ms_step" in r else "-"
-    return (f"n={r['n']:>9} L={r['layers']:>2} {r['ms_step']:8.2f} ms/step "
+    return (f"n={r['n']:>9} N0={r['N0']} {r['start']:<5} L={r['layers']:>2} {r['ms_step']:8.2f} ms/step "
             f"{r['uav_steps_per_s'] / 1e6:7.2f} M UAV-steps/s  ref {ref}  topo {r['topology_s']:.2f} s"
             f"  tight {r['tightness']}/{r.get('greedy_tightness', '-')}  rss {r['peak_rss_mb']} MB"
             f"  first step {r.get('first_step_cold_s', '')}/{r.get('first_step_warm_s', '')} s")
@@ -207,12 +255,17 @@ def _plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = np.array([r["n"] for r in rows], float)
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.loglog(n, [r["ms_step"] for r in rows], "o-", label="taichi_swarm")
-    if all("ref_ms_step" in r for r in rows):
-        ax.loglog(n, [r["ref_ms_step"] for r in rows], "s--", label="numpy + cKDTree")
-    ax.loglog(n, rows[0]["ms_step"] * n / n[0], ":", color="0.6", label="linear in n")
+    for key in dict.fromkeys((r["N0"], r["start"]) for r in rows):
+        sel = [r for r in rows if (r["N0"], r["start"]) == key]
+        n = np.array([r["n"] for r in sel], float)
+        ax.loglog(n, [r["ms_step"] for r in sel], "o-", label=f"taichi_swarm N0={key[0]} {key[1]}")
+        if all("ref_ms_step" in r for r in sel):
+            ax.loglog(n, [r["ref_ms_step"] for r in sel], "s--",
+                      label=f"numpy + cKDTree N0={key[0]}")
+    n = np.array([r["n"] for r in rows], float)
+    ax.loglog(np.sort(n), rows[0]["ms_step"] * np.sort(n) / rows[0]["n"], ":", color="0.6",
+              label="linear in n")
     ax.set_xlabel("n (UAVs)")
     ax.set_ylabel("ms per step")
     ax.legend()

@@ -83,14 +83,16 @@ class GridFields:
 
     def __init__(self, cap: int):
         T = self.T = self.BUCKETS_PER_UAV * cap
+        assert T & (T - 1) == 0, "the folded grid's bucket index is a mask: T a power of two"
         self.count = ti.field(ti.i32, T)
         self.start = ti.field(ti.i32, T + 1)
         self.bsum = ti.field(ti.i32, T // self.BLOCK)
+        self.bsq = ti.field(ti.i64, T // self.BLOCK)   # per block: sum of squared counts
         self.key = ti.field(ti.i32, cap)
         self.slot = ti.field(ti.i32, cap)
         self.sorted = ti.field(ti.i32, cap)
         self.meta = ti.field(ti.i32, 8)   # [dense?, cx0, cy0, nx, ny, -, -, -]
-        self.fmeta = ti.field(float, 2)   # [1 / cell side]
+        self.fmeta = ti.field(float, 2)   # [1 / cell side, the next folded side]
         self.box = ti.field(ti.types.vector(4, float), cap // self.BLOCK + 1)
 
 

@@ -1,19 +1,21 @@
 """Uniform neighbour grid: counting sort of UAV slots by cell, rebuilt every step.
 
 Cells are squares whose side is at least the interaction radius. The grid
-adapts to the swarm's extent: normally it is a dense row-major grid over the
-swarm's bounding box with at most ``T`` cells (coarser cells for a sparse
-swarm; a query visits only the cells its disc touches, at most 3 x 3, and in a
-dense grid each row of them is one contiguous range); when that would make
-cells too coarse (a far outlier, a huge area) cells of the minimum side are
-*folded* into ``T`` buckets: a cell's row-major index over the bounding box,
-modulo T, so neighbouring cells of a row stay neighbouring buckets and a
-query's reads stay close in memory (a hash of the cell, used before, scattered
-them and made steps of a large, spread-out formation several times slower); a
-query keeps only members of the cells it wants. Memory is O(T) in both modes. The order of the members within a bucket depends
-on thread timing (the count uses atomics); gathers over neighbours therefore
-only use order-free reductions (integer and fixed-point sums, min, max), so
-their results are the same for any thread count.
+adapts to the swarm: normally it is a dense row-major grid over the swarm's
+bounding box with at most ``T`` cells (coarser cells for a sparse swarm; a
+query visits only the cells its disc touches, at most 3 x 3, and each row of
+them is one contiguous range). When that would make cells too coarse (a far
+outlier, a huge area) the cells are *folded* into ``T`` buckets: a cell's
+row-major index over the bounding box, modulo T, so neighbouring cells of a
+row stay neighbouring buckets and a query's reads stay close in memory; a
+query keeps only members of the cells it wants. A folded grid's cell side
+follows the occupancy the last build measured (:func:`folded_side`), not the
+bounding box, so a step costs what the swarm's local density costs however
+far apart its UAVs are. Memory is O(T) in both modes. The order of the
+members within a bucket depends on thread timing (the count uses atomics);
+gathers over neighbours therefore only use order-free reductions (integer and
+fixed-point sums, min, max), so their results are the same for any thread
+count, and for any cell side.
 """
 
 import taichi as ti
@@ -35,10 +37,11 @@ DENSE, FOLDED = 1, 2                      # meta[0]: the grid's mode
 @ti.func
 def folded_bucket(cx: ti.i32, cy: ti.i32, cx0: ti.i32, cy0: ti.i32, nx: ti.i32,
                   T: ti.i32) -> ti.i32:
-    """The row-major index of cell (cx, cy) over the box from (cx0, cy0), modulo T."""
+    """The row-major index of cell (cx, cy) over the box from (cx0, cy0), modulo T (a power
+    of two, so the modulo of the two's complement index is a mask, also when it is
+    negative)."""
     idx = ti.cast(cy - cy0, ti.i64) * ti.cast(nx, ti.i64) + ti.cast(cx - cx0, ti.i64)
-    t = ti.cast(T, ti.i64)
-    return ti.cast(((idx % t) + t) % t, ti.i32)
+    return ti.cast(idx & ti.cast(T - 1, ti.i64), ti.i32)
 
 
 @ti.func
@@ -82,51 +85,53 @@ def reach(gm, inv, p, radius: float):
 
 
 @ti.func
-def n_segments(gm, c0, c1) -> ti.i32:
-    """Bucket ranges per row: 1 in a dense grid (a row is contiguous), 2 in a folded
-    one (a row is contiguous but may wrap around bucket T - 1)."""
-    k = 1
-    if gm[0] == FOLDED:
-        k = 2
-    return k
-
-
-@ti.func
-def segment(gd: ti.template(), gm, c0, c1, cy: ti.i32, q: ti.i32):
-    """Bucket range [lo, hi) of piece ``q`` of row ``cy`` of the reach ``c0..c1``."""
+def folded_segment(gd: ti.template(), gm, c0, c1, cy: ti.i32, q: ti.i32):
+    """Bucket range [lo, hi) of piece ``q`` (0 or 1) of row ``cy`` of the reach ``c0..c1``
+    in a folded grid: a row's cells are consecutive buckets that may wrap around T - 1."""
     lo = 0
     hi = 0
-    if gm[0] == DENSE:
-        if c0[0] <= c1[0]:
-            row = (cy - gm[2]) * gm[3] - gm[1]
-            lo = gd.start[row + c0[0]]
-            hi = gd.start[row + c1[0] + 1]
-    else:
-        k0 = folded_bucket(c0[0], cy, gm[1], gm[2], gm[3], gm[5])
-        end = k0 + (c1[0] - c0[0])                 # last bucket, before wrapping
-        if c1[0] - c0[0] >= gm[5] - 1:             # the row's reach covers every bucket
-            if q == 0:
-                lo = gd.start[0]
-                hi = gd.start[gm[5]]
-        elif q == 0:
-            lo = gd.start[k0]
-            hi = gd.start[ti.min(end, gm[5] - 1) + 1]
-        elif end >= gm[5]:
+    k0 = folded_bucket(c0[0], cy, gm[1], gm[2], gm[3], gm[5])
+    end = k0 + (c1[0] - c0[0])                 # last bucket, before wrapping
+    if c1[0] - c0[0] >= gm[5] - 1:             # the row's reach covers every bucket
+        if q == 0:
             lo = gd.start[0]
-            hi = gd.start[end - gm[5] + 1]
+            hi = gd.start[gm[5]]
+    elif q == 0:
+        lo = gd.start[k0]
+        hi = gd.start[ti.min(end, gm[5] - 1) + 1]
+    elif end >= gm[5]:
+        lo = gd.start[0]
+        hi = gd.start[end - gm[5] + 1]
     return lo, hi
 
 
 @ti.func
-def in_reach(gm, inv, p, c0, c1, cy: ti.i32, q: ti.i32) -> ti.i32:
-    """Whether ``p``, found in piece ``q`` of row ``cy`` of the reach ``c0..c1``, really
-    lies in that row's cells: always in a dense grid; in a folded one its cell must be
-    in row cy between c0 and c1 (other cells share the buckets)."""
-    ok = 1
-    if gm[0] == FOLDED:
-        cp = cell_of(p, inv)
-        ok = ti.cast(cp[1] == cy and cp[0] >= c0[0] and cp[0] <= c1[0], ti.i32)
-    return ok
+def in_folded_row(inv, p, c0, c1, cy: ti.i32) -> ti.i32:
+    """Whether ``p``, found in a bucket of row ``cy`` of the reach ``c0..c1`` of a folded
+    grid, really lies in that row's cells (other cells share the buckets)."""
+    cp = cell_of(p, inv)
+    return ti.cast(cp[1] == cy and cp[0] >= c0[0] and cp[0] <= c1[0], ti.i32)
+
+
+FOLDED_OCCUPANCY = 1.0    # the folded grid's target: other UAVs in a UAV's cell, on average
+
+
+@ti.func
+def folded_side(gd: ti.template(), n: ti.i32, sq, min_cell: float) -> float:
+    """The cell side a folded grid takes at the next build, from this build's occupancy
+    (``sq`` = sum of squared bucket counts): the side at which a UAV shares its cell
+    with FOLDED_OCCUPANCY others on average, at the density its neighbourhood has now
+    (the swarm's bounding box says nothing about it once UAVs are far apart); doubled
+    when no UAV shares a bucket; within [min_cell, MAX_COARSEN min_cell]. Only speed
+    depends on it: every query finds the same neighbours in any grid."""
+    side = 1.0 / gd.fmeta[0]
+    others = ti.cast(sq, float) / ti.max(n, 1) - 1.0       # others in a UAV's bucket
+    if gd.meta[0] == FOLDED:
+        others -= ti.cast(n, float) / gd.T                 # strangers sharing the bucket
+    new = side * 2.0
+    if others > 0.05:
+        new = side * ti.sqrt(FOLDED_OCCUPANCY / others)
+    return ti.min(ti.max(new, min_cell), MAX_COARSEN * min_cell)
 
 
 @ti.kernel
@@ -136,9 +141,9 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
 
     The cell side is ``max(min_cell, sqrt(box area / T))`` for a dense grid
     over the swarm's bounding box; if that would exceed ``MAX_COARSEN *
-    min_cell`` (a very sparse swarm or a far outlier) the grid is folded with
-    side ``min_cell``.
-    ``fmeta[0]`` is 1 / side.
+    min_cell`` (a very sparse swarm or a far outlier) the grid is folded, with the
+    side :func:`folded_side` chose at the previous build (``fmeta[1]``; ``min_cell``
+    at the first). ``fmeta[0]`` is 1 / side.
     """
     T = gd.T
     B = gd.BLOCK
@@ -177,11 +182,11 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
                 gd.meta[2] = c0[1]
                 gd.meta[3] = ti.cast(nx, ti.i32)
                 gd.meta[4] = ti.cast(ny, ti.i32)
-            else:
-                inv = 1.0 / min_cell
-        if gd.meta[0] == FOLDED:     # cells of the minimum side over the box (cell indices
-            c0 = cell_of(ti.Vector([bx[0], bx[1]]), inv)     # are clamped to +-CELL_CLAMP,
-            c1 = cell_of(ti.Vector([bx[2], bx[3]]), inv)     # so nx and ny fit in 32 bits)
+        if gd.meta[0] == FOLDED:     # cells of the side the last build's occupancy asks
+            fs = ti.min(ti.max(gd.fmeta[1], min_cell), MAX_COARSEN * min_cell)  # for (cell
+            inv = 1.0 / fs                                   # indices are clamped to
+            c0 = cell_of(ti.Vector([bx[0], bx[1]]), inv)     # +-CELL_CLAMP, so nx and ny
+            c1 = cell_of(ti.Vector([bx[2], bx[3]]), inv)     # fit in 32 bits)
             gd.meta[1] = c0[0]
             gd.meta[2] = c0[1]
             gd.meta[3] = c1[0] - c0[0] + 1
@@ -196,17 +201,24 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
         gd.slot[i] = ti.atomic_add(gd.count[key], 1)
     for b in range(nb):
         s = 0
+        s2 = ti.cast(0, ti.i64)
         for j in range(B):
-            s += gd.count[b * B + j]
+            c = gd.count[b * B + j]
+            s += c
+            s2 += ti.cast(c, ti.i64) * c
         gd.bsum[b] = s
+        gd.bsq[b] = s2
     ti.loop_config(serialize=True)
     for _ in range(1):
         acc = 0
+        sq = ti.cast(0, ti.i64)
         for b in range(nb):
             t = gd.bsum[b]
             gd.bsum[b] = acc
             acc += t
+            sq += gd.bsq[b]
         gd.start[T] = acc
+        gd.fmeta[1] = folded_side(gd, n, sq, min_cell)
     for b in range(nb):
         acc = gd.bsum[b]
         for j in range(B):
@@ -230,14 +242,22 @@ def gather(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.templa
     must accumulate order-free (integer or fixed-point sums, min, max) for results
     that do not depend on the thread count. Filtering by distance is ``pair``'s job.
     """
-    for cy in range(c0[1], c1[1] + 1):
-        for q in range(n_segments(gm, c0, c1)):
-            lo, hi = segment(gd, gm, c0, c1, cy, q)
-            for e in range(lo, hi):
-                j = gd.sorted[e]
-                xj = x[j]
-                if in_reach(gm, inv, xj, c0, c1, cy, q) == 1:
-                    acc = pair(ctx, acc, j, xj, opts)
+    if gm[0] == DENSE:              # each row of the reach is one bucket range, no stranger
+        if c0[0] <= c1[0]:
+            for cy in range(c0[1], c1[1] + 1):
+                row = (cy - gm[2]) * gm[3] - gm[1]
+                for e in range(gd.start[row + c0[0]], gd.start[row + c1[0] + 1]):
+                    j = gd.sorted[e]
+                    acc = pair(ctx, acc, j, x[j], opts)
+    else:
+        for cy in range(c0[1], c1[1] + 1):
+            for q in range(2):
+                lo, hi = folded_segment(gd, gm, c0, c1, cy, q)
+                for e in range(lo, hi):
+                    j = gd.sorted[e]
+                    xj = x[j]
+                    if in_folded_row(inv, xj, c0, c1, cy) == 1:
+                        acc = pair(ctx, acc, j, xj, opts)
     return acc
 
 
@@ -265,3 +285,20 @@ def grid_neighbours(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: flo
                      ti.Struct(count=0, idsum=ti.cast(0, ti.i64)), None)
         count[i] = acc.count
         idsum[i] = acc.idsum
+
+
+@ti.func
+def visit_pair(ctx, acc, j, xj, opts: ti.template()):
+    """:func:`gather` work of :func:`grid_candidates`: count every candidate."""
+    return acc + 1
+
+
+@ti.kernel
+def grid_candidates(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: float,
+                    count: ti.types.ndarray()):
+    """For tests and benchmarks: per UAV, the candidates a query of ``radius`` visits
+    (the work of a neighbour sum: every UAV of its cells, itself included)."""
+    gm, inv = grid_view(gd)
+    for i in range(n):
+        c0, c1 = reach(gm, inv, sw.x[i], radius)
+        count[i] = gather(gd, sw.x, gm, inv, c0, c1, visit_pair, None, 0, None)

@@ -22,6 +22,7 @@ original UAV id (row of the input positions) held in that slot.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from itertools import combinations
 
@@ -113,28 +114,54 @@ class Topology:
 
 # ---------------------------------------------------------------------------
 
+HILBERT_CHUNK = 4        # curve levels per table lookup in :func:`hilbert_keys`
+
+
+@functools.lru_cache(maxsize=None)
+def _hilbert_table(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Hilbert curve k levels at a time: for a state (bit 1: x and y swapped, bit 0:
+    both complemented) and k bits of x and of y, the curve's 2k bits and the next state;
+    index ``(state << 2k) | (x_bits << k) | y_bits``."""
+    size = 4 << (2 * k)
+    dtab, stab = np.zeros(size, np.int64), np.zeros(size, np.int64)
+    for idx in range(size):
+        swap, comp = (idx >> (2 * k + 1)) & 1, (idx >> (2 * k)) & 1
+        xc, yc = (idx >> k) & ((1 << k) - 1), idx & ((1 << k) - 1)
+        d = 0
+        for lev in range(k - 1, -1, -1):
+            bx, by = (xc >> lev) & 1, (yc >> lev) & 1
+            rx, ry = (by ^ comp, bx ^ comp) if swap else (bx ^ comp, by ^ comp)
+            d = (d << 2) | ((3 * rx) ^ ry)
+            if not ry:                       # the quadrant's rotation
+                comp ^= rx
+                swap ^= 1
+        dtab[idx], stab[idx] = d, (swap << 1) | comp
+    return dtab, stab
+
+
 def hilbert_keys(p: np.ndarray, bits: int = HILBERT_BITS) -> np.ndarray:
-    """Hilbert-curve index of points (k, 2) f64 in their bounding square, (k,) int64."""
+    """Hilbert-curve index of points (k, 2) f64 in their bounding square, (k,) int64.
+
+    The points are quantised to a 2^bits grid over the square; the curve is walked
+    HILBERT_CHUNK levels per step through :func:`_hilbert_table`."""
     lo = p.min(axis=0)
     span = float(np.max(p.max(axis=0) - lo))
     side = 1 << bits
     if span <= 0:
         return np.zeros(p.shape[0], dtype=np.int64)
     q = np.floor((p - lo) / span * (side - 1)).astype(np.int64)
-    x, y = q[:, 0].copy(), q[:, 1].copy()
+    x, y = q[:, 0], q[:, 1]
     d = np.zeros(p.shape[0], dtype=np.int64)
-    s = side >> 1
-    while s > 0:
-        rx = (x & s) > 0
-        ry = (y & s) > 0
-        d += s * s * ((3 * rx) ^ ry)
-        # rotate the quadrant
-        flip = ~ry
-        swap_x = np.where(flip & rx, s - 1 - x, x)
-        swap_y = np.where(flip & rx, s - 1 - y, y)
-        x = np.where(flip, swap_y, swap_x)
-        y = np.where(flip, swap_x, swap_y)
-        s >>= 1
+    state = np.zeros(p.shape[0], dtype=np.int64)
+    shift = bits
+    while shift > 0:
+        k = shift % HILBERT_CHUNK or HILBERT_CHUNK        # the top chunk may be shorter
+        shift -= k
+        dtab, stab = _hilbert_table(k)
+        mask = (1 << k) - 1
+        idx = (state << (2 * k)) | (((x >> shift) & mask) << k) | ((y >> shift) & mask)
+        d = (d << (2 * k)) | dtab[idx]
+        state = stab[idx]
     return d
 
 
@@ -171,29 +198,56 @@ def _refine_pairs(pos: np.ndarray, w: np.ndarray, seq: np.ndarray, sizes: np.nda
             _refine_runs(pos, w, seq, ptr[sel], int(s1), int(s2))
 
 
+REFINE_CHUNK = 8192      # runs per batch of :func:`_refine_runs` (bounds its memory)
+REFINE_RTOL = 1e-12      # a re-split must lower the cost by more than this fraction
+
+
+def _split_masks(s1: int, s2: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every split of s1 + s2 members into s1 and s2 ((S, tot) float 0/1, the identity
+    first) and the member order each split gives ((S, tot) int, first run first). For
+    s1 = s2 only the splits whose first run holds member 0: the others are the same
+    partitions with the runs swapped, which the earlier split of the pair wins."""
+    tot = s1 + s2
+    splits = [c for c in combinations(range(tot), s1)            # splits[0] is the identity
+              if s1 != s2 or c[0] == 0]
+    masks = np.zeros((len(splits), tot))
+    for k, c in enumerate(splits):
+        masks[k, list(c)] = 1.0
+    perms = np.array([np.concatenate([np.nonzero(m)[0], np.nonzero(m == 0)[0]]) for m in masks])
+    return masks, perms
+
+
 def _refine_runs(pos: np.ndarray, w: np.ndarray, seq: np.ndarray, first: np.ndarray,
                  s1: int, s2: int) -> None:
+    """Best split of the members of each run pair starting at ``first`` (positions in seq).
+
+    A group's cost is sum w |p|^2 - |sum w p|^2 / sum w (the weighted sum of squared
+    distances to its weighted centroid), every split's sums at once as products with
+    the split masks; positions are taken relative to each pair's first member, so the
+    sums stay small. A split replaces the identity only if it is cheaper by more than
+    REFINE_RTOL of the identity's cost (rounding never re-splits a pair)."""
     tot = s1 + s2
-    idx = first[:, None] + np.arange(tot)[None, :]                 # (R, tot) positions in seq
-    members = seq[idx]
-    P = pos[members]                                                # (R, tot, 2)
-    W = w[members]
-    splits = list(combinations(range(tot), s1))                    # splits[0] is the identity
-    masks = np.zeros((len(splits), tot), dtype=bool)
-    for k, c in enumerate(splits):
-        masks[k, list(c)] = True
+    masks, perms = _split_masks(s1, s2)
+    comp = 1.0 - masks
+    for c0 in range(0, first.shape[0], REFINE_CHUNK):
+        idx = first[c0:c0 + REFINE_CHUNK, None] + np.arange(tot)[None, :]  # (R, tot) in seq
+        members = seq[idx]
+        P = pos[members]                                            # (R, tot, 2)
+        P = P - P[:, :1, :]
+        W = w[members]
+        A = np.stack([W, W * P[..., 0], W * P[..., 1], W * (P[..., 0] ** 2 + P[..., 1] ** 2)],
+                     axis=1)                                        # (R, 4, tot)
 
-    def cost(mask: np.ndarray) -> np.ndarray:
-        Wm = W[:, mask]
-        Pm = P[:, mask]
-        c = (Wm[..., None] * Pm).sum(1) / Wm.sum(1)[:, None]
-        return (Wm * ((Pm - c[:, None, :]) ** 2).sum(-1)).sum(1)
+        def cost(m: np.ndarray) -> np.ndarray:
+            sw, sx, sy, sq = np.moveaxis(A @ m.T, 1, 0)             # each (R, S)
+            return sq - (sx * sx + sy * sy) / sw
 
-    costs = np.stack([cost(m) + cost(~m) for m in masks], axis=1)  # (R, S)
-    best = np.argmin(costs, axis=1)          # first minimum, so the identity wins ties
-    for r in np.nonzero(best != 0)[0]:
-        m = masks[best[r]]
-        seq[idx[r]] = np.concatenate([members[r][m], members[r][~m]])
+        costs = cost(masks) + cost(comp)                            # (R, S)
+        best = np.argmin(costs, axis=1)
+        gain = costs[:, 0] - costs[np.arange(best.shape[0]), best]
+        better = np.nonzero((best != 0) & (gain > REFINE_RTOL * np.abs(costs[:, 0])))[0]
+        if better.size:
+            seq[idx[better]] = np.take_along_axis(members[better], perms[best[better]], axis=1)
 
 
 def _group_level(pos: np.ndarray, weight: np.ndarray, g: int,

@@ -47,18 +47,22 @@ def test_grid_neighbour_sets_equal_brute_force(backend, case):
     x = make_x()
     sim = make_sim(x, **over)
     try:
-        sim.compute_forces(with_metrics=True)
-        assert int(sim.fields.grid.meta[0]) == mode
         r0 = sim.cfg.model.r0
         tol = TOL[sim.cfg.precision]["distances"]
-        xs = slots(sim, sim.fields.swarm.x)
-        for radius in (r0, 0.7 * r0):
-            cnt = np.zeros(sim.n, np.int32)
-            ids = np.zeros(sim.n, np.int64)
-            G.grid_neighbours(sim.fields.swarm, sim.fields.grid, sim.n, radius, cnt, ids)
-            want_cnt, want_ids, d = brute_neighbours(xs, radius)
-            np.testing.assert_array_equal(cnt, want_cnt)
-            np.testing.assert_array_equal(ids, want_ids)
+        sides = []
+        for build in range(2):      # a folded grid's second build takes the side the first measured
+            sim.compute_forces(with_metrics=True)
+            assert int(sim.fields.grid.meta[0]) == mode
+            sides.append(1.0 / float(sim.fields.grid.fmeta[0]))
+            xs = slots(sim, sim.fields.swarm.x)
+            for radius in (r0, 0.7 * r0):
+                cnt = np.zeros(sim.n, np.int32)
+                ids = np.zeros(sim.n, np.int64)
+                G.grid_neighbours(sim.fields.swarm, sim.fields.grid, sim.n, radius, cnt, ids)
+                want_cnt, want_ids, d = brute_neighbours(xs, radius)
+                np.testing.assert_array_equal(cnt, want_cnt)
+                np.testing.assert_array_equal(ids, want_ids)
+        assert min(sides) >= r0 * (1 - 1e-6)
         # the metrics pass: nearest UAV within r0 and near-miss pairs
         dmin = slots(sim, sim.fields.swarm.dmin)
         np.testing.assert_allclose(dmin, np.minimum(d.min(1), r0), rtol=tol, atol=tol)
@@ -87,5 +91,57 @@ def test_dense_swarm_uses_dense_grid(backend):
     try:
         sim.compute_forces()
         assert int(sim.fields.grid.meta[0]) == 1
+    finally:
+        sim.release()
+
+
+def mean_candidates(sim, builds=3):
+    """Mean candidates per UAV a query of r0 visits, after ``builds`` grid builds."""
+    from taichi_swarm.kernels import grid as G
+
+    for _ in range(builds):
+        sim.compute_forces()
+    cnt = np.zeros(sim.n, np.int32)
+    G.grid_candidates(sim.fields.swarm, sim.fields.grid, sim.n, sim.cfg.model.r0, cnt)
+    return float(cnt.mean())
+
+
+def test_far_outliers_cost_what_the_swarm_costs(backend):
+    """1% of the UAVs ten swarm sides away (a folded grid): a query visits about as many
+    candidates as in the same swarm without them, not what the bounding box implies."""
+    n = 20000
+    side = 25.0 * np.sqrt(n / 27)                    # the paper's density
+    x = scatter(n, side, 12)
+    far = x.copy()
+    far[: n // 100] += 10 * side
+    sims = [make_sim(x), make_sim(far)]
+    try:
+        base, out = (mean_candidates(s) for s in sims)
+        assert int(sims[0].fields.grid.meta[0]) == 1 and int(sims[1].fields.grid.meta[0]) == 2
+        assert out <= 2.0 * base, (base, out)
+        # the first folded build (cells of r_1) visits more than the adapted one
+        assert 1.0 / float(sims[1].fields.grid.fmeta[0]) > sims[1].cfg.model.r0
+    finally:
+        for s in sims:
+            s.release()
+
+
+def test_dense_start_costs_its_neighbours(backend):
+    """A start 100x denser than the paper's: a query visits a bounded multiple of the UAVs
+    that really lie within r0 (the work the neighbour sum cannot avoid)."""
+    n = 20000
+    x = scatter(n, 25.0 * np.sqrt(n / 27 / 100), 13)
+    sim = make_sim(x)
+    try:
+        visits = mean_candidates(sim, builds=1)
+        r0 = sim.cfg.model.r0
+        cnt = np.zeros(n, np.int32)
+        ids = np.zeros(n, np.int64)
+        from taichi_swarm.kernels import grid as G
+
+        G.grid_neighbours(sim.fields.swarm, sim.fields.grid, n, r0, cnt, ids)
+        within = float(cnt.mean()) + 1.0
+        assert within > 30                              # the case is dense
+        assert visits <= 4.0 * within, (visits, within)  # a 3 x 3 reach of cells >= r0 wide
     finally:
         sim.release()
