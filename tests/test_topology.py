@@ -117,3 +117,78 @@ def test_repair_keeps_intact_subgroups(lost):
     assert preserved < kept.size + 1
     sizes = np.bincount(new_sub)
     assert sizes.min() >= 2 and sizes.max() <= 3
+
+
+def hilbert_per_level(p, bits):
+    """Reference: the Hilbert index one curve level at a time (rotating the quadrant)."""
+    lo = p.min(axis=0)
+    span = float(np.max(p.max(axis=0) - lo))
+    side = 1 << bits
+    q = np.floor((p - lo) / span * (side - 1)).astype(np.int64)
+    out = []
+    for x, y in q.tolist():
+        d, s = 0, side >> 1
+        while s > 0:
+            rx, ry = int(x & s > 0), int(y & s > 0)
+            d += s * s * ((3 * rx) ^ ry)
+            if ry == 0:
+                if rx == 1:
+                    x, y = s - 1 - x, s - 1 - y
+                x, y = y, x
+            s >>= 1
+        out.append(d)
+    return np.asarray(out, np.int64)
+
+
+@pytest.mark.parametrize("bits", [1, 3, 4, 5, 9, 31])
+def test_hilbert_keys_equal_the_per_level_walk(bits):
+    rng = np.random.default_rng(bits)
+    p = np.concatenate([rng.random((3000, 2)) * 40.0,
+                        [[0, 0], [40, 40], [0, 40], [40, 0], [20, 20]]])
+    np.testing.assert_array_equal(hilbert_keys(p, bits), hilbert_per_level(p, bits))
+
+
+def refine_by_enumeration(pos, w, seq, sizes, start):
+    """Reference for the pair refinement: every split of a run pair costed one by one
+    (sum of weighted squared distances to the weighted centroids), the first cheapest
+    taken; a split must beat the identity by more than rounding."""
+    from itertools import combinations
+
+    ptr = np.concatenate([[0], np.cumsum(sizes)])
+    for r in range(start, sizes.shape[0] - 1, 2):
+        s1, s2 = int(sizes[r]), int(sizes[r + 1])
+        if s1 + s2 > 10:
+            continue
+        members = seq[ptr[r]: ptr[r] + s1 + s2].copy()
+
+        def cost(idx):
+            q, ww = pos[members[list(idx)]], w[members[list(idx)]]
+            c = (ww[:, None] * q).sum(0) / ww.sum()
+            return float((ww * ((q - c) ** 2).sum(1)).sum())
+
+        rest = lambda c: [i for i in range(s1 + s2) if i not in c]      # noqa: E731
+        costs = [cost(c) + cost(rest(c)) for c in combinations(range(s1 + s2), s1)]
+        best = int(np.argmin(costs))
+        if best and costs[best] < costs[0] * (1 - 1e-9):
+            c = list(combinations(range(s1 + s2), s1))[best]
+            seq[ptr[r]: ptr[r] + s1 + s2] = np.concatenate([members[list(c)],
+                                                            members[rest(c)]])
+
+
+@pytest.mark.parametrize("n,N0", [(200, 1), (300, 2), (400, 3), (500, 4)])
+def test_refinement_takes_the_cheapest_split(n, N0):
+    """The batched split costs pick the same partitions as costing each split alone."""
+    from taichi_swarm import topology as T
+
+    x = scatter(n, 25.0 * np.sqrt(n / 27), n + N0)
+    w = np.random.default_rng(n).uniform(1, 4, n)          # weights, as at the upper levels
+    sizes = T._group_sizes(n, N0 + 1)
+    for start in (0, 1):
+        seq = np.argsort(hilbert_keys(x), kind="stable")
+        want = seq.copy()
+        refine_by_enumeration(x, w, want, sizes, start)
+        T._refine_pairs(x, w, seq, sizes, start)
+        ptr = np.concatenate([[0], np.cumsum(sizes)])
+        got_groups = [frozenset(seq[a:b].tolist()) for a, b in zip(ptr[:-1], ptr[1:])]
+        want_groups = [frozenset(want[a:b].tolist()) for a, b in zip(ptr[:-1], ptr[1:])]
+        assert got_groups == want_groups
