@@ -143,6 +143,43 @@ class HeadingFields:
         self.psi_next = ti.field(float, cap)
 
 
+class SwarmView:
+    """A :class:`SwarmFields` whose x and v are other fields (what the controller knows,
+    :mod:`.realism`); every other field is the swarm's. Kernels take it where they take
+    the swarm."""
+
+    def __init__(self, sw: SwarmFields, x, v):
+        self.__dict__.update(vars(sw))
+        self.x, self.v = x, v
+
+
+class RealismFields:
+    """Sensing, broadcast and gust state (see kernels/realism.py) for cap slots: a ring
+    of ``depth`` broadcasts per slot and a ring of ``c_size`` node centroids."""
+
+    def __init__(self, cap: int, depth: int, c_size: int):
+        vec = ti.types.vector(2, float)
+        self.ids = ti.field(ti.i32, cap)
+        self.ex = ti.field(vec, cap)
+        self.ev = ti.field(vec, cap)
+        self.held_x = ti.field(vec, cap)
+        self.held_v = ti.field(vec, cap)
+        self.held_age = ti.field(ti.i32, cap)
+        self.ring_x = ti.field(vec, (depth, cap))
+        self.ring_v = ti.field(vec, (depth, cap))
+        self.ring_age = ti.field(ti.i32, (depth, cap))
+        self.x_hat = ti.field(vec, cap)
+        self.v_hat = ti.field(vec, cap)
+        self.age = ti.field(ti.i32, cap)
+        self.gust = ti.field(vec, cap)
+        self.f_keep = ti.field(vec, cap)
+        self.c_ring = ti.field(vec, max(c_size, 1))
+        self.c_base = ti.field(ti.i32, MAX_LEVELS + 2)
+        self.c_depth = ti.field(ti.i32, MAX_LEVELS + 2)
+        self.c_first = ti.field(ti.i32, MAX_LEVELS + 2)
+        self.part = ti.field(ti.f64, (cap // 1024 + 1, 2))
+
+
 class ObstacleFields:
     """Static discs: (cx, cy, radius) rows."""
 

@@ -71,6 +71,8 @@ def write_checkpoint(path: Path, engine: Any, ls: LoopState, config_sha: str,
     }
     for m, cp in enumerate(topo.child_ptr, start=1):
         arrays[f"child_ptr_{m}"] = cp
+    if engine.conditions is not None:           # [realism]: noise, rings, gusts
+        arrays.update(engine.conditions.state_arrays())
     save_npz(path, **arrays)
 
 

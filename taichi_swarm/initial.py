@@ -59,7 +59,8 @@ def starting_state(cfg: Config, given: InitialState | None = None) -> InitialSta
     """The state a new run starts from (``given``, or :func:`initial_state`), after the
     checks that must fail before any file exists: memory, the trajectory writer's
     library; a start far from the origin in float32 warns about the precision lost."""
-    check_memory(cfg.n, cfg.precision)
+    check_memory(cfg.n, cfg.precision,
+                 cfg.realism.bytes_per_slot(cfg.model.dt) if cfg.realism.active else 0)
     if cfg.output.trajectory_every:
         from .trajectory import require_gsd
 
@@ -75,17 +76,18 @@ def starting_state(cfg: Config, given: InitialState | None = None) -> InitialSta
     return state0
 
 
-def check_memory(n: int, precision: str) -> None:
+def check_memory(n: int, precision: str, extra_per_slot: int = 0) -> None:
     """ConfigError (naming n) when the fields for n UAVs cannot fit in the memory
     this process may use (available memory, and the address-space limit if set).
 
     The fields are allocated for the capacity class of n (the next power of two),
-    about BYTES_PER_SLOT bytes per slot in float32 (twice that in float64).
+    about BYTES_PER_SLOT + extra_per_slot bytes per slot in float32 (twice that in
+    float64; extra: the [realism] state, ``RealismConfig.bytes_per_slot``).
     """
     import resource
 
     cap = 1 << max(int(n - 1).bit_length(), 10)
-    need = BASE_BYTES + cap * BYTES_PER_SLOT * (2 if precision == "f64" else 1)
+    need = BASE_BYTES + cap * (BYTES_PER_SLOT + extra_per_slot) * (2 if precision == "f64" else 1)
     soft, _ = resource.getrlimit(resource.RLIMIT_AS)
     if soft != resource.RLIM_INFINITY:
         need += TAICHI_RESERVE_BYTES          # address space Taichi's CPU backend reserves

@@ -37,6 +37,10 @@ PROXIMITY_COLUMNS = ["vel_mismatch", "deviation_energy", "proximity_pairs", "com
                      "comm_mean", "comm_max"]
 
 
+#: the [realism] columns, last in the rows of a run with a condition on (taichi_swarm.realism)
+REALISM_COLUMNS = ["info_age", "centroid_age", "view_error"]
+
+
 def layer_column(stat: str, m: int) -> str:
     """The column of statistic ``stat`` (one of LAYER_STATS) of layer m: ``err_<stat>_l<m>``."""
     return f"err_{stat}_l{m}"
@@ -50,10 +54,10 @@ def layer_of_column(name: str) -> tuple[str, int] | None:
     return (stat, int(m)) if stat in LAYER_STATS and m.isdigit() else None
 
 
-def columns(n_layers: int) -> list[str]:
+def columns(n_layers: int, realism: bool = False) -> list[str]:
     """The metrics.csv header of a multi-layer run with ``n_layers`` layers."""
     return (RUN_COLUMNS + [layer_column(s, m) for m in range(1, n_layers + 1) for s in LAYER_STATS]
-            + SWARM_COLUMNS + PROXIMITY_COLUMNS)
+            + SWARM_COLUMNS + PROXIMITY_COLUMNS + (REALISM_COLUMNS if realism else []))
 
 
 def hist_percentile(counts: np.ndarray, q: float) -> float:
@@ -120,7 +124,8 @@ class MetricsRecorder:
 
     def columns(self) -> list[str]:
         return (RUN_COLUMNS + self.engine.controller.metric_columns() + SWARM_COLUMNS
-                + PROXIMITY_COLUMNS)
+                + PROXIMITY_COLUMNS
+                + (REALISM_COLUMNS if self.engine.conditions is not None else []))
 
     def values(self) -> dict[str, Any]:
         """Every column but the run's own (step, time, phase, consensus_layer).
@@ -162,6 +167,8 @@ class MetricsRecorder:
         row["vel_mismatch"] = float(part[:, KM.VDEV2].sum() / max(act, 1.0))
         row.update(self.proximity() if self.with_proximity else
                    {c: "" for c in PROXIMITY_COLUMNS[1:]})     # declared, not computed
+        if eng.conditions is not None:
+            row.update(eng.conditions.metric_values())
         return row
 
     @property

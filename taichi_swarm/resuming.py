@@ -104,7 +104,7 @@ def restore(r: Reopened) -> Restored:
         _int_or(man.get("n_layers"), -1)
     with open(run_dir / "metrics.csv", newline="") as fh:      # the header it appends to
         header = next(csv.reader(fh), [])
-    want = columns(max(n_layers0, 0))
+    want = columns(max(n_layers0, 0), cfg.realism.active)
     if n_layers0 >= 0 and header == [c for c in want if c not in PROXIMITY_COLUMNS]:
         raise ValueError(f"resume: {run_dir}: metrics.csv was written by an earlier version "
                          "(no proximity columns); resume it with that version, or run it again")
@@ -116,6 +116,10 @@ def restore(r: Reopened) -> Restored:
     eng = Engine(cfg, state, ids=ck["id"], topology=topo, frozen=ck["frozen"])
     if "controller_state" in ck:
         eng.controller.load_state_dict(json.loads(str(ck["controller_state"])))
+    if eng.conditions is not None:
+        if "realism_ring_x" not in ck:
+            raise ValueError(f"resume: {run_dir / CHECKPOINT} holds no [realism] state")
+        eng.conditions.load_state_arrays(ck)
     ls = LoopState.from_json(str(ck["loop"]))
     ls.resumed_at.append(int(ck["step"]))
     for name, size in json.loads(str(ck["log_sizes"])).items():   # rows after the

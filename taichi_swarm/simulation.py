@@ -64,8 +64,13 @@ class Engine:
         self.headings = make_headings(cfg, self.fields, self.controller, self.n_active)
         self.recorder = MetricsRecorder(self)
         self._upload_slots()
+        self.conditions: Any = None       # [realism]: set after the state is uploaded
         self.set_state(state.x, state.v, state.psi)
         self.step_count = state.step
+        if cfg.realism.active:
+            from .realism import Conditions
+
+            self.conditions = Conditions(self)
 
     # -- what the controller built --------------------------------------------
     @property
@@ -117,6 +122,8 @@ class Engine:
             buf[:n] = np.asarray(arr, np.float64)[order]
             fld.from_numpy(buf)
         self.headings.invalidate()
+        if getattr(self, "conditions", None) is not None:
+            self.conditions.refill()
 
     def release(self) -> None:
         """Give the fields back to the pool; the object is unusable afterwards."""
@@ -128,8 +135,22 @@ class Engine:
         metrics, the per-UAV terms the recorder reduces)."""
         from taichi_swarm.kernels import grid as G
 
-        G.grid_build(self.fields.swarm, self.fields.grid, self.n, self.controller.grid_cell())
-        self.controller.forces(self.n, self.n_active, with_metrics)
+        cond, ctl, sw = self.conditions, self.controller, self.fields.swarm
+        if cond is not None and cond.informs:     # the controller acts on the broadcast view
+            cond.broadcast()
+            G.grid_build(cond.view, self.fields.grid, self.n, ctl.grid_cell())
+            ctl.forces(self.n, self.n_active, False, swarm=cond.view, conditions=cond)
+            cond.damp_estimate()
+            if with_metrics:                       # the metrics are the true state's
+                cond.keep_forces(restore=False)
+                G.grid_build(sw, self.fields.grid, self.n, ctl.grid_cell())
+                ctl.forces(self.n, self.n_active, True)
+                cond.keep_forces(restore=True)
+        else:
+            G.grid_build(sw, self.fields.grid, self.n, ctl.grid_cell())
+            ctl.forces(self.n, self.n_active, with_metrics)
+        if cond is not None and cond.windy:
+            cond.wind()
 
     def integrate(self, v_cruise: float = 0.0) -> None:
         """Advance x, v by one step using the last computed forces."""

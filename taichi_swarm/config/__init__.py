@@ -11,6 +11,7 @@ in a config are in degrees where the key says so (``*_deg``).
 """
 
 from .flocking import FlockingConfig
+from .realism import RealismConfig
 from .run import Config
 from .sections import *  # noqa: F401,F403
 from .sections import (CLOSING_FACTOR, COLLISION_LAWS, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_GAIN, MAX_N0,
@@ -23,6 +24,7 @@ from .toml import (RENAMED, apply_overrides, config_fields, config_from_dict, co
 
 __all__ = ["Config", "ConfigError", "ConsensusConfig", "FaultConfig", "FlockingConfig", "FormationConfig",
            "MigrationConfig", "ModelConfig", "ObstacleConfig", "OutputConfig", "RENAMED",
+           "RealismConfig",
            "apply_overrides", "config_fields", "config_from_dict", "config_to_toml",
            "expected_layers", "load_config", "overlapping_layers", "parse_value",
            "polygon_circumradius", "precision_warnings", "same_config", "set_value",

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from .flocking import FlockingConfig
+from .realism import MAX_DELAY_STEPS, RealismConfig
 from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_N0, MAX_STEPS, PAPER_N,
                        PAPER_SIDE, ConsensusConfig, FaultConfig, FormationConfig,
                        MigrationConfig, ModelConfig, ObstacleConfig, OutputConfig, _check,
@@ -17,7 +18,8 @@ from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_N0
                        precision_warnings)
 
 
-SECTIONS = ("model", "formation", "consensus", "flocking", "migration", "obstacles", "output")
+SECTIONS = ("model", "formation", "consensus", "flocking", "migration", "obstacles", "output",
+            "realism")
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,7 @@ class Config:
     migration: MigrationConfig = field(default_factory=MigrationConfig)
     obstacles: ObstacleConfig = field(default_factory=ObstacleConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    realism: RealismConfig = field(default_factory=RealismConfig)
     faults: tuple[FaultConfig, ...] = ()
     """[[faults]] tables, in step order"""
 
@@ -125,6 +128,15 @@ class Config:
         _check(self.migration.duration / self.model.dt <= MAX_STEPS, "migration.duration",
                f"<= {MAX_STEPS:g} steps of model.dt = {self.model.dt:g} s "
                f"({MAX_STEPS * self.model.dt:.3g} s)", self.migration.duration)
+        rz = self.realism
+        for name, sec in (("delay", rz.delay), ("delay_per_level", rz.delay_per_level)):
+            _check(rz.steps(sec, self.model.dt) <= MAX_DELAY_STEPS, f"realism.{name}",
+                   f"at most {MAX_DELAY_STEPS} steps of model.dt = {self.model.dt:g} s", sec)
+        deepest = rz.steps(rz.delay_per_level, self.model.dt) * max(
+            expected_layers(self.n, self.N0) - 1, 0)
+        _check(deepest <= MAX_DELAY_STEPS, "realism.delay_per_level",
+               f"such that the top relayed centroid is at most {MAX_DELAY_STEPS} steps old "
+               f"({deepest} with {expected_layers(self.n, self.N0)} layers)", rz.delay_per_level)
         _check(len(self.obstacles.discs) <= MAX_DISCS, "obstacles.discs",
                f"at most {MAX_DISCS} discs", len(self.obstacles.discs))
         if self.output.safety_distance:

@@ -132,12 +132,13 @@ class MultiLayerController:
 
         return n_parallel(self.sizes[lev_lo: lev_hi])
 
-    def forces(self, n: int, n_active: int, with_metrics: bool) -> None:
+    def forces(self, n: int, n_active: int, with_metrics: bool, swarm: Any = None,
+               conditions: Any = None) -> None:
         from taichi_swarm.kernels import forces as K
         from taichi_swarm.kernels import levels as S
 
         f = self.fields
-        sw, gr, gd, od = f.swarm, f.graph, f.grid, f.obstacles
+        sw, gr, gd, od = (swarm if swarm is not None else f.swarm), f.graph, f.grid, f.obstacles
         m = self.cfg.model
         L, off = self.n_layers, self.level_off
         if L >= 1:
@@ -145,6 +146,8 @@ class MultiLayerController:
             if L >= 2:
                 if L >= 3:                       # levels 2..L-1
                     S.sweep_up(gr, S.CENTROID, 2, L, self.n_parallel(2, L), 0, 0)
+                if conditions is not None:       # [realism]: relayed centroids are older
+                    conditions.delay_centroids(gr, off[1], off[L])
                 K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, m.d_clamp)
                 S.sweep_down(gr, S.PUSH, 1, L, self.n_parallel(1, L), L - 1, 0)
         c = CollisionParams.of(self.cfg, n_active, self.n_discs).kwargs()

@@ -117,12 +117,13 @@ class OlfatiSaberController:
         """The grid's smallest cell side: the interaction range (and at least r0)."""
         return max(self.params.r, self.cfg.model.r0)
 
-    def forces(self, n: int, n_active: int, with_metrics: bool) -> None:
+    def forces(self, n: int, n_active: int, with_metrics: bool, swarm: Any = None,
+               conditions: Any = None) -> None:
         from taichi_swarm.kernels import flocking as KF
 
         f, p = self.fields, self.params
         kw = dict(p.__dict__)
-        KF.flocking_forces(f.swarm, f.grid, f.obstacles, n=n, qx=float(self.q_r[0]),
+        KF.flocking_forces(swarm if swarm is not None else f.swarm, f.grid, f.obstacles, n=n, qx=float(self.q_r[0]),
                            qy=float(self.q_r[1]), px=float(self.p_r[0]), py=float(self.p_r[1]),
                            with_gamma=1, n_active=n_active,
                            n_discs=len(self.cfg.obstacles.discs), with_metrics=with_metrics,
