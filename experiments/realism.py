@@ -176,7 +176,8 @@ def plot(rows: list[dict], out: Path) -> None:
         fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
         for ctl in sorted({r["controller"] for r in sel}):
             for n in sorted({r["n"] for r in sel}):
-                pts = sorted((r["level"], r) for r in sel if r["controller"] == ctl and r["n"] == n)
+                pts = sorted(((r["level"], r) for r in sel if r["controller"] == ctl and r["n"] == n),
+                             key=lambda p: p[0])
                 lv = sorted({p[0] for p in pts})
                 xs = np.array(lv) + (1e-3 if cond != "wind" else 0.0)
 
