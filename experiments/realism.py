@@ -21,8 +21,8 @@ no layers, both are the RMS relative distance error sqrt(deviation energy),
 so 10% is its lattice criterion, deviation energy 0.01); the minimum distance and the most
 pairs closer than the safety distance (0.25 r_1) at once in the window
 ("collisions"); the proximity graph's components at the end; for the wind, the
-centroid's drift speed against the same run without wind, from the final
-states. A condition *breaks* the formation at the first level where, in any
+formation's drift speed off its course at the end of migration (mean velocity
+minus the cruise velocity along the mean yaw). A condition *breaks* the formation at the first level where, in any
 seed, the layer-1 p95 error exceeds 10% of r_1 or a collision occurs.
 
 Runs are kept in ``OUT/<controller>_n<N>_<condition>_<level>_s<seed>`` (reused
@@ -131,16 +131,17 @@ def facts(run_dir: Path, condition: str) -> dict:
     return row
 
 
-def drift(run_dir: Path, calm_dir: Path, cfg) -> float | str:
-    """Speed [m/s] of the centroid's drift against the same run without wind."""
+def drift(run_dir: Path, cfg) -> float | str:
+    """Speed [m/s] of the formation's drift off its course at the end of migration: the
+    mean velocity minus the cruise velocity along the mean yaw, from the final state."""
     try:
-        with np.load(run_dir / "state_final.npz") as a, np.load(calm_dir / "state_final.npz") as b:
-            steps = int(a["step"])
-            if steps != int(b["step"]):
-                return ""
-            return float(np.linalg.norm(a["x"].mean(0) - b["x"].mean(0)) / (steps * cfg.model.dt))
+        with np.load(run_dir / "state_final.npz") as z:
+            v, psi = z["v"], z["psi"]
     except (OSError, KeyError):
         return ""
+    yaw = np.arctan2(np.sin(psi).mean(), np.cos(psi).mean())
+    course = cfg.migration.speed * np.array([np.cos(yaw), np.sin(yaw)])
+    return float(np.linalg.norm(v.mean(axis=0) - course))
 
 
 def breaks(rows: list[dict]) -> list[dict]:
@@ -276,8 +277,7 @@ def main(argv: list[str] | None = None) -> int:
                         row = {"controller": ctl, "n": n, "condition": cond, "level": lev,
                                "seed": seed, **facts(run_dir, cond)}
                         if cond == "wind":
-                            row["drift_speed"] = drift(run_dir, out / run_name(
-                                ctl, n, cond, 0.0, seed), cfg)
+                            row["drift_speed"] = drift(run_dir, cfg)
                         rows.append(row)
                         write_csv(out / "realism.csv", rows)
                         write_csv(out / "breaks.csv", breaks(rows))

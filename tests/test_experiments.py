@@ -122,7 +122,25 @@ def check_baselines(tmp_path):
     assert (out / "baselines.png").stat().st_size > 1000
 
 
-SMOKE = {"fault_recovery.py": check_fault_recovery, "baselines.py": check_baselines, "layer_rules.py": check_layer_rules,
+def check_realism(tmp_path):
+    out = tmp_path / "rz"
+    script("realism.py", "--n", 27, "--seeds", 0, "--levels", 2, "--conditions", "p_loss",
+           "wind", "--controllers", "multilayer", "--out", out, "--threads", 1, "--markdown",
+           cwd=tmp_path)
+    got = rows(out / "realism.csv")
+    assert [(r["condition"], r["level"]) for r in got] == [
+        ("p_loss", "0.0"), ("p_loss", "0.98"), ("wind", "0.0"), ("wind", "8.0")]
+    ideal, lossy = got[0], got[1]
+    assert float(ideal["err_l1_rel"]) < 1e-3 < float(lossy["err_l1_rel"])
+    assert float(lossy["info_age"]) > 0.2                      # most broadcasts lost
+    assert float(got[3]["drift_speed"]) > 1.0                  # the formation drifts downwind
+    cfg = tomllib.loads((out / "multilayer_n27_p_loss_0.98_s0" / "config.toml").read_text())
+    assert cfg["realism"]["p_loss"] == 0.98 and cfg["n"] == 27
+    assert [b["condition"] for b in rows(out / "breaks.csv")] == ["p_loss"]
+    assert (out / "realism_p_loss.png").stat().st_size > 1000
+
+
+SMOKE = {"realism.py": check_realism, "fault_recovery.py": check_fault_recovery, "baselines.py": check_baselines, "layer_rules.py": check_layer_rules,
          "scaling.py": check_scaling, "paper_figures.py": check_paper_figures,
          "benchmark.py": check_benchmark, "sweep_n0.py": check_sweep_n0}
 
