@@ -117,3 +117,18 @@ def test_density_and_side_set_the_square():
     # a dense start warns, the paper's density does not
     assert small_config(n=6561, side=25.0).start_warnings()
     assert small_config(n=6561).start_warnings() == []
+
+
+def test_every_shipped_config_loads():
+    from taichi_swarm.config import load_config
+
+    from conftest import ROOT
+
+    files = [f for f in sorted((ROOT / "experiments").glob("*.toml"))
+             if not f.name.startswith("sweep_")]          # sweep files: tests/test_sweep.py
+    assert any(f.name == "quadrotor_n27.toml" for f in files)
+    for f in files:
+        cfg = load_config(f)
+        assert cfg.n >= 1
+    q = load_config(ROOT / "experiments" / "quadrotor_n27.toml")
+    assert q.model.a_max > 0 and q.model.v_max > 0 and not q.realism.active
