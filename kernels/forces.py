@@ -87,6 +87,80 @@ def triangle_pair(ctx, acc, j, xj, with_metrics: ti.template()):
     return acc
 
 
+COMPACT_MAX = 5       # groups of up to this many UAVs have a compact path (one cell walk)
+FAR = 1.0e18          # where a compact path's unused member slots sit (never within r0)
+
+
+@ti.func
+def group_pair(ctx, acc, j, xj, with_metrics: ti.template()):
+    """:func:`kernels.grid.gather` work for the UAVs ``ctx.lo .. ctx.hi - 1`` (2 to 5) of a
+    compact subgroup at once; unused member slots sit at FAR (siblings skipped: their
+    pairs are counted separately)."""
+    lo, hi = ctx.lo, ctx.hi
+    if j < lo or j >= hi:
+        d0, d1, d2, d3, d4 = xj - ctx.x0, xj - ctx.x1, xj - ctx.x2, xj - ctx.x3, xj - ctx.x4
+        s0, s1, s2, s3, s4 = (d0.norm_sqr(), d1.norm_sqr(), d2.norm_sqr(), d3.norm_sqr(),
+                              d4.norm_sqr())
+        if ti.min(ti.min(s0, s1), ti.min(s2, ti.min(s3, s4))) < ctx.c.r0sq:
+            acc.a0 = avoid_term(ctx.c, acc.a0, lo, j, d0, s0, lo, hi, with_metrics)
+            acc.a1 = avoid_term(ctx.c, acc.a1, lo + 1, j, d1, s1, lo, hi, with_metrics)
+            acc.a2 = avoid_term(ctx.c, acc.a2, lo + 2, j, d2, s2, lo, hi, with_metrics)
+            acc.a3 = avoid_term(ctx.c, acc.a3, lo + 3, j, d3, s3, lo, hi, with_metrics)
+            acc.a4 = avoid_term(ctx.c, acc.a4, lo + 4, j, d4, s4, lo, hi, with_metrics)
+    return acc
+
+
+@ti.func
+def member(sw: ti.template(), lo: ti.i32, hi: ti.i32, q: ti.template()):
+    """Position of member q of the group lo:hi, FAR beyond its size."""
+    x = ti.Vector([FAR, FAR])
+    if lo + q < hi:
+        x = sw.x[lo + q]
+    return x
+
+
+@ti.func
+def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, inv, lo: ti.i32,
+                  hi: ti.i32, r: float, zeta: float, fup, c, with_metrics: ti.template()) -> ti.i32:
+    """The forces of a group of 2..COMPACT_MAX UAVs whose members lie within a few cells:
+    layer-1 forces among them in registers (each pair once), one cell walk for all of
+    them. Returns 0 (and does nothing) when the group is not compact."""
+    xm = [member(sw, lo, hi, q) for q in ti.static(range(COMPACT_MAX))]
+    bl = sw.x[lo]
+    bh = sw.x[lo]
+    for q in ti.static(range(1, COMPACT_MAX)):
+        if lo + q < hi:
+            bl = ti.min(bl, xm[q])
+            bh = ti.max(bh, xm[q])
+    c0, c1 = reach_box(gm, inv, bl, bh, c.r0)
+    done = 0
+    if c1[0] - c0[0] <= 3 and c1[1] - c0[1] <= 3:
+        done = 1
+        fl = [ti.Vector([0.0, 0.0]) for _ in ti.static(range(COMPACT_MAX))]
+        for a in ti.static(range(COMPACT_MAX)):
+            for b in ti.static(range(a + 1, COMPACT_MAX)):
+                if lo + b < hi:
+                    f, _, _ = layer_pair(xm[a], xm[b], lo + a, lo + b, r, zeta, c.dmin)
+                    fl[a] += f
+                    fl[b] -= f
+        acc = gather(gd, sw.x, gm, inv, c0, c1, group_pair,
+                     ti.Struct(c=c, lo=lo, hi=hi, x0=xm[0], x1=xm[1], x2=xm[2], x3=xm[3],
+                               x4=xm[4]),
+                     ti.Struct(a0=avoid_acc(c), a1=avoid_acc(c), a2=avoid_acc(c),
+                               a3=avoid_acc(c), a4=avoid_acc(c)), with_metrics)
+        accs = [acc.a0, acc.a1, acc.a2, acc.a3, acc.a4]
+        if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
+            for a in ti.static(range(COMPACT_MAX)):
+                for b in ti.static(range(a + 1, COMPACT_MAX)):
+                    if lo + b < hi:
+                        accs[a].dmn, accs[b].dmn, accs[a].near = sibling_metrics(
+                            xm[a], xm[b], c, accs[a].dmn, accs[b].dmn, accs[a].near)
+        for q in ti.static(range(COMPACT_MAX)):
+            if lo + q < hi:
+                finish_uav(sw, od, lo + q, fl[q] + fup, accs[q], c, with_metrics)
+    return done
+
+
 @ti.kernel
 def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                      od: ti.template(), n_sub: ti.i32, n_layers: ti.i32, zeta: float,
@@ -139,6 +213,8 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                 finish_uav(sw, od, lo, (f01 + f02) + fup, acc.a, c, with_metrics)
                 finish_uav(sw, od, lo + 1, (f12 - f01) + fup, acc.b, c, with_metrics)
                 finish_uav(sw, od, lo + 2, (-f02 - f12) + fup, acc.d, c, with_metrics)
+        elif 2 <= hi - lo and hi - lo <= COMPACT_MAX:   # pairs, groups of four and five
+            done = compact_group(sw, od, gd, gm, inv, lo, hi, r, zeta, fup, c, with_metrics)
         if done == 0:
             for i in range(lo, hi):          # layer-1 forces, each pair once, into sw.f
                 sw.f[i] = ti.Vector([0.0, 0.0])

@@ -145,3 +145,22 @@ def test_dense_start_costs_its_neighbours(backend):
         assert visits <= 4.0 * within, (visits, within)  # a 3 x 3 reach of cells >= r0 wide
     finally:
         sim.release()
+
+
+@pytest.mark.parametrize("N0", [1, 3, 4])
+def test_metrics_pass_of_every_group_size_equals_brute_force(backend, N0):
+    """Groups of 2..5 (one cell walk for a compact group): nearest UAV and near misses."""
+    x = scatter(600, 30.0, 30 + N0)
+    sim = make_sim(x, N0)
+    try:
+        sim.compute_forces(with_metrics=True)
+        r0 = sim.cfg.model.r0
+        xs = slots(sim, sim.fields.swarm.x)
+        _, _, d = brute_neighbours(xs, r0)
+        tol = TOL[sim.cfg.precision]["distances"]
+        np.testing.assert_allclose(slots(sim, sim.fields.swarm.dmin), np.minimum(d.min(1), r0),
+                                   rtol=tol, atol=tol)
+        near = int(sim.fields.swarm.near.to_numpy()[: sim.n].sum())
+        assert near == int(np.triu(d < sim.cfg.safety).sum()) > 0
+    finally:
+        sim.release()
