@@ -172,9 +172,10 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     One thread per subgroup: the layer-1 forces among its UAVs, the layer
     forces of the levels above (``gr.Facc`` of the subgroup, already pushed
     down), the static discs, and the collision avoidance of every non-sibling
-    UAV closer than r0, gathered through the grid. A subgroup of three whose
-    members lie close together walks the cells around all three once; others
-    walk each member's cells. UAVs in no subgroup (frozen ones, slots n_active..n-1,
+    UAV closer than r0, gathered through the grid. A subgroup of 2..COMPACT_MAX
+    UAVs whose members lie within a few cells walks the cells around all of them
+    once (triangles, the common case, in their own branch); others walk each
+    member's cells. UAVs in no subgroup (frozen ones, slots n_active..n-1,
     or every UAV when there is no layer) are left to :func:`loose_uav_forces`.
     With metrics: per-UAV kinetic energy, obstacle energy (each pair once),
     minimum distance to any UAV within r0 (r0 if none) and near-miss count
