@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import taichi as ti
 
-from .limits import HIST_BINS, MAX_DISCS, MAX_LEVELS  # noqa: F401  (re-exported)
+from .limits import HIST_BINS, MAX_DISCS, MAX_LEVELS, SCAN_CHUNK  # noqa: F401  (re-exported)
 
 
 def capacity_for(n: int) -> int:
@@ -88,6 +88,9 @@ class GridFields:
         self.start = ti.field(ti.i32, T + 1)
         self.bsum = ti.field(ti.i32, T // self.BLOCK)
         self.bsq = ti.field(ti.i64, T // self.BLOCK)   # per block: sum of squared counts
+        self.csum = ti.field(ti.i32, T // self.BLOCK // SCAN_CHUNK + 1)   # the parallel scan
+        self.csq = ti.field(ti.i64, T // self.BLOCK // SCAN_CHUNK + 1)
+        self.gbox = ti.field(ti.types.vector(4, float), ())        # the combined box
         self.key = ti.field(ti.i32, cap)
         self.slot = ti.field(ti.i32, cap)
         self.sorted = ti.field(ti.i32, cap)

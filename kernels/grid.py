@@ -20,6 +20,9 @@ count, and for any cell side.
 
 import taichi as ti
 
+from .levels import parallel_forms
+from .limits import SCAN_CHUNK
+
 CELL_CLAMP = 1.0e9
 MAX_COARSEN = 8.0
 
@@ -157,13 +160,25 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
             lo = ti.min(lo, p)
             hi = ti.max(hi, p)
         gd.box[b] = ti.Vector([lo[0], lo[1], hi[0], hi[1]])
+    if ti.static(parallel_forms()):          # combine the blocks with min / max atomics
+        for _ in range(1):
+            gd.gbox[None] = gd.box[0]
+        for b in range(1, nbn):
+            q = gd.box[b]
+            ti.atomic_min(gd.gbox[None][0], q[0])
+            ti.atomic_min(gd.gbox[None][1], q[1])
+            ti.atomic_max(gd.gbox[None][2], q[2])
+            ti.atomic_max(gd.gbox[None][3], q[3])
     ti.loop_config(serialize=True)
     for _ in range(1):
         bx = gd.box[0]
-        for b in range(1, nbn):
-            q = gd.box[b]
-            bx = ti.Vector([ti.min(bx[0], q[0]), ti.min(bx[1], q[1]),
-                            ti.max(bx[2], q[2]), ti.max(bx[3], q[3])])
+        if ti.static(parallel_forms()):
+            bx = gd.gbox[None]
+        else:
+            for b in range(1, nbn):
+                q = gd.box[b]
+                bx = ti.Vector([ti.min(bx[0], q[0]), ti.min(bx[1], q[1]),
+                                ti.max(bx[2], q[2]), ti.max(bx[3], q[3])])
         w = ti.max(bx[2] - bx[0], 0.0)
         h = ti.max(bx[3] - bx[1], 0.0)
         side = ti.max(min_cell, ti.sqrt(w * h / T) * 1.01)
@@ -208,17 +223,45 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
             s2 += ti.cast(c, ti.i64) * c
         gd.bsum[b] = s
         gd.bsq[b] = s2
-    ti.loop_config(serialize=True)
-    for _ in range(1):
-        acc = 0
-        sq = ti.cast(0, ti.i64)
-        for b in range(nb):
-            t = gd.bsum[b]
-            gd.bsum[b] = acc
-            acc += t
-            sq += gd.bsq[b]
-        gd.start[T] = acc
-        gd.fmeta[1] = folded_side(gd, n, sq, min_cell)
+    if ti.static(parallel_forms()):          # the exclusive scan in chunks of SCAN_CHUNK
+        nch = (nb + SCAN_CHUNK - 1) // SCAN_CHUNK
+        for ch in range(nch):
+            s = 0
+            s2 = ti.cast(0, ti.i64)
+            for b in range(ch * SCAN_CHUNK, ti.min(nb, (ch + 1) * SCAN_CHUNK)):
+                s += gd.bsum[b]
+                s2 += gd.bsq[b]
+            gd.csum[ch] = s
+            gd.csq[ch] = s2
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            acc = 0
+            sq = ti.cast(0, ti.i64)
+            for ch in range(nch):
+                t = gd.csum[ch]
+                gd.csum[ch] = acc
+                acc += t
+                sq += gd.csq[ch]
+            gd.start[T] = acc
+            gd.fmeta[1] = folded_side(gd, n, sq, min_cell)
+        for ch in range(nch):
+            acc = gd.csum[ch]
+            for b in range(ch * SCAN_CHUNK, ti.min(nb, (ch + 1) * SCAN_CHUNK)):
+                t = gd.bsum[b]
+                gd.bsum[b] = acc
+                acc += t
+    else:
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            acc = 0
+            sq = ti.cast(0, ti.i64)
+            for b in range(nb):
+                t = gd.bsum[b]
+                gd.bsum[b] = acc
+                acc += t
+                sq += gd.bsq[b]
+            gd.start[T] = acc
+            gd.fmeta[1] = folded_side(gd, n, sq, min_cell)
     for b in range(nb):
         acc = gd.bsum[b]
         for j in range(B):

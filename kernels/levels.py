@@ -6,7 +6,10 @@ One kernel per level would cost a launch per level (about 50 us each on the
 CPU, most of a step at n = 10^4). A sweep runs the large levels as
 consecutive parallel loops of one kernel (unrolled for up to ``PAR_LEVELS``
 levels) and all small ones in one serial loop: Taichi's CPU backend runs a
-loop of fewer than ~1024 iterations on one thread anyway.
+loop of fewer than ~1024 iterations on one thread anyway. On a GPU, where a
+serial loop runs on one thread, every level gets its parallel loop
+(:func:`parallel_forms`); a node's operation is the same in both, so are the
+results.
 """
 
 import taichi as ti
@@ -16,12 +19,28 @@ from .fastmath import atan2_f
 
 PAR_LEVELS = 5
 PAR_MIN = 2048          # nodes a level needs for a parallel loop of its own
+GPU_PAR_LEVELS = 32     # a GPU runs every level (up to this many) as a parallel loop
+
+
+def parallel_forms() -> bool:
+    """Whether kernels compile their parallel forms: on the GPU backends, where a serial
+    loop runs on one GPU thread (and on the CPU when ``TAICHI_SWARM_PARALLEL_FORMS=1``,
+    which the tests use to check that both forms give the same bytes)."""
+    import os
+
+    from .fields import _on_cpu
+
+    return not _on_cpu() or os.environ.get("TAICHI_SWARM_PARALLEL_FORMS") == "1"
 
 CENTROID, PUSH, YAW_SUM, YAW_SUM_MM, TARGET = range(5)
 
 
 def n_parallel(level_sizes: list[int]) -> int:
-    """How many of the given (consecutive, bottom-up) levels get a parallel loop."""
+    """How many of the given (consecutive, bottom-up) levels get a parallel loop: every one
+    (up to GPU_PAR_LEVELS) in the parallel forms, else those of at least PAR_MIN nodes
+    (up to PAR_LEVELS)."""
+    if parallel_forms():
+        return min(GPU_PAR_LEVELS, len(level_sizes))
     k = 0
     while k < min(PAR_LEVELS, len(level_sizes)) and level_sizes[k] >= PAR_MIN:
         k += 1
@@ -86,7 +105,7 @@ def sweep_up(gr: ti.template(), op: ti.template(), lev_lo: ti.i32, lev_hi: ti.i3
              n_par: ti.i32, a0: ti.i32, a1: ti.i32):
     """``op`` on levels lev_lo, ..., lev_hi - 1 in this order; the first ``n_par``
     levels in parallel, the rest serially."""
-    for s in ti.static(range(PAR_LEVELS)):
+    for s in ti.static(range(GPU_PAR_LEVELS if parallel_forms() else PAR_LEVELS)):
         lo, hi = level_bounds(gr, lev_lo + s, 1 if s < n_par else 0)
         for k in range(lo, hi):
             node_op(gr, op, k, lev_lo + s, a0, a1)
@@ -106,7 +125,7 @@ def sweep_down(gr: ti.template(), op: ti.template(), lev_lo: ti.i32, lev_hi: ti.
         lev = lev_hi - 1 - t
         for k in range(gr.level_off[lev], gr.level_off[lev + 1]):
             node_op(gr, op, k, lev, a0, a1)
-    for s in ti.static(range(PAR_LEVELS)):
+    for s in ti.static(range(GPU_PAR_LEVELS if parallel_forms() else PAR_LEVELS)):
         lev = lev_lo + n_par - 1 - s
         lo, hi = level_bounds(gr, lev, 1 if s < n_par else 0)
         for k in range(lo, hi):

@@ -1,0 +1,60 @@
+"""The parallel forms of the serial kernel parts (level sweeps, the grid's box and scan),
+which the GPU backends compile: forced on the CPU, they give the same bytes."""
+
+import subprocess
+import sys
+
+import numpy as np
+
+from conftest import ROOT
+
+STEPS = r"""
+import sys
+import numpy as np
+from taichi_swarm.backend import init_backend
+from taichi_swarm.config import config_from_dict
+from taichi_swarm.initial import initial_state
+from taichi_swarm.simulation import Engine
+from taichi_swarm.state import InitialState
+init_backend("cpu", 2)
+n, N0, far = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+cfg = config_from_dict({"n": n, "N0": N0})
+st = initial_state(cfg)
+x = st.x.copy()
+x[: n // 100] += far
+eng = Engine(cfg, InitialState(x, st.v, st.psi, 0))
+rows = []
+for k in range(40):
+    eng.compute_forces(with_metrics=(k % 10 == 0))
+    if k % 10 == 0:
+        rows.append(eng.metrics())
+    eng.integrate()
+    eng.heading_step(1 + k % eng.L)
+s = eng.state()
+from taichi_swarm.kernels.levels import parallel_forms
+np.savez(sys.argv[4], x=s.x, v=s.v, psi=s.psi, forms=np.asarray(parallel_forms()),
+         rows=np.asarray([repr(sorted(r.items())) for r in rows]))
+"""
+
+
+def run_steps(tmp_path, name, parallel, *args):
+    env = {"TAICHI_SWARM_PARALLEL_FORMS": "1"} if parallel else {}
+    import os
+
+    out = tmp_path / f"{name}.npz"
+    p = subprocess.run([sys.executable, "-c", STEPS, *map(str, args), str(out)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600,
+                       env={**os.environ, **env})
+    assert p.returncode == 0, p.stderr[-3000:]
+    with np.load(out) as z:
+        return {k: z[k].tobytes() for k in z.files}
+
+
+def test_parallel_forms_give_the_same_bytes(tmp_path):
+    # 20000 UAVs: levels above and below PAR_MIN nodes, more than PAR_LEVELS levels, a
+    # scan over more than one chunk; 1% far away: a folded grid
+    for args in ((20000, 2, 0.0), (20000, 3, 5e4)):
+        serial = run_steps(tmp_path, "serial", False, *args)
+        parallel = run_steps(tmp_path, "parallel", True, *args)
+        assert serial.pop("forms") != parallel.pop("forms")      # the two forms ran
+        assert serial == parallel, args
