@@ -4,7 +4,9 @@
 reuses that directory when it already holds a completed run of the same
 resolved config (so a stopped experiment continues where it was, and never
 deletes or overwrites a completed run); an interrupted run there is resumed.
-A directory that holds a run of another config is an error.
+A directory that holds a run of another config is an error. A run stopped by a
+signal (Ctrl-C, SIGTERM) stops the experiment (``SystemExit`` with a one-line
+message) rather than going on to the next run.
 
 ``run_facts(run_dir)`` reads a finished run directory and returns the numbers
 the experiments tabulate: settling steps (see :mod:`taichi_swarm.settling`),
@@ -39,11 +41,19 @@ def ensure_run(cfg: Config, run_dir: str | Path, threads: int = 0) -> Path:
         if status == "completed":
             return run_dir
         if (run_dir / "checkpoint.npz").is_file() and status == "interrupted":
-            resume(run_dir, threads=threads)
+            _stop_if_interrupted(resume(run_dir, threads=threads), run_dir)
             return run_dir
         raise ValueError(f"{run_dir}: holds a {status} run; move it away to run it again")
-    run(cfg, run_dir, threads=threads)
+    _stop_if_interrupted(run(cfg, run_dir, threads=threads), run_dir)
     return run_dir
+
+
+def _stop_if_interrupted(result: Any, run_dir: Path) -> None:
+    """A run stopped by a signal (Ctrl-C, SIGTERM) stops the whole experiment: exit with a
+    one-line message, the run kept for resuming."""
+    if result.status == "interrupted":
+        raise SystemExit(f"{run_dir}: {result.message}; the experiment stopped (run the same "
+                         "command again to resume it)")
 
 
 def run_facts(run_dir: str | Path) -> dict[str, Any]:
