@@ -21,12 +21,12 @@ and reports:
   offline cache cold (an empty cache folder) and warm;
 - ``peak_rss_mb``: peak resident memory of the process.
 
-``--N0`` takes several values (groups of N0 + 1 = 2..5 UAVs), ``--start``
+``--N0`` takes several values (groups of N0 + 1 UAVs, or of 2 and 3 for N0 = 1), ``--start``
 several starts, each measured at every n: ``paper`` (the paper's density, the
 default), ``dense`` (``--dense-factor`` times the paper's density, 100 by
 default: about 54 UAVs within r_1 of each; its first steps fling UAVs apart, so
 it is timed after ``--dense-warmup`` steps) and ``far`` (the paper's start with
-1% of the UAVs moved ten swarm sides away along the diagonal). A step's cost
+1% of the UAVs moved ten swarm sides away along each axis). A step's cost
 should depend on n and the local density only: ``far`` should cost what
 ``paper`` costs, ``dense`` what its density costs.
 
@@ -95,7 +95,8 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
                  "arch": arch, "threads": be.threads}
     row["tightness"] = round(subgroup_tightness(st.x, topo.subgroup_of_ids()), 4)
     if greedy and n <= 100_000:
-        row["greedy_tightness"] = round(subgroup_tightness(st.x, ref.greedy_nn_grouping(st.x, 3)), 4)
+        row["greedy_tightness"] = round(subgroup_tightness(
+            st.x, ref.greedy_nn_grouping(st.x, cfg.N0 + 1)), 4)
     sim = Engine(cfg, st, topology=topo)
     L = sim.L
 

@@ -12,18 +12,21 @@ every n, seeded), for the multi-layer graph and the Olfati-Saber baseline:
   ``p_loss``, ``gust_sigma`` (gusts of 1 s correlation time [m/s]): the
   formation phase only, run for its whole budget (``formation.min_steps =
   max_steps``), measured over its last quarter;
-- ``wind`` (a crosswind [m/s], perpendicular to the mean initial heading is
-  not known in advance, so along +y): the whole run, measured in migration.
+- ``wind`` (a uniform wind along +y [m/s]; the course is the agreed yaw, not
+  known in advance): the whole run, measured in migration.
 
-Per run: the layer-1 error (p95 of the window's mean, and its max) and the
+Per run: the layer-1 error (the window's mean of each row's p95, and its max) and the
 worst layer's p95 error relative to its r_m (for the flat lattice, which has
 no layers, both are the RMS relative distance error sqrt(deviation energy),
 so 10% is its lattice criterion, deviation energy 0.01); the minimum distance and the most
 pairs closer than the safety distance (0.25 r_1) at once in the window
 ("collisions"); the proximity graph's components at the end; for the wind, the
-formation's drift speed off its course at the end of migration (mean velocity
-minus the cruise velocity along the mean yaw). A condition *breaks* the formation at the first level where, in any
-seed, the layer-1 p95 error exceeds 10% of r_1 or a collision occurs.
+formation's velocity off its course at the end of migration: across the mean
+yaw, and the shortfall along it. A condition breaks the formation at the first
+level where, in any seed, the run diverges or the layer-1 p95 error exceeds 10% of r_1 (for
+the flat lattice, whose error only covers the links that still exist, also
+when it falls into more than one component); the first collision is reported
+separately.
 
 Runs are kept in ``OUT/<controller>_n<N>_<condition>_<level>_s<seed>`` (reused
 when complete: a stopped experiment continues); ``realism.csv``, one plot per
@@ -131,17 +134,19 @@ def facts(run_dir: Path, condition: str) -> dict:
     return row
 
 
-def drift(run_dir: Path, cfg) -> float | str:
-    """Speed [m/s] of the formation's drift off its course at the end of migration: the
-    mean velocity minus the cruise velocity along the mean yaw, from the final state."""
+def drift(run_dir: Path, cfg) -> dict:
+    """The formation's velocity off its course at the end of migration [m/s], from the
+    final state: across the course (the mean yaw) and the shortfall along it."""
     try:
         with np.load(run_dir / "state_final.npz") as z:
             v, psi = z["v"], z["psi"]
     except (OSError, KeyError):
-        return ""
+        return {}
     yaw = np.arctan2(np.sin(psi).mean(), np.cos(psi).mean())
-    course = cfg.migration.speed * np.array([np.cos(yaw), np.sin(yaw)])
-    return float(np.linalg.norm(v.mean(axis=0) - course))
+    along, across = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+    vm = v.mean(axis=0)
+    return {"drift_across": float(abs(vm @ across)),
+            "slowdown_along": float(cfg.migration.speed - vm @ along)}
 
 
 def breaks(rows: list[dict]) -> list[dict]:
@@ -154,7 +159,10 @@ def breaks(rows: list[dict]) -> list[dict]:
         for lev in sorted({r["level"] for r in sel}):
             at = [r for r in sel if r["level"] == lev]
             if first_err == "" and any(r.get("err_l1_rel", 0) > ERR_LIMIT
-                                       or r.get("status") == "diverged" for r in at):
+                                       or r.get("status") == "diverged"
+                                       or (ctl != "multilayer" and r.get("components", 1) != ""
+                                           and int(r.get("components", 1)) > 1)
+                                       for r in at):
                 first_err = lev
             if first_col == "" and any(r.get("collisions", 0) > 0 for r in at):
                 first_col = lev
@@ -267,17 +275,20 @@ def main(argv: list[str] | None = None) -> int:
                     for seed in a.seeds:
                         run_dir = out / run_name(ctl, n, cond, lev, seed)
                         cfg = config_for(ctl, n, seed, cond, lev)
-                        if not a.table_only and time.perf_counter() - t0 < a.budget_s:
+                        man = run_dir / "manifest.json"
+                        done = man.is_file() and json.loads(man.read_text()).get(
+                            "status") in FINISHED      # a diverged run is a result too
+                        if not done and not a.table_only and \
+                                time.perf_counter() - t0 < a.budget_s:
                             print(f"{ctl} n={n} {cond}={lev:g} seed={seed} ...", flush=True)
                             ensure_run(cfg, run_dir, threads=a.threads)
-                        man = run_dir / "manifest.json"
                         if not (man.is_file() and
                                 json.loads(man.read_text()).get("status") in FINISHED):
                             continue
                         row = {"controller": ctl, "n": n, "condition": cond, "level": lev,
                                "seed": seed, **facts(run_dir, cond)}
                         if cond == "wind":
-                            row["drift_speed"] = drift(run_dir, cfg)
+                            row.update(drift(run_dir, cfg))
                         rows.append(row)
                         write_csv(out / "realism.csv", rows)
                         write_csv(out / "breaks.csv", breaks(rows))

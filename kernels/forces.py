@@ -137,12 +137,14 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
     if c1[0] - c0[0] <= 3 and c1[1] - c0[1] <= 3:
         done = 1
         fl = [ti.Vector([0.0, 0.0]) for _ in ti.static(range(COMPACT_MAX))]
-        for a in ti.static(range(COMPACT_MAX)):
+        for a in ti.static(range(COMPACT_MAX)):      # in the order of the per-member path,
+            fa = ti.Vector([0.0, 0.0])               # so both give the same bits
             for b in ti.static(range(a + 1, COMPACT_MAX)):
                 if lo + b < hi:
                     f, _, _ = layer_pair(xm[a], xm[b], lo + a, lo + b, r, zeta, c.dmin)
-                    fl[a] += f
+                    fa += f
                     fl[b] -= f
+            fl[a] += fa
         acc = gather(gd, sw.x, gm, inv, c0, c1, group_pair,
                      ti.Struct(c=c, lo=lo, hi=hi, x0=xm[0], x1=xm[1], x2=xm[2], x3=xm[3],
                                x4=xm[4]),

@@ -15,7 +15,8 @@ far apart its UAVs are. Memory is O(T) in both modes. The order of the
 members within a bucket depends on thread timing (the count uses atomics);
 gathers over neighbours therefore only use order-free reductions (integer and
 fixed-point sums, min, max), so their results are the same for any thread
-count, and for any cell side.
+count. (The folded side is part of a checkpoint: it decides which groups walk
+their cells once, see kernels/forces.py.)
 """
 
 import taichi as ti
@@ -125,8 +126,10 @@ def folded_side(gd: ti.template(), n: ti.i32, sq, min_cell: float) -> float:
     (``sq`` = sum of squared bucket counts): the side at which a UAV shares its cell
     with FOLDED_OCCUPANCY others on average, at the density its neighbourhood has now
     (the swarm's bounding box says nothing about it once UAVs are far apart); doubled
-    when no UAV shares a bucket; within [min_cell, MAX_COARSEN min_cell]. Only speed
-    depends on it: every query finds the same neighbours in any grid."""
+    when no UAV shares a bucket; within [min_cell, MAX_COARSEN min_cell]. Every query
+    finds the same neighbours in any grid; the side decides the speed, and which
+    subgroups take the one-walk path of kernels/forces.py (the same sums, in the same
+    order)."""
     side = 1.0 / gd.fmeta[0]
     others = ti.cast(sq, float) / ti.max(n, 1) - 1.0       # others in a UAV's bucket
     if gd.meta[0] == FOLDED:

@@ -13,7 +13,7 @@ broadcast that got through, the same for every receiver); h goes into a ring of
 steps ago, with its age. :func:`delay_centroids` gives a level-m centroid an
 extra ``m * lag_per_level`` steps of age through a ring per level.
 :func:`wind_drag` adds ``drag (w + g - v)`` to the force, g each UAV's gust (an
-Ornstein-Uhlenbeck process).
+Ornstein-Uhlenbeck process, :func:`gust_update`).
 """
 
 import taichi as ti
@@ -131,16 +131,21 @@ def damp_estimate(sw: ti.template(), rf: ti.template(), n: ti.i32, k1: float):
 
 
 @ti.kernel
-def wind_drag(sw: ti.template(), rf: ti.template(), n: ti.i32, step: ti.i64, key_g: ti.u64,
-              wx: float, wy: float, drag: float, g_sigma: float, g_a: float):
-    """f += drag (w + g - v) for slots 0..n-1, g the slot's gust (Ornstein-Uhlenbeck)."""
+def gust_update(rf: ti.template(), n: ti.i32, step: ti.i64, key_g: ti.u64, g_sigma: float,
+                g_a: float):
+    """One step of every slot's gust, an Ornstein-Uhlenbeck process per axis."""
     b = ti.sqrt(ti.max(1.0 - g_a * g_a, 0.0))
     for i in range(n):
-        g = rf.gust[i]
-        if g_sigma > 0:
-            g = g_a * g + (b * g_sigma) * ti.cast(normal2(key_g, step, rf.ids[i]), float)
-            rf.gust[i] = g
-        air = ti.Vector([wx, wy]) + g
+        rf.gust[i] = g_a * rf.gust[i] + (b * g_sigma) * ti.cast(
+            normal2(key_g, step, rf.ids[i]), float)
+
+
+@ti.kernel
+def wind_drag(sw: ti.template(), rf: ti.template(), n: ti.i32, wx: float, wy: float,
+              drag: float):
+    """f += drag (w + g - v) for slots 0..n-1, g the slot's gust."""
+    for i in range(n):
+        air = ti.Vector([wx, wy]) + rf.gust[i]
         sw.f[i] += drag * (air - sw.v[i])
 
 

@@ -71,6 +71,9 @@ def write_checkpoint(path: Path, engine: Any, ls: LoopState, config_sha: str,
     }
     for m, cp in enumerate(topo.child_ptr, start=1):
         arrays[f"child_ptr_{m}"] = cp
+    # the folded grid's cell side follows the last build: the next build's side (speed, and
+    # which groups take the one-walk path)
+    arrays["grid_folded_side"] = np.float64(engine.fields.grid.fmeta[1])
     if engine.conditions is not None:           # [realism]: noise, rings, gusts
         arrays.update(engine.conditions.state_arrays())
     save_npz(path, **arrays)

@@ -51,7 +51,7 @@ def ensure_run(cfg: Config, run_dir: str | Path, threads: int = 0) -> Path:
 def _stop_if_interrupted(result: Any, run_dir: Path) -> None:
     """A run stopped by a signal (Ctrl-C, SIGTERM) stops the whole experiment: exit with a
     one-line message, the run kept for resuming."""
-    if result.status == "interrupted":
+    if result.status == "interrupted" or result.interrupted_by:
         raise SystemExit(f"{run_dir}: {result.message}; the experiment stopped (run the same "
                          "command again to resume it)")
 

@@ -119,13 +119,13 @@ class RunOutputs:
                 err = err or one_line(exc)
         return err
 
-    def finish(self, engine: Any, status: str, message: str,
+    def finish(self, engine: Any, status: str, message: str, close_err: str,
                manifest: Any) -> tuple[str, str]:
-        """Close the run's files: the logs; the final state of a completed or stopped run;
-        the final manifest, ``manifest(status, message)``. An interrupted run with no
-        checkpoint to resume from becomes 'failed'. Returns the (status, message) that
-        the manifest records."""
-        err = self.close()
+        """Finish the run's files after :meth:`close` (``close_err``: what it reported):
+        the final state of a completed or stopped run; the final manifest,
+        ``manifest(status, message)``. An interrupted run with no checkpoint to resume
+        from becomes 'failed'. Returns the (status, message) the manifest records."""
+        err = close_err
         if err:
             status, message = "failed", err
         if self.out is None:

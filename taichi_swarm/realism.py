@@ -14,9 +14,9 @@ controller's force evaluation (docs/model.md section 9):
 
 The metrics stay those of the true state. State by slot; a fault builds a new
 engine, whose conditions start again from the current state (noise and gusts
-at zero, every ring filled with the true state). Memory per slot: (2 + 3
-(delay_steps + 1)) vec2 + ints, about 24 (delay_steps + 1) + 60 bytes in
-float32, plus one vec2 per ring entry of the node centroids.
+at zero, every ring filled with the true state). Memory per slot in float32:
+20 (delay_steps + 1) + 76 bytes, plus 8 (2 relay_steps + 1) bytes for the
+rings of the relayed centroids when ``delay_per_level`` is set.
 """
 
 from __future__ import annotations
@@ -84,9 +84,14 @@ class Conditions:
                 size += (off[m + 1] - off[m]) * depth[m]
         self.c_size = size
         fs = engine.fields
-        self.rf = fs.extra(f"realism_{self.depth}_{size}",
-                           lambda cap: RealismFields(cap, self.depth, size))
+        relay_cap = fs.cap * (2 * self.lag_per_level + 1) if self.lag_per_level else 0
+        # one container (and view) per field set, delay and relay: reused by every engine
+        # of the pool, so kernels compile once
+        self.rf = fs.extra(f"realism_{self.depth}_{self.lag_per_level}",
+                           lambda cap: RealismFields(cap, self.depth, relay_cap))
         rf = self.rf
+        if not hasattr(rf, "view"):
+            rf.view = SwarmView(fs.swarm, rf.x_hat, rf.v_hat)
         cap = fs.cap
         ids = np.zeros(cap, np.int32)
         ids[: engine.n] = engine.slot_ids
@@ -95,8 +100,10 @@ class Conditions:
             buf = np.zeros(fld.shape[0], np.int32)
             buf[: len(vals)] = vals
             fld.from_numpy(buf)
-        self.view = SwarmView(fs.swarm, rf.x_hat, rf.v_hat)
+        self.view = rf.view
         self.centroids_filled = False
+        self.sensed_at: int | None = None       # the step of the last broadcast / gust update
+        self.gusts_at: int | None = None
         KR.fill_rings(fs.swarm, rf, engine.n, self.depth)
         seed = cfg.seed
         self.keys = {s: stream_key(seed, s) for s in (STREAM_SENSE_X, STREAM_SENSE_V,
@@ -109,6 +116,7 @@ class Conditions:
 
         KR.fill_rings(self.engine.fields.swarm, self.rf, self.engine.n, self.depth)
         self.centroids_filled = False
+        self.sensed_at = self.gusts_at = None
 
     @property
     def informs(self) -> bool:
@@ -122,10 +130,15 @@ class Conditions:
         return math.exp(-self.cfg.model.dt / tau) if tau > 0 else 0.0
 
     def broadcast(self) -> None:
-        """This step's view (:mod:`taichi_swarm.kernels.realism` ``broadcast``)."""
+        """This step's view (:mod:`taichi_swarm.kernels.realism` ``broadcast``), once per
+        step: evaluating the forces again at the same step (the API's ``metrics()``)
+        sees the same view."""
         from taichi_swarm.kernels import realism as KR
 
         rc, eng = self.rc, self.engine
+        if self.sensed_at == eng.step_count:
+            return
+        self.sensed_at = eng.step_count
         KR.broadcast(eng.fields.swarm, self.rf, eng.n, eng.step_count,
                      self.keys[STREAM_SENSE_X], self.keys[STREAM_SENSE_V],
                      self.keys[STREAM_LOSS], rc.sensing_sigma, rc.sensing_sigma_v,
@@ -140,6 +153,7 @@ class Conditions:
         KR.delay_centroids(gr, self.rf, lo, hi, self.engine.step_count,
                            0 if self.centroids_filled else 1)
         self.centroids_filled = True
+        # (again at the same step it stores and reads the same ring entries: idempotent)
 
     def damp_estimate(self) -> None:
         from taichi_swarm.kernels import realism as KR
@@ -158,9 +172,12 @@ class Conditions:
         from taichi_swarm.kernels import realism as KR
 
         rc, eng = self.rc, self.engine
-        KR.wind_drag(eng.fields.swarm, self.rf, eng.n, eng.step_count, self.keys[STREAM_GUST],
-                     float(rc.wind[0]), float(rc.wind[1]), rc.drag, rc.gust_sigma,
-                     self._decay(rc.gust_tau))
+        if rc.gust_sigma > 0 and self.gusts_at != eng.step_count:
+            self.gusts_at = eng.step_count
+            KR.gust_update(self.rf, eng.n, eng.step_count, self.keys[STREAM_GUST], rc.gust_sigma,
+                           self._decay(rc.gust_tau))
+        KR.wind_drag(eng.fields.swarm, self.rf, eng.n, float(rc.wind[0]), float(rc.wind[1]),
+                     rc.drag)
 
     def metric_values(self) -> dict[str, float]:
         """The :data:`COLUMNS` of the current view (from the last :meth:`broadcast`)."""
@@ -185,15 +202,21 @@ class Conditions:
 
     def state_arrays(self) -> dict[str, np.ndarray]:
         d = {f"realism_{k}": getattr(self.rf, k).to_numpy() for k in self.ARRAYS}
+        d["realism_c_ring"] = d["realism_c_ring"][: self.c_size]      # the part in use
         d["realism_centroids_filled"] = np.int64(self.centroids_filled)
         return d
 
     def load_state_arrays(self, d: dict[str, Any]) -> None:
         for k in self.ARRAYS:
-            arr = d[f"realism_{k}"]
+            arr = np.asarray(d[f"realism_{k}"])
             fld = getattr(self.rf, k)
-            if tuple(arr.shape) != tuple(fld.to_numpy().shape):
+            full = fld.to_numpy()
+            want = (self.c_size,) + full.shape[1:] if k == "c_ring" else full.shape
+            if tuple(arr.shape) != tuple(want):
                 raise ValueError(f"resume: the checkpoint's realism_{k} has shape "
-                                 f"{arr.shape}, this run needs {fld.to_numpy().shape}")
+                                 f"{arr.shape}, this run needs {want}")
+            if k == "c_ring":
+                full[: self.c_size] = arr
+                arr = full
             fld.from_numpy(arr)
         self.centroids_filled = bool(int(d["realism_centroids_filled"]))

@@ -113,16 +113,18 @@ class Runner:
                progress: bool | None = None) -> RunResult:
         """Continue a stopped run from its checkpoint (same arch/threads unless given)."""
         r = reopen(run_dir, arch, threads)                  # checked and locked
-        self = cls(r.cfg, r.run_dir, r.arch, r.threads, progress)
-        self.lock, self.config_sha = r.lock, r.config_sha
-        self.start_iso = r.manifest.get("start", "")
+        self = None
         try:
+            self = cls(r.cfg, r.run_dir, r.arch, r.threads, progress)
+            self.lock, self.config_sha = r.lock, r.config_sha
+            self.start_iso = r.manifest.get("start", "")
             self._old_handlers = install_signal_handlers(self._on_signal)
             self.fault_plan = plan_faults(r.cfg)
             self.backend = init_backend(self.arch, self.threads, r.cfg.precision, False,
                                         r.cfg.seed)
         except BaseException:
-            restore_signal_handlers(self._old_handlers)
+            if self is not None:
+                restore_signal_handlers(self._old_handlers)
             r.lock.release()
             raise
         try:
@@ -177,6 +179,7 @@ class Runner:
         except KeyboardInterrupt:
             self.status = "interrupted"
             self.message = f"hard interrupt at step {self.engine.step_count}"
+            self.stop_signal = self.stop_signal or "KeyboardInterrupt"
         except Exception as exc:          # disk full, out of memory, a bug: named, never lost
             import traceback
 
@@ -274,6 +277,7 @@ class Runner:
         if self._bar is not None:
             self._bar.close()
             self._bar = None
+        close_err = self.outputs.close()            # the logs first: nothing written is lost
         wall = self._wall0 + time.perf_counter() - self._t0
         final_state = eng.state()
         summary = self.machine.summary(self.last_row, eng.step_count)
@@ -282,7 +286,7 @@ class Runner:
             summary["faults_not_applied"] = skipped
             message = (message + "; " if message else "") + (
                 f"faults at steps {skipped} not applied: the run ended at step {eng.step_count}")
-        status, message = self.outputs.finish(eng, status, message, lambda st, msg: self._manifest(
+        status, message = self.outputs.finish(eng, status, message, close_err, lambda st, msg: self._manifest(
             st, {"end": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                  "wall_time_s": round(wall, 3), "steps": eng.step_count, "start_state": ls.start,
                  "message": msg, "resumed_at": ls.resumed_at, "summary": summary}))
@@ -295,7 +299,7 @@ class Runner:
             else eng.columns()
         metrics = {c: np.asarray([r.get(c, np.nan) for r in self.rows]) for c in cols}
         return RunResult(status, metrics, final_state, summary, self.out, message, ids,
-                         self.traceback)
+                         self.traceback, self.stop_signal or "")
 
     # -- helpers ------------------------------------------------------------------
     def state_by_id(self) -> SwarmState:

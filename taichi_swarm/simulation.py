@@ -64,6 +64,7 @@ class Engine:
         self.headings = make_headings(cfg, self.fields, self.controller, self.n_active)
         self.recorder = MetricsRecorder(self)
         self._upload_slots()
+        self.fields.grid.fmeta[1] = 0.0   # a folded grid's first side: r_1 (none measured yet)
         self.conditions: Any = None       # [realism]: set after the state is uploaded
         self.set_state(state.x, state.v, state.psi)
         self.step_count = state.step

@@ -86,3 +86,6 @@ class RunResult:
     ids: np.ndarray | None = None
     traceback: str = ""
     """for status 'failed': the traceback of what failed"""
+    interrupted_by: str = ""
+    """the signal that stopped the run ('SIGINT', 'SIGTERM', 'KeyboardInterrupt'), if one
+    did, whatever the status says (an interrupt before any checkpoint is 'failed')"""

@@ -304,3 +304,34 @@ def test_sighup_checkpoints_like_sigint(tmp_path):
     assert proc.wait(timeout=120) == 130
     assert json.loads((out / "manifest.json").read_text())["status"] == "interrupted"
     assert cli("resume", out, "--quiet").returncode == 0
+
+
+def test_resume_with_groups_of_four_in_a_folded_grid_is_exact(backend, tmp_path):
+    """N0 = 3 (groups of 3 and 4) and 1% far outliers: a folded grid, whose cell side
+    follows the last build and decides which groups take the one-walk path; it is in the
+    checkpoint, so the resumed run continues bit for bit (without it, this run differs)."""
+    from taichi_swarm.io import save_state
+    from taichi_swarm.state import InitialState
+
+    from conftest import scatter
+
+    n = 1500
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 21)
+    x[: n // 100] += 5e4
+    init = tmp_path / "start.npz"
+    save_state(init, InitialState(x, np.zeros_like(x), np.zeros(n), 0))
+    cfg = small_config(n=n, N0=3, init=str(init), formation__min_steps=260,
+                       formation__max_steps=260, consensus__enabled=False,
+                       migration__enabled=False, output__checkpoint_every=150,
+                       output__log_every=5)
+    out = tmp_path / "run"
+    assert ts.run(cfg, out).status == "completed"
+    ref_csv = (out / "metrics.csv").read_bytes()
+    ref = final_arrays(out)
+    man = json.loads((out / "manifest.json").read_text())
+    man["status"] = "interrupted"
+    (out / "manifest.json").write_text(json.dumps(man))
+    (out / "state_final.npz").unlink()
+    assert ts.resume(out).status == "completed"
+    assert (out / "metrics.csv").read_bytes() == ref_csv
+    assert final_arrays(out) == ref

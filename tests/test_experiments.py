@@ -8,6 +8,7 @@ import subprocess
 import sys
 import tomllib
 
+import numpy as np
 import pytest
 
 from conftest import ROOT
@@ -133,7 +134,8 @@ def check_realism(tmp_path):
     ideal, lossy = got[0], got[1]
     assert float(ideal["err_l1_rel"]) < 1e-3 < float(lossy["err_l1_rel"])
     assert float(lossy["info_age"]) > 0.2                      # most broadcasts lost
-    assert float(got[3]["drift_speed"]) > 1.0                  # the formation drifts downwind
+    off = np.hypot(float(got[3]["drift_across"]), float(got[3]["slowdown_along"]))
+    assert off > 1.0 and float(got[2]["drift_across"]) < 1e-3   # the wind pushes it off course
     cfg = tomllib.loads((out / "multilayer_n27_p_loss_0.98_s0" / "config.toml").read_text())
     assert cfg["realism"]["p_loss"] == 0.98 and cfg["n"] == 27
     assert [b["condition"] for b in rows(out / "breaks.csv")] == ["p_loss"]

@@ -140,3 +140,34 @@ def test_large_graph_forces_and_energy_match_numpy(backend):
         assert sim.metrics()["potential"] == pytest.approx(pot, rel=tol["energies"])
     finally:
         sim.release()
+
+
+@pytest.mark.parametrize("N0", [1, 3, 4])
+def test_forces_do_not_depend_on_the_folded_cell_side(backend, N0):
+    """A folded grid's cell side decides which groups walk their cells once (the compact
+    path) and which walk each member's: both sum the same terms in the same order, so the
+    forces agree to float rounding (the compiler may fuse a multiply-add in one path and
+    not in the other). The side is deterministic and part of a checkpoint, so runs still
+    repeat and resume bit for bit (tests/test_checkpoint.py)."""
+    from taichi_swarm.kernels import grid as G
+
+    n = 1500
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 40 + N0)
+    x[: n // 100] += 5e4                              # far outliers: a folded grid
+    sim = make_sim(x, N0)
+    ctl = sim.controller
+    try:
+        got = []
+        for side in (2.0, 3.0, 5.0, 8.0, 16.0):
+            sim.fields.grid.fmeta[1] = side
+            G.grid_build(sim.fields.swarm, sim.fields.grid, sim.n, ctl.grid_cell())
+            assert int(sim.fields.grid.meta[0]) == 2
+            assert 1.0 / float(sim.fields.grid.fmeta[0]) == pytest.approx(side)
+            ctl.forces(sim.n, sim.n_active, True)
+            got.append((slots(sim, sim.fields.swarm.f), slots(sim, sim.fields.swarm.w_obs)))
+        tf, tw = TOL[sim.cfg.precision]["forces"], TOL[sim.cfg.precision]["energies"]
+        for f, w in got[1:]:
+            np.testing.assert_allclose(f, got[0][0], rtol=tf, atol=tf * np.abs(got[0][0]).max())
+            np.testing.assert_allclose(w, got[0][1], rtol=tw, atol=tw * np.abs(got[0][1]).max())
+    finally:
+        sim.release()

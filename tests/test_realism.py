@@ -242,3 +242,25 @@ def test_resume_with_every_condition_on_is_exact(backend, tmp_path):
 def test_bad_realism_values_are_named(key, value, msg):
     with pytest.raises(ConfigError, match=re.escape(msg)):
         small_config(**{f"realism__{key}": value})
+
+
+def test_evaluating_the_forces_twice_in_a_step_changes_nothing(backend):
+    """The API's metrics() evaluates the forces again at the same step: the noise, the
+    losses and the gusts must not move on (they belong to the step)."""
+    over = {k.replace("realism.", "realism__").split("=")[0]: json.loads(k.split("=")[1])
+            for k in ALL_ON[1::2]}
+    x = scatter(300, 80.0, 11)
+    sims = [make_sim(x, seed=3, **over), make_sim(x, seed=3, **over)]
+    try:
+        for _ in range(25):
+            for k, sim in enumerate(sims):
+                sim.compute_forces(with_metrics=True)
+                if k == 1:
+                    sim.metrics()
+                    sim.compute_forces(with_metrics=True)
+                sim.integrate()
+        a, b = (s.state() for s in sims)
+        assert a.x.tobytes() == b.x.tobytes() and a.v.tobytes() == b.v.tobytes()
+    finally:
+        for s in sims:
+            s.release()

@@ -89,7 +89,7 @@ class RealismConfig:
         entries, sum to at most (2 relay + 1) entries per UAV (groups of two)."""
         depth = self.steps(self.delay, dt) + 1
         relay = self.steps(self.delay_per_level, dt)
-        return 20 * depth + 64 + (8 * (2 * relay + 1) if relay else 0)
+        return 20 * depth + 76 + (8 * (2 * relay + 1) if relay else 0)
 
     def steps(self, seconds: float, dt: float) -> int:
         """A delay in whole steps of ``dt``."""

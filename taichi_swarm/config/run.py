@@ -130,10 +130,13 @@ class Config:
                f"({MAX_STEPS * self.model.dt:.3g} s)", self.migration.duration)
         rz = self.realism
         for name, sec in (("delay", rz.delay), ("delay_per_level", rz.delay_per_level)):
+            _check(sec == 0 or sec >= 0.5 * self.model.dt, f"realism.{name}",
+                   f"0 or at least half a step of model.dt = {self.model.dt:g} s (it is rounded "
+                   "to whole steps)", sec)
             _check(rz.steps(sec, self.model.dt) <= MAX_DELAY_STEPS, f"realism.{name}",
                    f"at most {MAX_DELAY_STEPS} steps of model.dt = {self.model.dt:g} s", sec)
         deepest = rz.steps(rz.delay_per_level, self.model.dt) * max(
-            expected_layers(self.n, self.N0) - 1, 0)
+            expected_layers(self.n, self.N0) - 1, 0) if self.controller == "multilayer" else 0
         _check(deepest <= MAX_DELAY_STEPS, "realism.delay_per_level",
                f"such that the top relayed centroid is at most {MAX_DELAY_STEPS} steps old "
                f"({deepest} with {expected_layers(self.n, self.N0)} layers)", rz.delay_per_level)
