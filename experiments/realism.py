@@ -50,10 +50,10 @@ CONTROLLERS = {"multilayer": {"controller": '"multilayer"'},
                "olfati_saber": {"controller": '"olfati_saber"'}}
 #: condition -> (config key, levels from zero to failure, unit)
 CONDITIONS = {
-    "sensing_sigma": ("realism.sensing_sigma", [0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5], "m"),
-    "delay": ("realism.delay", [0.0, 0.02, 0.04, 0.1, 0.2, 0.4, 0.8], "s"),
-    "p_loss": ("realism.p_loss", [0.0, 0.2, 0.5, 0.8, 0.9, 0.95, 0.98], ""),
-    "gust_sigma": ("realism.gust_sigma", [0.0, 0.1, 0.3, 1.0, 3.0], "m/s"),
+    "sensing_sigma": ("realism.sensing_sigma", [0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5], "m"),
+    "delay": ("realism.delay", [0.0, 0.02, 0.04, 0.06, 0.08, 0.1, 0.2, 0.4, 0.8], "s"),
+    "p_loss": ("realism.p_loss", [0.0, 0.2, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.98], ""),
+    "gust_sigma": ("realism.gust_sigma", [0.0, 0.1, 0.3, 1.0, 2.0, 3.0], "m/s"),
     "wind": ("realism.wind", [0.0, 1.0, 2.0, 4.0, 8.0], "m/s"),
 }
 FINISHED = ("completed", "diverged", "stopped")
