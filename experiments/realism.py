@@ -206,6 +206,7 @@ def plot(rows: list[dict], out: Path) -> None:
             ax.set_title(t)
             if cond != "wind":
                 ax.set_xscale("symlog", linthresh=min(v for v in levels if v > 0))
+                ax.set_xlim(left=0.0)
             ax.grid(alpha=0.3)
         axes[0].set_yscale("log")
         axes[0].legend(fontsize=7)
