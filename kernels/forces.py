@@ -168,16 +168,17 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                      od: ti.template(), n_sub: ti.i32, n_layers: ti.i32, zeta: float,
                      n_active: ti.i32, n_discs: ti.i32, eta: float, eta_lin: float, r0: float,
                      dmin: float, safety: float, fx: float, wx: float,
-                     with_metrics: ti.template()):
+                     with_metrics: ti.template(), compact: ti.template()):
     """Formation force per UAV (no damping) into ``sw.f``; call with keyword arguments.
 
     One thread per subgroup: the layer-1 forces among its UAVs, the layer
     forces of the levels above (``gr.Facc`` of the subgroup, already pushed
     down), the static discs, and the collision avoidance of every non-sibling
-    UAV closer than r0, gathered through the grid. A subgroup of 2..COMPACT_MAX
-    UAVs whose members lie within a few cells walks the cells around all of them
-    once (triangles, the common case, in their own branch); others walk each
-    member's cells. UAVs in no subgroup (frozen ones, slots n_active..n-1,
+    UAV closer than r0, gathered through the grid. A subgroup of three whose
+    members lie within a few cells walks the cells around all of them once; with
+    ``compact`` (a graph with many groups of other sizes: N0 = 1, 3, 4) so do
+    subgroups of 2..COMPACT_MAX; others walk each member's cells (the same sums
+    in the same order). UAVs in no subgroup (frozen ones, slots n_active..n-1,
     or every UAV when there is no layer) are left to :func:`loose_uav_forces`.
     With metrics: per-UAV kinetic energy, obstacle energy (each pair once),
     minimum distance to any UAV within r0 (r0 if none) and near-miss count
@@ -216,8 +217,10 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                 finish_uav(sw, od, lo, (f01 + f02) + fup, acc.a, c, with_metrics)
                 finish_uav(sw, od, lo + 1, (f12 - f01) + fup, acc.b, c, with_metrics)
                 finish_uav(sw, od, lo + 2, (-f02 - f12) + fup, acc.d, c, with_metrics)
-        elif 2 <= hi - lo and hi - lo <= COMPACT_MAX:   # pairs, groups of four and five
-            done = compact_group(sw, od, gd, gm, inv, lo, hi, r, zeta, fup, c, with_metrics)
+        elif ti.static(compact):       # pairs, groups of four and five (compiled only for
+            if 2 <= hi - lo and hi - lo <= COMPACT_MAX:    # graphs that have many of them)
+                done = compact_group(sw, od, gd, gm, inv, lo, hi, r, zeta, fup, c,
+                                     with_metrics)
         if done == 0:
             for i in range(lo, hi):          # layer-1 forces, each pair once, into sw.f
                 sw.f[i] = ti.Vector([0.0, 0.0])

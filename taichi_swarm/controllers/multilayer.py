@@ -82,6 +82,10 @@ class MultiLayerController:
                                 for cp in topology.child_ptr]
         self._upload_graph()
         self._pair_lists: list[np.ndarray] | None = None
+        # the one-walk path for groups other than triangles is compiled only where they are
+        # common (N0 = 1, 3, 4): it makes the kernel much larger to compile
+        sizes1 = np.diff(topology.child_ptr[0]) if L else np.zeros(0)
+        self.compact_groups = bool(sizes1.size and np.mean(sizes1 != 3) > 0.01)
 
     # -- the interface ----------------------------------------------------------
     def slot_order(self) -> np.ndarray:
@@ -152,7 +156,7 @@ class MultiLayerController:
                 S.sweep_down(gr, S.PUSH, 1, L, self.n_parallel(1, L), L - 1, 0)
         c = CollisionParams.of(self.cfg, n_active, self.n_discs).kwargs()
         K.formation_forces(sw, gr, gd, od, n_sub=self.n_sub, n_layers=L, zeta=m.zeta,
-                           with_metrics=with_metrics, **c)
+                           with_metrics=with_metrics, compact=self.compact_groups, **c)
         first = n_active if self.n_sub > 0 else 0
         if first < n:
             K.loose_uav_forces(sw, gd, od, first=first, n=n, with_metrics=with_metrics, **c)
