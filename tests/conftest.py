@@ -156,6 +156,20 @@ def final_arrays(run_dir):
         return {k: z[k].tobytes() for k in ("x", "v", "psi", "id", "step")}
 
 
+def resume_as_if_interrupted(out):
+    """Make a completed run directory look stopped after its last checkpoint (manifest
+    status 'interrupted', no final state) and resume it; the run's result."""
+    import json
+
+    import taichi_swarm as ts
+
+    man = json.loads((Path(out) / "manifest.json").read_text())
+    man["status"] = "interrupted"
+    (Path(out) / "manifest.json").write_text(json.dumps(man))
+    (Path(out) / "state_final.npz").unlink()
+    return ts.resume(out)
+
+
 def interrupted_run(out, *extra):
     """A paper run under ``out`` stopped by SIGINT after 300 rows (it has a checkpoint)."""
     proc = popen("run", PAPER, "--out", out, *LONG, *extra)

@@ -17,7 +17,7 @@ from taichi_swarm.config import config_to_toml, load_config
 from taichi_swarm.phases import LoopState
 
 from conftest import (LONG, PAPER, cli, final_arrays, interrupted_run, one_line, popen,
-                      small_config, wait_for_rows)
+                      resume_as_if_interrupted, small_config, wait_for_rows)
 
 
 # -- write_checkpoint / load_checkpoint ----------------------------------------------
@@ -203,12 +203,7 @@ def test_resume_after_faults_from_a_periodic_checkpoint(backend, tmp_path):
     assert ts.run(cfg, out).status == "completed"
     ref_csv = (out / "metrics.csv").read_bytes()
     ref = final_arrays(out)
-    # make it look like the run stopped after its step-500 checkpoint
-    man = json.loads((out / "manifest.json").read_text())
-    man["status"] = "interrupted"
-    (out / "manifest.json").write_text(json.dumps(man))
-    (out / "state_final.npz").unlink()
-    res = ts.resume(out)
+    res = resume_as_if_interrupted(out)          # as if stopped after its step-500 checkpoint
     assert res.status == "completed" and res.summary["steps"] == 700
     assert (out / "metrics.csv").read_bytes() == ref_csv
     assert final_arrays(out) == ref
@@ -328,10 +323,6 @@ def test_resume_with_groups_of_four_in_a_folded_grid_is_exact(backend, tmp_path)
     assert ts.run(cfg, out).status == "completed"
     ref_csv = (out / "metrics.csv").read_bytes()
     ref = final_arrays(out)
-    man = json.loads((out / "manifest.json").read_text())
-    man["status"] = "interrupted"
-    (out / "manifest.json").write_text(json.dumps(man))
-    (out / "state_final.npz").unlink()
-    assert ts.resume(out).status == "completed"
+    assert resume_as_if_interrupted(out).status == "completed"
     assert (out / "metrics.csv").read_bytes() == ref_csv
     assert final_arrays(out) == ref

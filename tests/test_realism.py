@@ -11,7 +11,8 @@ import taichi_swarm as ts
 from taichi_swarm import realism as R
 from taichi_swarm.config import ConfigError
 
-from conftest import PAPER, cli, final_arrays, make_sim, scatter, slots, small_config
+from conftest import (PAPER, cli, final_arrays, make_sim, resume_as_if_interrupted, scatter, slots,
+                      small_config)
 
 QUICK = dict(formation__max_steps=150, consensus__max_steps=60, migration__duration=0.6,
              output__checkpoint_every=0)
@@ -222,11 +223,7 @@ def test_resume_with_every_condition_on_is_exact(backend, tmp_path):
     assert ts.run(cfg, out).status == "completed"
     ref_csv = (out / "metrics.csv").read_bytes()
     ref = final_arrays(out)
-    man = json.loads((out / "manifest.json").read_text())
-    man["status"] = "interrupted"
-    (out / "manifest.json").write_text(json.dumps(man))
-    (out / "state_final.npz").unlink()
-    res = ts.resume(out)
+    res = resume_as_if_interrupted(out)
     assert res.status == "completed"
     assert (out / "metrics.csv").read_bytes() == ref_csv
     assert final_arrays(out) == ref
