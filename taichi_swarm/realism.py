@@ -33,17 +33,6 @@ STREAM_SENSE_V = 12
 STREAM_LOSS = 13
 STREAM_GUST = 14
 
-COLUMNS = ["info_age", "centroid_age", "view_error"]
-"""metrics.csv columns of a run with [realism] on (``metrics.REALISM_COLUMNS``): the mean
-age of the broadcasts the controller uses [s], the mean age of the centroids each UAV
-uses over its layers 2..L [s], the mean distance between a UAV's position in the view
-and its true one [m]"""
-
-
-def stream_key(seed: int, stream: int) -> int:
-    """The hash key of (seed, stream): ``rng.hash64(seed, stream, i)`` mixes it with i."""
-    with np.errstate(over="ignore"):
-        return int(rng._mix(np.uint64(seed) * rng._GOLDEN + np.uint64(stream)))
 
 
 def normal_pair(seed: int, stream: int, step: int, uid: np.ndarray) -> np.ndarray:
@@ -85,6 +74,7 @@ class Conditions:
         self.c_size = size
         fs = engine.fields
         relay_cap = fs.cap * (2 * self.lag_per_level + 1) if self.lag_per_level else 0
+        assert size <= relay_cap or not size, "centroid rings beyond their bound"
         # one container (and view) per field set, delay and relay: reused by every engine
         # of the pool, so kernels compile once
         self.rf = fs.extra(f"realism_{self.depth}_{self.lag_per_level}",
@@ -106,7 +96,7 @@ class Conditions:
         self.gusts_at: int | None = None
         KR.fill_rings(fs.swarm, rf, engine.n, self.depth)
         seed = cfg.seed
-        self.keys = {s: stream_key(seed, s) for s in (STREAM_SENSE_X, STREAM_SENSE_V,
+        self.keys = {s: rng.stream_key(seed, s) for s in (STREAM_SENSE_X, STREAM_SENSE_V,
                                                        STREAM_LOSS, STREAM_GUST)}
 
     def refill(self) -> None:
@@ -180,7 +170,9 @@ class Conditions:
                      rc.drag)
 
     def metric_values(self) -> dict[str, float]:
-        """The :data:`COLUMNS` of the current view (from the last :meth:`broadcast`)."""
+        """``metrics.REALISM_COLUMNS`` of the current view (from the last
+        :meth:`broadcast`): the mean age of the broadcasts in use [s], of the centroids a
+        UAV uses over its layers 2..L [s], and the mean |x_hat - x| [m]."""
         from taichi_swarm.kernels import realism as KR
 
         eng = self.engine

@@ -28,12 +28,18 @@ def _mix(z: np.ndarray) -> np.ndarray:
     return z ^ (z >> np.uint64(31))
 
 
+def stream_key(seed: int, stream: int) -> int:
+    """The key of (seed, stream) that :func:`hash64` mixes with each index (kernels that
+    draw the same numbers take it as an argument)."""
+    with np.errstate(over="ignore"):
+        return int(_mix(np.uint64(seed) * _GOLDEN + np.uint64(stream)))
+
+
 def hash64(seed: int, stream: int, index: np.ndarray) -> np.ndarray:
     """(k,) uint64 hash of (seed, stream, index)."""
     with np.errstate(over="ignore"):
         idx = np.asarray(index, dtype=np.uint64)
-        key = _mix(np.uint64(seed) * _GOLDEN + np.uint64(stream))
-        return _mix(key ^ _mix(idx + _GOLDEN))
+        return _mix(np.uint64(stream_key(seed, stream)) ^ _mix(idx + _GOLDEN))
 
 
 def uniform(seed: int, stream: int, index: np.ndarray) -> np.ndarray:

@@ -123,7 +123,7 @@ class Engine:
             buf[:n] = np.asarray(arr, np.float64)[order]
             fld.from_numpy(buf)
         self.headings.invalidate()
-        if getattr(self, "conditions", None) is not None:
+        if self.conditions is not None:
             self.conditions.refill()
 
     def release(self) -> None:
