@@ -36,8 +36,9 @@ def params(n_active: ti.i32, n_discs: ti.i32, eta: float, eta_lin: float, r0: fl
 
 
 @ti.func
-def separating_dir(ia: ti.i32, ib: ti.i32):
-    """Unit vector 'from a to b' for coincident a, b: fixed per pair, antisymmetric."""
+def separating_dir(ia: ti.i32, ib: ti.i32, D: ti.template()):
+    """Unit vector 'from a to b' (D = 2 or 3 components) for coincident a, b: fixed per
+    pair, antisymmetric."""
     lo = ti.cast(ti.min(ia, ib), ti.u32)
     hi = ti.cast(ti.max(ia, ib), ti.u32)
     h = (lo * ti.u32(HASH_A)) ^ (hi * ti.u32(HASH_B))
@@ -46,46 +47,89 @@ def separating_dir(ia: ti.i32, ib: ti.i32):
     h ^= h >> ti.u32(12)
     ang = ti.cast(h >> ti.u32(8), float) * (TWO_PI / 16777216.0)
     s = 1.0 if ia < ib else -1.0
-    return ti.Vector([ti.cos(ang), ti.sin(ang)]) * s
+    return unit_of_hash(h, ang, D) * s
+
+
+@ti.func
+def unit_of_hash(h, ang, D: ti.template()):
+    """The unit vector at angle ``ang`` in the plane; in 3-D uniform on the sphere, its
+    height z from more bits of the hash ``h``."""
+    if ti.static(D == 3):
+        h2 = h * ti.u32(0x2C1B3C6D)
+        h2 ^= h2 >> ti.u32(15)
+        z = ti.cast(h2 >> ti.u32(8), float) * (2.0 / 16777216.0) - 1.0
+        rho = ti.sqrt(ti.max(1.0 - z * z, 0.0))
+        return ti.Vector([rho * ti.cos(ang), rho * ti.sin(ang), z])
+    else:
+        return ti.Vector([ti.cos(ang), ti.sin(ang)])
 
 
 @ti.func
 def pair_dir(diff, dist, ia: ti.i32, ib: ti.i32):
     """Unit vector from a to b; ``diff`` = X_b - X_a, ``dist`` = |diff|."""
-    res = ti.Vector([0.0, 0.0])
+    res = ti.Vector.zero(float, diff.n)
     if dist > 0:
         res = diff / dist
     else:
-        res = separating_dir(ia, ib)
+        res = separating_dir(ia, ib, diff.n)
     return res
 
 
 @ti.func
-def disc_repulsion(p, od: ti.template(), c):
-    """Force [m/s^2] and energy of the static discs on a UAV at p (``c``: :func:`params`;
-    ``eta_lin``: see :func:`avoid_term`)."""
-    f = ti.Vector([0.0, 0.0])
-    w = 0.0
-    for q in range(c.n_discs):
-        d3 = od.disc[q]
-        diff = p - ti.Vector([d3[0], d3[1]])
-        dc = diff.norm()
-        surf = dc - d3[2]
-        if surf < c.r0:
-            u = ti.Vector([1.0, 0.0])
-            if dc > 0:
-                u = diff / dc
-            s = ti.max(surf, c.dmin)
-            f += (c.eta * c.r0 / s - c.eta_lin) * u
-            w += -c.eta * c.r0 * ti.log(s / c.r0) + c.eta_lin * (s - c.r0)
+def surface_term(surf: float, u, c, f, w):
+    """Add the repulsion of an obstacle surface at distance ``surf`` along the unit
+    vector ``u`` (pointing away from it) to (f, w), if closer than r0."""
+    if surf < c.r0:
+        s = ti.max(surf, c.dmin)
+        f += (c.eta * c.r0 / s - c.eta_lin) * u
+        w += -c.eta * c.r0 * ti.log(s / c.r0) + c.eta_lin * (s - c.r0)
     return f, w
 
 
 @ti.func
-def avoid_acc(c):
-    """An empty accumulator of :func:`avoid_term`: force and energy (fixed point), minimum
-    distance (r0: none closer), near misses."""
-    return ti.Struct(fo=ti.Vector([0, 0], ti.i64), w=ti.cast(0, ti.i64), dmn=c.r0, near=0)
+def obstacle_offset(p, row):
+    """(p - the obstacle's nearest axis point, radius) for an obstacle row (see
+    kernels.fields.ObstacleFields): a disc in 2-D; a sphere or, ignoring height, a
+    vertical cylinder in 3-D."""
+    if ti.static(p.n == 3):
+        diff = p - ti.Vector([row[0], row[1], row[2]])
+        if row[4] > 0.5:
+            diff[2] = 0.0
+        return diff, row[3]
+    else:
+        return p - ti.Vector([row[0], row[1]]), row[2]
+
+
+@ti.func
+def disc_repulsion(p, od: ti.template(), c):
+    """Force [m/s^2] and energy of the static obstacles on a UAV at p (``c``: :func:`params`;
+    ``eta_lin``: see :func:`avoid_term`): discs in 2-D; spheres, vertical cylinders and
+    the floor in 3-D. ``d`` is the distance to the obstacle's surface."""
+    f = ti.Vector.zero(float, p.n)
+    w = 0.0
+    for q in range(c.n_discs):
+        row = od.disc[q]
+        diff, rad = obstacle_offset(p, row)
+        dc = diff.norm()
+        surf = dc - rad
+        if surf < c.r0:
+            u = ti.Vector.zero(float, p.n)
+            u[0] = 1.0
+            if dc > 0:
+                u = diff / dc
+            f, w = surface_term(surf, u, c, f, w)
+    if ti.static(p.n == 3):
+        fl = od.floor[None]
+        if fl[0] > 0.5:
+            f, w = surface_term(p[2] - fl[1], ti.Vector([0.0, 0.0, 1.0]), c, f, w)
+    return f, w
+
+
+@ti.func
+def avoid_acc(c, D: ti.template()):
+    """An empty accumulator of :func:`avoid_term` in D dimensions: force and energy (fixed
+    point), minimum distance (r0: none closer), near misses."""
+    return ti.Struct(fo=ti.Vector.zero(ti.i64, D), w=ti.cast(0, ti.i64), dmn=c.r0, near=0)
 
 
 @ti.func

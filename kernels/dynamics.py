@@ -10,7 +10,7 @@ def integrate(sw: ti.template(), n: ti.i32, k1: float, dt: float, v_cruise: floa
               a_max: float, v_max: float):
     """Semi-implicit Euler for every active UAV (frozen ones, sub < 0, stay put).
 
-    u = f - k1 (v - v_cruise (cos psi, sin psi)), |u| <= a_max and |v| <= v_max
+    u = f - k1 (v - v_cruise (cos psi, sin psi[, 0])), |u| <= a_max and |v| <= v_max
     when those are > 0; then v += dt u, x += dt v. (k1 = 0, v_cruise = 0: the
     force is the acceleration, as for a flat controller that damps on its own.)
     """
@@ -20,7 +20,10 @@ def integrate(sw: ti.template(), n: ti.i32, k1: float, dt: float, v_cruise: floa
             u = sw.f[i] - k1 * vi
             if v_cruise != 0:
                 sp, cp = sincos_f(sw.psi[i])
-                u += (k1 * v_cruise) * ti.Vector([cp, sp])
+                if ti.static(sw.dim == 3):      # horizontal, along the yaw
+                    u += (k1 * v_cruise) * ti.Vector([cp, sp, 0.0])
+                else:
+                    u += (k1 * v_cruise) * ti.Vector([cp, sp])
             if a_max > 0:
                 un = u.norm()
                 if un > a_max:
@@ -50,7 +53,7 @@ def guard_check(sw: ti.template(), n: ti.i32):
         xi = sw.x[i]
         vi = sw.v[i]
         bad = 0
-        for d in ti.static(range(2)):
+        for d in ti.static(range(sw.dim)):
             if is_finite(xi[d]) == 0 or is_finite(vi[d]) == 0 or ti.abs(xi[d]) > 1e30:
                 bad = 1
         if bad == 1:

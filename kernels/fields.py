@@ -29,15 +29,18 @@ def capacity_for(n: int) -> int:
 class SwarmFields:
     """Per-UAV state in hierarchy order: cap rows, the first n in use.
 
-    x, v: (cap,) vec2 [m], [m/s]; psi: (cap,) yaw [rad];
+    dim: 2 or 3, the space the UAVs fly in (kernels read it as ``ti.static(sw.dim)``);
+    x, v: (cap,) vectors of ``dim`` floats [m], [m/s]; psi: (cap,) yaw about the
+    vertical axis [rad];
     f: total formation force of the last evaluation; sub: level-1 node of the
     UAV (-1 for a frozen UAV, which stays in place as an obstacle);
     ke, w_obs, dmin, near: per-UAV metric terms of the last metrics pass.
     """
 
-    def __init__(self, cap: int):
+    def __init__(self, cap: int, dim: int = 2):
         self.cap = cap
-        vec = ti.types.vector(2, float)
+        self.dim = dim
+        vec = ti.types.vector(dim, float)
         self.x = ti.field(vec, cap)
         self.v = ti.field(vec, cap)
         self.psi = ti.field(float, cap)
@@ -54,11 +57,14 @@ class SwarmFields:
 
 
 class GraphFields:
-    """Per-node data of the layer graph (levels 1..L, flat), capacity cap."""
+    """Per-node data of the layer graph (levels 1..L, flat), capacity cap; centroids and
+    forces are vectors of ``dim`` floats, the yaw sums (sin, cos) pairs."""
 
-    def __init__(self, cap: int):
+    def __init__(self, cap: int, dim: int = 2):
         self.cap = cap
-        vec = ti.types.vector(2, float)
+        self.dim = dim
+        vec = ti.types.vector(dim, float)
+        vec2 = ti.types.vector(2, float)
         self.X = ti.field(vec, cap)          # centroid [m]
         self.size = ti.field(float, cap)     # UAVs below the node
         self.clo = ti.field(ti.i32, cap)
@@ -67,8 +73,8 @@ class GraphFields:
         self.r = ti.field(float, cap)        # desired distance among this node's children [m]
         self.F = ti.field(vec, cap)          # layer force on this node from its siblings
         self.Facc = ti.field(vec, cap)       # sum of F over the node and its ancestors
-        self.S = ti.field(vec, cap)          # (sum sin, sum cos) of the yaws of its UAVs
-        self.MMu = ti.field(vec, cap)        # direction (sin, cos) of the mean of means (concurrent)
+        self.S = ti.field(vec2, cap)         # (sum sin, sum cos) of the yaws of its UAVs
+        self.MMu = ti.field(vec2, cap)       # direction (sin, cos) of the mean of means (concurrent)
         self.mu = ti.field(float, cap)       # consensus target of this group [rad]
         self.tgt = ti.field(float, cap)      # target of the active layer, pushed down [rad]
         self.level = ti.field(ti.i32, cap)   # level m of the node
@@ -76,12 +82,14 @@ class GraphFields:
 
 
 class GridFields:
-    """Neighbour grid (see kernels/grid.py): T = BUCKETS_PER_UAV * cap buckets."""
+    """Neighbour grid (see kernels/grid.py) in ``dim`` dimensions: T = BUCKETS_PER_UAV * cap
+    buckets."""
 
     BLOCK = 1024
     BUCKETS_PER_UAV = 1
 
-    def __init__(self, cap: int):
+    def __init__(self, cap: int, dim: int = 2):
+        self.dim = dim
         T = self.T = self.BUCKETS_PER_UAV * cap
         assert T & (T - 1) == 0, "the folded grid's bucket index is a mask: T a power of two"
         self.count = ti.field(ti.i32, T)
@@ -90,13 +98,13 @@ class GridFields:
         self.bsq = ti.field(ti.i64, T // self.BLOCK)   # per block: sum of squared counts
         self.csum = ti.field(ti.i32, T // self.BLOCK // SCAN_CHUNK + 1)   # the parallel scan
         self.csq = ti.field(ti.i64, T // self.BLOCK // SCAN_CHUNK + 1)
-        self.gbox = ti.field(ti.types.vector(4, float), ())        # the combined box
+        self.gbox = ti.field(ti.types.vector(2 * dim, float), ())  # the combined box (lo, hi)
         self.key = ti.field(ti.i32, cap)
         self.slot = ti.field(ti.i32, cap)
         self.sorted = ti.field(ti.i32, cap)
-        self.meta = ti.field(ti.i32, 8)   # [dense?, cx0, cy0, nx, ny, -, -, -]
+        self.meta = ti.field(ti.i32, 8)   # [dense?, cx0, cy0, nx, ny, cz0, nz, -]
         self.fmeta = ti.field(float, 2)   # [1 / cell side, the next folded side]
-        self.box = ti.field(ti.types.vector(4, float), cap // self.BLOCK + 1)
+        self.box = ti.field(ti.types.vector(2 * dim, float), cap // self.BLOCK + 1)
 
 
 class MetricFields:
@@ -160,8 +168,8 @@ class RealismFields:
     """Sensing, broadcast and gust state (see kernels/realism.py) for cap slots: a ring
     of ``depth`` broadcasts per slot and a ring of ``c_size`` node centroids."""
 
-    def __init__(self, cap: int, depth: int, c_size: int):
-        vec = ti.types.vector(2, float)
+    def __init__(self, cap: int, depth: int, c_size: int, dim: int = 2):
+        vec = ti.types.vector(dim, float)
         self.ids = ti.field(ti.i32, cap)
         self.ex = ti.field(vec, cap)
         self.ev = ti.field(vec, cap)
@@ -184,20 +192,25 @@ class RealismFields:
 
 
 class ObstacleFields:
-    """Static discs: (cx, cy, radius) rows."""
+    """Static obstacles. In 2-D: discs, (cx, cy, radius) rows. In 3-D: (cx, cy, cz, radius,
+    kind) rows, kind 0 a sphere and 1 a vertical cylinder (cz unused), and ``floor`` =
+    (on?, z) of the ground plane."""
 
-    def __init__(self) -> None:
-        self.disc = ti.field(ti.types.vector(3, float), MAX_DISCS)
+    def __init__(self, dim: int = 2) -> None:
+        self.dim = dim
+        self.disc = ti.field(ti.types.vector(3 if dim == 2 else 5, float), MAX_DISCS)
+        self.floor = ti.field(ti.types.vector(2, float), ())
 
 
 class FieldSet:
-    """All containers of one simulation."""
+    """All containers of one simulation, in ``dim`` dimensions."""
 
-    def __init__(self, cap: int):
+    def __init__(self, cap: int, dim: int = 2):
         self.cap = cap
-        self.swarm = SwarmFields(cap)
-        self.grid = GridFields(cap)
-        self.obstacles = ObstacleFields()
+        self.dim = dim
+        self.swarm = SwarmFields(cap, dim)
+        self.grid = GridFields(cap, dim)
+        self.obstacles = ObstacleFields(dim)
         self.metrics = MetricFields(cap, metric_block(cap))
         self.in_use = False
         self._extra: dict[str, object] = {}
@@ -212,7 +225,7 @@ class FieldSet:
     @property
     def graph(self) -> "GraphFields":
         """The layer graph's container (the multi-layer controller's)."""
-        return self.extra("graph", GraphFields)
+        return self.extra("graph", lambda cap: GraphFields(cap, self.dim))
 
 
 def metric_block(cap: int) -> int:
@@ -236,18 +249,19 @@ class FieldPool:
     fields belong to one ``ti.init`` and die with it."""
 
     def __init__(self) -> None:
-        self._sets: dict[int, list[FieldSet]] = {}
+        self._sets: dict[tuple[int, int], list[FieldSet]] = {}
 
-    def acquire(self, n: int) -> FieldSet:
-        """A free FieldSet of capacity class ``capacity_for(n)`` (new if none is free)."""
+    def acquire(self, n: int, dim: int = 2) -> FieldSet:
+        """A free FieldSet of capacity class ``capacity_for(n)`` in ``dim`` dimensions (new
+        if none is free)."""
         cap = capacity_for(n)
-        for fs in self._sets.setdefault(cap, []):
+        for fs in self._sets.setdefault((cap, dim), []):
             if not fs.in_use:
                 fs.in_use = True
                 return fs
-        fs = FieldSet(cap)
+        fs = FieldSet(cap, dim)
         fs.in_use = True
-        self._sets[cap].append(fs)
+        self._sets[(cap, dim)].append(fs)
         return fs
 
     @staticmethod

@@ -73,7 +73,7 @@ def alpha_pair(ctx, acc, j, xj, opts: ti.template()):
             s = (sq - 1.0) / p.eps                     # ||q_j - q_i||_sigma
             rho = bump(s / p.r_a, p.h_a)
             g = p.c1a * rho * phi(s - p.d_a, p.a, p.b, p.c) / sq     # phi_alpha n_ij / diff
-            f = ti.Vector([0.0, 0.0])
+            f = ti.Vector.zero(float, diff.n)
             if j < p.n_active:
                 f = g * diff + (p.c2a * rho) * (opts[0].v[j] - ctx.vi)
             elif g < 0:                   # a frozen UAV is an obstacle: it only repels
@@ -84,13 +84,11 @@ def alpha_pair(ctx, acc, j, xj, opts: ti.template()):
 
 @ti.func
 def beta_terms(xi, vi, od: ti.template(), p):
-    """The disc obstacles as beta agents: the closest point of each disc's boundary
-    and its projected velocity."""
-    f = ti.Vector([0.0, 0.0])
+    """The obstacles as beta agents: the closest point of each disc's (sphere's,
+    cylinder's) boundary and its projected velocity; in 3-D also the floor's."""
+    f = ti.Vector.zero(float, xi.n)
     for q in range(p.n_discs):
-        d3 = od.disc[q]
-        y = ti.Vector([d3[0], d3[1]])
-        rad = d3[2]
+        y, rad = obstacle_axis_point(xi, od.disc[q])
         diff0 = xi - y
         dist0 = diff0.norm()
         if dist0 > rad:
@@ -98,15 +96,43 @@ def beta_terms(xi, vi, od: ti.template(), p):
             ak = diff0 / dist0
             qhat = mu * xi + (1.0 - mu) * y
             phat = mu * (vi - ak * ak.dot(vi))
+            if ti.static(xi.n == 3):
+                if od.disc[q][4] > 0.5:      # a cylinder's point slides along its axis
+                    phat[2] += (1.0 - mu) * vi[2]
             dq = qhat - xi
             d2 = dq.norm_sqr()
             if d2 < p.rb2:
-                sq = ti.sqrt(1.0 + p.eps * d2)
-                s = (sq - 1.0) / p.eps
-                rho = bump(s / p.d_b, p.h_b)
-                f += (p.c1b * rho * (sigma1(s - p.d_b) - 1.0) / sq) * dq \
-                    + (p.c2b * rho) * (phat - vi)
+                f += beta_term(p, dq, phat, vi)
+    if ti.static(xi.n == 3):                 # the floor: the point below, the velocity
+        fl = od.floor[None]                  # projected on the plane
+        if fl[0] > 0.5:
+            dq = ti.Vector([0.0, 0.0, fl[1] - xi[2]])
+            if dq.norm_sqr() < p.rb2:
+                f += beta_term(p, dq, ti.Vector([vi[0], vi[1], 0.0]), vi)
     return f
+
+
+@ti.func
+def beta_term(p, dq, phat, vi):
+    """The force of a beta agent at ``dq`` from the UAV, moving at ``phat``."""
+    d2 = dq.norm_sqr()
+    sq = ti.sqrt(1.0 + p.eps * d2)
+    s = (sq - 1.0) / p.eps
+    rho = bump(s / p.d_b, p.h_b)
+    return (p.c1b * rho * (sigma1(s - p.d_b) - 1.0) / sq) * dq + (p.c2b * rho) * (phat - vi)
+
+
+@ti.func
+def obstacle_axis_point(xi, row):
+    """(the obstacle's centre, or for a vertical cylinder its axis point at the UAV's
+    height, radius) for an obstacle row (kernels.fields.ObstacleFields)."""
+    if ti.static(xi.n == 3):
+        zc = row[2]
+        if row[4] > 0.5:
+            zc = xi[2]
+        return ti.Vector([row[0], row[1], zc]), row[3]
+    else:
+        return ti.Vector([row[0], row[1]]), row[2]
 
 
 @ti.kernel
@@ -114,7 +140,8 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
                     eps: float, a: float, b: float, c: float, h_a: float, h_b: float,
                     d_a: float, r_a: float, r: float, c1a: float, c2a: float, c1b: float,
                     c2b: float, d_b: float, r_b: float, c1g: float, c2g: float, qx: float,
-                    qy: float, px: float, py: float, with_gamma: ti.i32, fx: float,
+                    qy: float, qz: float, px: float, py: float, pz: float, with_gamma: ti.i32,
+                    fx: float,
                     n_active: ti.i32, n_discs: ti.i32, r0: float, safety: float,
                     with_metrics: ti.template()):
     """u_alpha + u_beta + u_gamma of every slot 0..n-1 into ``sw.f`` (call with keyword
@@ -124,14 +151,18 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
     the near misses (pairs once)."""
     for i in range(n):
         gm, inv = grid_view(gd)
+        qr = ti.Vector([qx, qy])
+        pr = ti.Vector([px, py])
+        if ti.static(sw.dim == 3):
+            qr = ti.Vector([qx, qy, qz])
+            pr = ti.Vector([px, py, pz])
         p = params(eps, a, b, c, h_a, h_b, d_a, r_a, r, c1a, c2a, c1b, c2b, d_b, r_b, c1g, c2g,
-                   ti.Vector([qx, qy]), ti.Vector([px, py]), with_gamma, fx, n_active, n_discs,
-                   r0, safety)
+                   qr, pr, with_gamma, fx, n_active, n_discs, r0, safety)
         xi = sw.x[i]
         vi = sw.v[i]
         c0, c1 = reach(gm, inv, xi, ti.max(r, r0))     # r0: the metrics' reach
         acc = gather(gd, sw.x, gm, inv, c0, c1, alpha_pair, ti.Struct(p=p, i=i, xi=xi, vi=vi),
-                     ti.Struct(fo=ti.Vector([0, 0], ti.i64), dmn=r0, near=0),
+                     ti.Struct(fo=ti.Vector.zero(ti.i64, sw.dim), dmn=r0, near=0),
                      (sw, with_metrics))
         f = ti.cast(acc.fo, float) * (1.0 / fx) + beta_terms(xi, vi, od, p)
         if with_gamma == 1:

@@ -12,14 +12,14 @@ import taichi as ti
 
 from .collision import (avoid_acc, avoid_pair, avoid_term, finish_uav, pair_dir, params,
                         sibling_metrics)
-from .grid import gather, grid_view, reach, reach_box
+from .grid import gather, grid_view, reach, reach_box, within_cells
 
 
 @ti.func
 def layer_pair(Xa, Xb, ia: ti.i32, ib: ti.i32, r: float, zeta: float, dmin: float):
     """Layer potential between siblings a and b (docs/model.md section 3).
 
-    Returns (force on a (vec2), |D - r|, V(D) = zeta (D ln(D/r) - D + r)),
+    Returns (force on a (a vector of 2 or 3), |D - r|, V(D) = zeta (D ln(D/r) - D + r)),
     with D clamped to >= dmin.
     """
     diff = Xb - Xa
@@ -34,7 +34,7 @@ def layer_pair(Xa, Xb, ia: ti.i32, ib: ti.i32, r: float, zeta: float, dmin: floa
 def centroids_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
     """Centroid ``gr.X`` of every subgroup from its UAVs."""
     for k in range(n_sub):
-        acc = ti.Vector([0.0, 0.0])
+        acc = ti.Vector.zero(float, sw.dim)
         for i in range(gr.clo[k], gr.chi[k]):
             acc += sw.x[i]
         gr.X[k] = acc / gr.size[k]
@@ -57,10 +57,10 @@ def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, d
             gr.F[c] = -fac - fbc
         else:
             for q in range(clo, chi):
-                gr.F[q] = ti.Vector([0.0, 0.0])
+                gr.F[q] = ti.Vector.zero(float, gr.dim)
             for a in range(clo, chi):
                 xa = gr.X[a]
-                fa = ti.Vector([0.0, 0.0])
+                fa = ti.Vector.zero(float, gr.dim)
                 for b in range(a + 1, chi):
                     f, _, _ = layer_pair(xa, gr.X[b], a, b, r, zeta, dmin)
                     fa += f
@@ -113,7 +113,7 @@ def group_pair(ctx, acc, j, xj, with_metrics: ti.template()):
 @ti.func
 def member(sw: ti.template(), lo: ti.i32, hi: ti.i32, q: ti.template()):
     """Position of member q of the group lo:hi, FAR beyond its size."""
-    x = ti.Vector([FAR, FAR])
+    x = ti.Vector([FAR for _ in ti.static(range(sw.dim))])
     if lo + q < hi:
         x = sw.x[lo + q]
     return x
@@ -134,11 +134,11 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
             bh = ti.max(bh, xm[q])
     c0, c1 = reach_box(gm, inv, bl, bh, c.r0)
     done = 0
-    if c1[0] - c0[0] <= 3 and c1[1] - c0[1] <= 3:
+    if within_cells(c0, c1, 3) == 1:
         done = 1
-        fl = [ti.Vector([0.0, 0.0]) for _ in ti.static(range(COMPACT_MAX))]
+        fl = [ti.Vector.zero(float, sw.dim) for _ in ti.static(range(COMPACT_MAX))]
         for a in ti.static(range(COMPACT_MAX)):      # in the order of the per-member path,
-            fa = ti.Vector([0.0, 0.0])               # so both give the same bits
+            fa = ti.Vector.zero(float, sw.dim)       # so both give the same bits
             for b in ti.static(range(a + 1, COMPACT_MAX)):
                 if lo + b < hi:
                     f, _, _ = layer_pair(xm[a], xm[b], lo + a, lo + b, r, zeta, c.dmin)
@@ -148,8 +148,9 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
         acc = gather(gd, sw.x, gm, inv, c0, c1, group_pair,
                      ti.Struct(c=c, lo=lo, hi=hi, x0=xm[0], x1=xm[1], x2=xm[2], x3=xm[3],
                                x4=xm[4]),
-                     ti.Struct(a0=avoid_acc(c), a1=avoid_acc(c), a2=avoid_acc(c),
-                               a3=avoid_acc(c), a4=avoid_acc(c)), with_metrics)
+                     ti.Struct(a0=avoid_acc(c, sw.dim), a1=avoid_acc(c, sw.dim),
+                               a2=avoid_acc(c, sw.dim), a3=avoid_acc(c, sw.dim),
+                               a4=avoid_acc(c, sw.dim)), with_metrics)
         accs = [acc.a0, acc.a1, acc.a2, acc.a3, acc.a4]
         if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
             for a in ti.static(range(COMPACT_MAX)):
@@ -190,7 +191,7 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
         c = params(n_active, n_discs, eta, eta_lin, r0, dmin, safety, fx, wx)
         lo, hi = gr.clo[k], gr.chi[k]
         r = gr.r[k]
-        fup = ti.Vector([0.0, 0.0])
+        fup = ti.Vector.zero(float, sw.dim)
         if n_layers >= 2:
             fup = gr.Facc[k]
         done = 0
@@ -198,14 +199,15 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
             x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
             c0, c1 = reach_box(gm, inv, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)),
                                r0)
-            if c1[0] - c0[0] <= 3 and c1[1] - c0[1] <= 3:       # a compact triangle
+            if within_cells(c0, c1, 3) == 1:                     # a compact triangle
                 done = 1
                 f01, _, _ = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
                 f02, _, _ = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
                 f12, _, _ = layer_pair(x1, x2, lo + 1, lo + 2, r, zeta, dmin)
                 acc = gather(gd, sw.x, gm, inv, c0, c1, triangle_pair,
                              ti.Struct(c=c, lo=lo, x0=x0, x1=x1, x2=x2),
-                             ti.Struct(a=avoid_acc(c), b=avoid_acc(c), d=avoid_acc(c)),
+                             ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
+                                       d=avoid_acc(c, sw.dim)),
                              with_metrics)
                 if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
                     acc.a.dmn, acc.b.dmn, acc.a.near = sibling_metrics(
@@ -223,10 +225,10 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                                      with_metrics)
         if done == 0:
             for i in range(lo, hi):          # layer-1 forces, each pair once, into sw.f
-                sw.f[i] = ti.Vector([0.0, 0.0])
+                sw.f[i] = ti.Vector.zero(float, sw.dim)
             for a in range(lo, hi):
                 xa = sw.x[a]
-                fa = ti.Vector([0.0, 0.0])
+                fa = ti.Vector.zero(float, sw.dim)
                 for b in range(a + 1, hi):
                     f, _, _ = layer_pair(xa, sw.x[b], a, b, r, zeta, dmin)
                     fa += f
@@ -236,8 +238,8 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                 xi = sw.x[i]
                 c0, c1 = reach(gm, inv, xi, r0)
                 acc = gather(gd, sw.x, gm, inv, c0, c1, avoid_pair,
-                             ti.Struct(c=c, i=i, xi=xi, slo=lo, shi=hi), avoid_acc(c),
-                             with_metrics)
+                             ti.Struct(c=c, i=i, xi=xi, slo=lo, shi=hi),
+                             avoid_acc(c, sw.dim), with_metrics)
                 finish_uav(sw, od, i, sw.f[i] + fup, acc, c, with_metrics)
 
 
@@ -255,5 +257,6 @@ def loose_uav_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), fi
         xi = sw.x[i]
         c0, c1 = reach(gm, inv, xi, r0)
         acc = gather(gd, sw.x, gm, inv, c0, c1, avoid_pair,
-                     ti.Struct(c=c, i=i, xi=xi, slo=0, shi=0), avoid_acc(c), with_metrics)
-        finish_uav(sw, od, i, ti.Vector([0.0, 0.0]), acc, c, with_metrics)
+                     ti.Struct(c=c, i=i, xi=xi, slo=0, shi=0), avoid_acc(c, sw.dim),
+                     with_metrics)
+        finish_uav(sw, od, i, ti.Vector.zero(float, sw.dim), acc, c, with_metrics)

@@ -3,8 +3,8 @@
 Cells are squares whose side is at least the interaction radius. The grid
 adapts to the swarm: normally it is a dense row-major grid over the swarm's
 bounding box with at most ``T`` cells (coarser cells for a sparse swarm; a
-query visits only the cells its disc touches, at most 3 x 3, and each row of
-them is one contiguous range). When that would make cells too coarse (a far
+query visits only the cells its disc touches, at most 3 x 3 (3 x 3 x 3 in 3-D:
+cells are cubes there), and each row of them is one contiguous range). When that would make cells too coarse (a far
 outlier, a huge area) the cells are *folded* into ``T`` buckets: a cell's
 row-major index over the bounding box, modulo T, so neighbouring cells of a
 row stay neighbouring buckets and a query's reads stay close in memory; a
@@ -39,62 +39,94 @@ DENSE, FOLDED = 1, 2                      # meta[0]: the grid's mode
 
 
 @ti.func
-def folded_bucket(cx: ti.i32, cy: ti.i32, cx0: ti.i32, cy0: ti.i32, nx: ti.i32,
-                  T: ti.i32) -> ti.i32:
-    """The row-major index of cell (cx, cy) over the box from (cx0, cy0), modulo T (a power
-    of two, so the modulo of the two's complement index is a mask, also when it is
-    negative)."""
-    idx = ti.cast(cy - cy0, ti.i64) * ti.cast(nx, ti.i64) + ti.cast(cx - cx0, ti.i64)
-    return ti.cast(idx & ti.cast(T - 1, ti.i64), ti.i32)
+def folded_bucket(cx: ti.i32, cy: ti.i32, cz: ti.i32, gm) -> ti.i32:
+    """The row-major index of cell (cx, cy[, cz]) over the box from its lowest cell, modulo
+    T (a power of two, so the modulo of the two's complement index is a mask, also when it
+    is negative). ``gm``: :func:`grid_view`'s parameters; cz is unused in 2-D."""
+    row = ti.cast(cy - gm[2], ti.i64)
+    if ti.static(gm.n == 8):                  # 3-D: (z, y) rows of x cells
+        row += ti.cast(cz - gm[6], ti.i64) * ti.cast(gm[4], ti.i64)
+    idx = row * ti.cast(gm[3], ti.i64) + ti.cast(cx - gm[1], ti.i64)
+    return ti.cast(idx & ti.cast(gm[5] - 1, ti.i64), ti.i32)
 
 
 @ti.func
-def bucket_of(gd: ti.template(), cx: ti.i32, cy: ti.i32) -> ti.i32:
-    """Bucket of a UAV's cell; always in [0, T), also for a non-finite position."""
+def dense_row(gm, cy: ti.i32, cz: ti.i32) -> ti.i32:
+    """Bucket of cell (0, cy[, cz]) of a dense grid: cell (cx, cy, cz) is this + cx."""
+    row = cy - gm[2]
+    if ti.static(gm.n == 8):
+        row += (cz - gm[6]) * gm[4]
+    return row * gm[3] - gm[1]
+
+
+@ti.func
+def bucket_of(gm, cc) -> ti.i32:
+    """Bucket of the cell ``cc`` (a vector of cell indices) of a UAV; always in [0, T),
+    also for a non-finite position."""
+    cz = 0
+    if ti.static(gm.n == 8):
+        cz = cc[2]
     key = 0
-    if gd.meta[0] == DENSE:
-        key = (cy - gd.meta[2]) * gd.meta[3] + (cx - gd.meta[1])
-        key = ti.min(ti.max(key, 0), gd.T - 1)
+    if gm[0] == DENSE:
+        key = dense_row(gm, cc[1], cz) + cc[0]
+        key = ti.min(ti.max(key, 0), gm[5] - 1)
     else:
-        key = folded_bucket(cx, cy, gd.meta[1], gd.meta[2], gd.meta[3], gd.T)
+        key = folded_bucket(cc[0], cc[1], cz, gm)
     return key
 
 
 @ti.func
 def grid_view(gd: ti.template()):
     """The grid's parameters as locals, read once per kernel: (gm, inv) with gm =
-    (dense?, cx0, cy0, nx, ny, T) and inv = 1 / cell side. Queries take these
-    instead of reading the grid's fields again in every inner loop."""
-    gm = ti.Vector([gd.meta[0], gd.meta[1], gd.meta[2], gd.meta[3], gd.meta[4], gd.T])
+    (dense?, cx0, cy0, nx, ny, T) in 2-D and (dense?, cx0, cy0, nx, ny, T, cz0, nz) in
+    3-D, and inv = 1 / cell side. Queries take these instead of reading the grid's
+    fields again in every inner loop."""
+    keys = ti.static([0, 1, 2, 3, 4, -1] + ([5, 6] if gd.dim == 3 else []))
+    gm = ti.Vector([gd.meta[k] if k >= 0 else gd.T for k in ti.static(keys)])
     return gm, gd.fmeta[0]
 
 
 @ti.func
 def reach_box(gm, inv, lo, hi, radius: float):
-    """Cell ranges [cx0, cx1] x [cy0, cy1] that the box ``lo..hi`` grown by ``radius``
-    touches, clipped to a dense grid."""
+    """Cell ranges c0..c1 (per axis) that the box ``lo..hi`` grown by ``radius`` touches,
+    clipped to a dense grid."""
     c0 = cell_of(lo - radius, inv)
     c1 = cell_of(hi + radius, inv)
     if gm[0] == 1:                            # clip to the dense grid
-        c0 = ti.max(c0, ti.Vector([gm[1], gm[2]]))
-        c1 = ti.min(c1, ti.Vector([gm[1] + gm[3] - 1, gm[2] + gm[4] - 1]))
+        if ti.static(gm.n == 8):
+            c0 = ti.max(c0, ti.Vector([gm[1], gm[2], gm[6]]))
+            c1 = ti.min(c1, ti.Vector([gm[1] + gm[3] - 1, gm[2] + gm[4] - 1, gm[6] + gm[7] - 1]))
+        else:
+            c0 = ti.max(c0, ti.Vector([gm[1], gm[2]]))
+            c1 = ti.min(c1, ti.Vector([gm[1] + gm[3] - 1, gm[2] + gm[4] - 1]))
     return c0, c1
 
 
 @ti.func
 def reach(gm, inv, p, radius: float):
-    """Cell ranges that a disc of ``radius`` (<= cell side) around ``p`` touches: at
-    most 3 x 3 cells, 2 x 2 when the side is >= 2 radius."""
+    """Cell ranges that a disc (a ball in 3-D) of ``radius`` (<= cell side) around ``p``
+    touches: at most 3 cells per axis, 2 when the side is >= 2 radius."""
     return reach_box(gm, inv, p, p, radius)
 
 
 @ti.func
-def folded_segment(gd: ti.template(), gm, c0, c1, cy: ti.i32, q: ti.i32):
-    """Bucket range [lo, hi) of piece ``q`` (0 or 1) of row ``cy`` of the reach ``c0..c1``
-    in a folded grid: a row's cells are consecutive buckets that may wrap around T - 1."""
+def within_cells(c0, c1, extent: ti.template()) -> ti.i32:
+    """Whether the reach c0..c1 spans at most ``extent`` + 1 cells along every axis."""
+    ok = 1
+    for d in ti.static(range(c0.n)):
+        if c1[d] - c0[d] > extent:
+            ok = 0
+    return ok
+
+
+@ti.func
+def folded_segment(gd: ti.template(), gm, c0, c1, cy: ti.i32, cz: ti.i32, q: ti.i32):
+    """Bucket range [lo, hi) of piece ``q`` (0 or 1) of row (``cy``[, ``cz``]) of the reach
+    ``c0..c1`` in a folded grid: a row's cells are consecutive buckets that may wrap
+    around T - 1."""
     lo = 0
     hi = 0
-    k0 = folded_bucket(c0[0], cy, gm[1], gm[2], gm[3], gm[5])
+    k0 = folded_bucket(c0[0], cy, cz, gm)
     end = k0 + (c1[0] - c0[0])                 # last bucket, before wrapping
     if c1[0] - c0[0] >= gm[5] - 1:             # the row's reach covers every bucket
         if q == 0:
@@ -110,11 +142,14 @@ def folded_segment(gd: ti.template(), gm, c0, c1, cy: ti.i32, q: ti.i32):
 
 
 @ti.func
-def in_folded_row(inv, p, c0, c1, cy: ti.i32) -> ti.i32:
-    """Whether ``p``, found in a bucket of row ``cy`` of the reach ``c0..c1`` of a folded
-    grid, really lies in that row's cells (other cells share the buckets)."""
+def in_folded_row(inv, p, c0, c1, cy: ti.i32, cz: ti.i32) -> ti.i32:
+    """Whether ``p``, found in a bucket of row (``cy``[, ``cz``]) of the reach ``c0..c1``
+    of a folded grid, really lies in that row's cells (other cells share the buckets)."""
     cp = cell_of(p, inv)
-    return ti.cast(cp[1] == cy and cp[0] >= c0[0] and cp[0] <= c1[0], ti.i32)
+    ok = cp[1] == cy and cp[0] >= c0[0] and cp[0] <= c1[0]
+    if ti.static(p.n == 3):
+        ok = ok and cp[2] == cz
+    return ti.cast(ok, ti.i32)
 
 
 FOLDED_OCCUPANCY = 1.0    # the folded grid's target: other UAVs in a UAV's cell, on average
@@ -136,8 +171,29 @@ def folded_side(gd: ti.template(), n: ti.i32, sq, min_cell: float) -> float:
         others -= ti.cast(n, float) / gd.T                 # strangers sharing the bucket
     new = side * 2.0
     if others > 0.05:
-        new = side * ti.sqrt(FOLDED_OCCUPANCY / others)
+        if ti.static(gd.dim == 3):
+            new = side * ti.pow(FOLDED_OCCUPANCY / others, 1.0 / 3.0)
+        else:
+            new = side * ti.sqrt(FOLDED_OCCUPANCY / others)
     return ti.min(ti.max(new, min_cell), MAX_COARSEN * min_cell)
+
+
+@ti.func
+def box_combine(bx, q):
+    """The bounding box (lo, hi: 2 D entries) of the boxes bx and q."""
+    D = ti.static(bx.n // 2)
+    for d in ti.static(range(D)):
+        bx[d] = ti.min(bx[d], q[d])
+        bx[D + d] = ti.max(bx[D + d], q[D + d])
+    return bx
+
+
+@ti.func
+def box_part(bx, lo: ti.template()):
+    """Corner ``lo`` (True) or hi of a box (lo, hi) as a vector."""
+    D = ti.static(bx.n // 2)
+    off = ti.static(0 if lo else D)
+    return ti.Vector([bx[off + d] for d in ti.static(range(D))])
 
 
 @ti.kernel
@@ -145,33 +201,34 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
     """Sort UAV slots 0..n-1 into cells; afterwards bucket b holds
     ``sorted[start[b]:start[b+1]]`` (in no particular order).
 
-    The cell side is ``max(min_cell, sqrt(box area / T))`` for a dense grid
-    over the swarm's bounding box; if that would exceed ``MAX_COARSEN *
+    The cell side is ``max(min_cell, (box volume / T)^(1/D))`` (D = 2 or 3) for a dense
+    grid over the swarm's bounding box; if that would exceed ``MAX_COARSEN *
     min_cell`` (a very sparse swarm or a far outlier) the grid is folded, with the
     side :func:`folded_side` chose at the previous build (``fmeta[1]``; ``min_cell``
     at the first). ``fmeta[0]`` is 1 / side.
     """
+    D = ti.static(gd.dim)
     T = gd.T
     B = gd.BLOCK
     nb = T // B
     nbn = (n + B - 1) // B
     for b in range(nbn):                      # bounding box, block partials (no atomics)
-        lo = ti.Vector([1e30, 1e30])
-        hi = ti.Vector([-1e30, -1e30])
+        lo = ti.Vector([1e30 for _ in ti.static(range(D))])
+        hi = ti.Vector([-1e30 for _ in ti.static(range(D))])
         for j in range(b * B, ti.min(n, (b + 1) * B)):
             p = sw.x[j]
             lo = ti.min(lo, p)
             hi = ti.max(hi, p)
-        gd.box[b] = ti.Vector([lo[0], lo[1], hi[0], hi[1]])
+        gd.box[b] = ti.Vector([lo[d] for d in ti.static(range(D))]
+                              + [hi[d] for d in ti.static(range(D))])
     if ti.static(parallel_forms()):          # combine the blocks with min / max atomics
         for _ in range(1):
             gd.gbox[None] = gd.box[0]
         for b in range(1, nbn):
             q = gd.box[b]
-            ti.atomic_min(gd.gbox[None][0], q[0])
-            ti.atomic_min(gd.gbox[None][1], q[1])
-            ti.atomic_max(gd.gbox[None][2], q[2])
-            ti.atomic_max(gd.gbox[None][3], q[3])
+            for d in ti.static(range(D)):
+                ti.atomic_min(gd.gbox[None][d], q[d])
+                ti.atomic_max(gd.gbox[None][D + d], q[D + d])
     ti.loop_config(serialize=True)
     for _ in range(1):
         bx = gd.box[0]
@@ -179,42 +236,56 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
             bx = gd.gbox[None]
         else:
             for b in range(1, nbn):
-                q = gd.box[b]
-                bx = ti.Vector([ti.min(bx[0], q[0]), ti.min(bx[1], q[1]),
-                                ti.max(bx[2], q[2]), ti.max(bx[3], q[3])])
-        w = ti.max(bx[2] - bx[0], 0.0)
-        h = ti.max(bx[3] - bx[1], 0.0)
-        side = ti.max(min_cell, ti.sqrt(w * h / T) * 1.01)
-        side = ti.max(side, (ti.max(w, h) + min_cell) / (T // 2))
+                bx = box_combine(bx, gd.box[b])
+        blo = box_part(bx, True)
+        bhi = box_part(bx, False)
+        ext = ti.max(bhi - blo, 0.0)
+        side = 0.0
+        if ti.static(D == 2):
+            side = ti.max(min_cell, ti.sqrt(ext[0] * ext[1] / T) * 1.01)
+        else:         # in 3-D the partial cells at the box's faces matter: grow the side
+            side = ti.max(min_cell, ti.pow(ext[0] * ext[1] * ext[2] / T, 1.0 / 3.0) * 1.01)
+            for _it in range(4):                     # until the cells (at most) fit in T
+                cells = (ext[0] / side + 2.0) * (ext[1] / side + 2.0) * (ext[2] / side + 2.0)
+                if cells > T:
+                    side *= ti.pow(cells / T, 1.0 / 3.0)
+        side = ti.max(side, (ext.max() + min_cell) / (T // 2))
         gd.meta[0] = FOLDED
         inv = 1.0 / min_cell
         if side <= MAX_COARSEN * min_cell:
             inv = 1.0 / side
-            c0 = cell_of(ti.Vector([bx[0], bx[1]]), inv)
-            c1 = cell_of(ti.Vector([bx[2], bx[3]]), inv)
-            nx = ti.cast(c1[0], ti.i64) - c0[0] + 1
-            ny = ti.cast(c1[1], ti.i64) - c0[1] + 1
-            if nx * ny <= T:
+            c0 = cell_of(blo, inv)
+            c1 = cell_of(bhi, inv)
+            cells = ti.cast(1, ti.i64)
+            for d in ti.static(range(D)):
+                cells *= ti.cast(c1[d], ti.i64) - c0[d] + 1
+            if cells <= T:
                 gd.meta[0] = DENSE
                 gd.meta[1] = c0[0]
                 gd.meta[2] = c0[1]
-                gd.meta[3] = ti.cast(nx, ti.i32)
-                gd.meta[4] = ti.cast(ny, ti.i32)
+                gd.meta[3] = c1[0] - c0[0] + 1
+                gd.meta[4] = c1[1] - c0[1] + 1
+                if ti.static(D == 3):
+                    gd.meta[5] = c0[2]
+                    gd.meta[6] = c1[2] - c0[2] + 1
         if gd.meta[0] == FOLDED:     # cells of the side the last build's occupancy asks
             fs = ti.min(ti.max(gd.fmeta[1], min_cell), MAX_COARSEN * min_cell)  # for (cell
             inv = 1.0 / fs                                   # indices are clamped to
-            c0 = cell_of(ti.Vector([bx[0], bx[1]]), inv)     # +-CELL_CLAMP, so nx and ny
-            c1 = cell_of(ti.Vector([bx[2], bx[3]]), inv)     # fit in 32 bits)
+            c0 = cell_of(blo, inv)                           # +-CELL_CLAMP, so the
+            c1 = cell_of(bhi, inv)                           # extents fit in 32 bits)
             gd.meta[1] = c0[0]
             gd.meta[2] = c0[1]
             gd.meta[3] = c1[0] - c0[0] + 1
             gd.meta[4] = c1[1] - c0[1] + 1
+            if ti.static(D == 3):
+                gd.meta[5] = c0[2]
+                gd.meta[6] = c1[2] - c0[2] + 1
         gd.fmeta[0] = inv
     for c in range(T):
         gd.count[c] = 0
     for i in range(n):
-        cc = cell_of(sw.x[i], gd.fmeta[0])
-        key = bucket_of(gd, cc[0], cc[1])
+        gm, inv = grid_view(gd)
+        key = bucket_of(gm, cell_of(sw.x[i], inv))
         gd.key[i] = key
         gd.slot[i] = ti.atomic_add(gd.count[key], 1)
     for b in range(nb):
@@ -275,6 +346,29 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
 
 
 @ti.func
+def gather_rows(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, cz: ti.i32,
+                pair: ti.template(), ctx, acc, opts: ti.template()):
+    """:func:`gather` over the rows cy = c0[1]..c1[1] of the z layer ``cz`` (0 in 2-D)."""
+    if gm[0] == DENSE:              # each row of the reach is one bucket range, no stranger
+        if c0[0] <= c1[0]:
+            for cy in range(c0[1], c1[1] + 1):
+                row = dense_row(gm, cy, cz)
+                for e in range(gd.start[row + c0[0]], gd.start[row + c1[0] + 1]):
+                    j = gd.sorted[e]
+                    acc = pair(ctx, acc, j, x[j], opts)
+    else:
+        for cy in range(c0[1], c1[1] + 1):
+            for q in range(2):
+                lo, hi = folded_segment(gd, gm, c0, c1, cy, cz, q)
+                for e in range(lo, hi):
+                    j = gd.sorted[e]
+                    xj = x[j]
+                    if in_folded_row(inv, xj, c0, c1, cy, cz) == 1:
+                        acc = pair(ctx, acc, j, xj, opts)
+    return acc
+
+
+@ti.func
 def gather(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.template(), ctx, acc,
            opts: ti.template()):
     """The neighbour loop: ``acc = pair(ctx, acc, j, x[j], opts)`` for every slot j whose
@@ -288,22 +382,11 @@ def gather(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.templa
     must accumulate order-free (integer or fixed-point sums, min, max) for results
     that do not depend on the thread count. Filtering by distance is ``pair``'s job.
     """
-    if gm[0] == DENSE:              # each row of the reach is one bucket range, no stranger
-        if c0[0] <= c1[0]:
-            for cy in range(c0[1], c1[1] + 1):
-                row = (cy - gm[2]) * gm[3] - gm[1]
-                for e in range(gd.start[row + c0[0]], gd.start[row + c1[0] + 1]):
-                    j = gd.sorted[e]
-                    acc = pair(ctx, acc, j, x[j], opts)
+    if ti.static(gm.n == 8):        # 3-D: the (y, x) rows of every z layer of the reach
+        for cz in range(c0[2], c1[2] + 1):
+            acc = gather_rows(gd, x, gm, inv, c0, c1, cz, pair, ctx, acc, opts)
     else:
-        for cy in range(c0[1], c1[1] + 1):
-            for q in range(2):
-                lo, hi = folded_segment(gd, gm, c0, c1, cy, q)
-                for e in range(lo, hi):
-                    j = gd.sorted[e]
-                    xj = x[j]
-                    if in_folded_row(inv, xj, c0, c1, cy) == 1:
-                        acc = pair(ctx, acc, j, xj, opts)
+        acc = gather_rows(gd, x, gm, inv, c0, c1, 0, pair, ctx, acc, opts)
     return acc
 
 

@@ -63,7 +63,7 @@ def node_op(gr: ti.template(), op: ti.template(), k: ti.i32, lev: ti.i32, a0: ti
             a1: ti.i32):
     """One node's part of a pass (see :func:`sweep_up`, :func:`sweep_down`)."""
     if ti.static(op == CENTROID):              # centroid from the children's
-        acc = ti.Vector([0.0, 0.0])
+        acc = ti.Vector.zero(float, gr.dim)
         for c in range(gr.clo[k], gr.chi[k]):
             acc += gr.size[c] * gr.X[c]
         gr.X[k] = acc / gr.size[k]

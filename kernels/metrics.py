@@ -11,8 +11,8 @@ from .fastmath import sincos_f
 from .forces import layer_pair
 
 # columns of the per-UAV partials
-KE, W, DMIN, NEAR, KEMAX, VX, VY, SIN, COS, ACTIVE, VDEV, YDEV, VDEV2 = range(13)
-N_UAV_COLS = 13
+KE, W, DMIN, NEAR, KEMAX, VX, VY, SIN, COS, ACTIVE, VDEV, YDEV, VDEV2, VZ = range(14)
+N_UAV_COLS = 14
 # columns of the per-level node partials
 EMAX, ESUM, ENERGY = range(3)
 # histograms: 4 bins per octave, read off a float32's exponent and top two
@@ -42,6 +42,7 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
         kmax = ti.cast(0.0, ti.f64)
         vx = ti.cast(0.0, ti.f64)
         vy = ti.cast(0.0, ti.f64)
+        vz = ti.cast(0.0, ti.f64)
         ss = ti.cast(0.0, ti.f64)
         cc = ti.cast(0.0, ti.f64)
         act = ti.cast(0.0, ti.f64)
@@ -56,6 +57,8 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
                 v = sw.v[i]
                 vx += ti.cast(v[0], ti.f64)
                 vy += ti.cast(v[1], ti.f64)
+                if ti.static(sw.dim == 3):
+                    vz += ti.cast(v[2], ti.f64)
                 sp, cp = sincos_f(sw.psi[i])
                 ss += ti.cast(sp, ti.f64)
                 cc += ti.cast(cp, ti.f64)
@@ -67,6 +70,7 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
         mp.uav[b, KEMAX] = kmax
         mp.uav[b, VX] = vx
         mp.uav[b, VY] = vy
+        mp.uav[b, VZ] = vz
         mp.uav[b, SIN] = ss
         mp.uav[b, COS] = cc
         mp.uav[b, ACTIVE] = act
@@ -74,7 +78,7 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
 
 @ti.kernel
 def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32,
-                           vmx: ti.f64, vmy: ti.f64, mean_yaw: ti.f64):
+                           vmx: ti.f64, vmy: ti.f64, vmz: ti.f64, mean_yaw: ti.f64):
     """Block maxima of |v - mean v| and of |wrap(psi - mean yaw)|, the sum of
     |v - mean v|^2 (second pass),
     and per block the histogram of the yaw deviations [deg] (mp.uav_hist rows)."""
@@ -89,8 +93,12 @@ def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: t
                 v = sw.v[i]
                 dx = ti.cast(v[0], ti.f64) - vmx
                 dy = ti.cast(v[1], ti.f64) - vmy
-                vdev = ti.max(vdev, ti.sqrt(dx * dx + dy * dy))
-                vdev2 += dx * dx + dy * dy
+                d2 = dx * dx + dy * dy
+                if ti.static(sw.dim == 3):
+                    dz = ti.cast(v[2], ti.f64) - vmz
+                    d2 += dz * dz
+                vdev = ti.max(vdev, ti.sqrt(d2))
+                vdev2 += d2
                 yd = ti.abs(wrap(ti.cast(sw.psi[i], ti.f64) - mean_yaw))
                 ydev = ti.max(ydev, yd)
                 q = hist_bin(yd * 57.29577951308232, mp.uav_hist.shape[1])

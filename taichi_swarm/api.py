@@ -35,7 +35,7 @@ class Simulation:
 
     cfg: the run's config (validated). init: None (the config's start: its
     ``init`` file or scatter), a :class:`SwarmState` or a dict with ``x``
-    (n, 2) [m] and optionally ``v`` (n, 2) [m/s], ``psi`` (n,) [rad].
+    (n, dim) [m] and optionally ``v`` (n, dim) [m/s], ``psi`` (n,) [rad].
     out_dir: write a run directory there (None: no files). arch, threads:
     the Taichi backend.
     """
@@ -44,7 +44,7 @@ class Simulation:
                  out_dir: str | Path | None = None, *, arch: str = "cpu", threads: int = 0):
         if not isinstance(cfg, Config):
             raise TypeError(f"cfg: must be a taichi_swarm.Config, got {type(cfg).__name__}")
-        given = state_from_arrays(init, cfg.n) if init is not None else None
+        given = state_from_arrays(init, cfg.n, dim=cfg.dim) if init is not None else None
         self._r = Runner(cfg, Path(out_dir) if out_dir is not None else None, arch, threads,
                          progress=False, given_state=given)
         self._result: RunResult | None = None
@@ -113,7 +113,8 @@ class Simulation:
         self._alive()
         cur = self.state()
         new = state_from_arrays({"x": cur.x if x is None else x, "v": cur.v if v is None else v,
-                                 "psi": cur.psi if psi is None else psi}, cur.n, "set_state")
+                                 "psi": cur.psi if psi is None else psi}, cur.n, "set_state",
+                                self._r.cfg.dim)
         self._r.engine.set_state(new.x, new.v, new.psi)
         self._r.last_row = None
 

@@ -121,7 +121,7 @@ def _read_checkpoint(path: Path, cfg: Config, run_dir: Path | None) -> dict[str,
                          f"than {path.parent / 'config.toml'}")
     LoopState.from_json(str(d["loop"]))          # parses, or raises
     n = d["x"].shape[0] if d["x"].ndim == 2 else -1
-    if n < 1 or n > cfg.n or d["x"].shape != (n, 2) or d["v"].shape != (n, 2) \
+    if n < 1 or n > cfg.n or d["x"].shape != (n, cfg.dim) or d["v"].shape != (n, cfg.dim) \
             or d["psi"].shape != (n,) or d["id"].shape != (n,) or d["frozen"].shape != (n,):
         raise ValueError(f"resume: {path} has inconsistent array shapes")
     for name in ("x", "v", "psi"):

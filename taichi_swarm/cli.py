@@ -167,11 +167,14 @@ def _print_summary(res) -> None:
     print(f"run: {res.run_dir}  status: {res.status}  steps: {s.get('steps')}")
     st = s.get("start", {})
     if st:
-        where = (f"init file, extent {st['extent_m'][0]:.4g} x {st['extent_m'][1]:.4g} m"
+        box = ("square" if "height_m" not in st else
+               f"x {st['height_m']:.4g} m box from z = {st['altitude_m']:.4g} m")
+        where = ("init file, extent " + " x ".join(f"{e:.4g}" for e in st["extent_m"]) + " m"
                  if st.get("kind") == "init file" else
-                 f"{st['kind']} scatter over a {st['side_m']:.4g} m square")
-        dens = st.get("density_per_m2")
-        print(f"start: {where}, {dens:.3g} UAVs per m^2, min distance {st['min_dist_m']:.3g} m"
+                 f"{st['kind']} scatter over a {st['side_m']:.4g} m {box}")
+        unit = "m^3" if "density_per_m3" in st else "m^2"
+        dens = st.get("density_per_m3", st.get("density_per_m2"))
+        print(f"start: {where}, {dens:.3g} UAVs per {unit}, min distance {st['min_dist_m']:.3g} m"
               f" (capped at r_1), {st['near_miss']} pairs closer than the safety distance"
               if dens is not None else f"start: {where}")
     fs = s["settling_step"]

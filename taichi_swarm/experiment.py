@@ -96,6 +96,7 @@ def run_facts(run_dir: str | Path) -> dict[str, Any]:
         "layers": L, "r_top_m": r[-1] if r else None, "r_rule": cfg.model.r_rule,
         "collision": cfg.model.collision,
         "side_m": start.get("side_m"), "density_per_m2": start.get("density_per_m2"),
+        **({"dim": 3, "density_per_m3": start.get("density_per_m3")} if cfg.dim == 3 else {}),
         "start_min_dist_m": start.get("min_dist_m"), "start_near_miss": start.get("near_miss"),
         "formation_steps": end_form, "closing_steps_predicted": cfg.closing_steps,
         "settle_layers": ";".join("" if v is None else str(v)

@@ -3,7 +3,10 @@
 Frames are PNGs rendered with Taichi's offscreen GUI (no display, no GPU):
 UAVs coloured by their level-m group, frozen UAVs grey, headings as arrows
 for small swarms, disc obstacles, and the step, phase and time stamped in a
-corner. The view follows the swarm (its bounding box, ignoring the 0.1% most
+corner. A 3-D run is drawn from above (``output.frame_view = "top"``, the higher
+UAVs over the lower) or from the side (``"side"``: x across, z up), coloured by
+group or by altitude (``output.frame_color = "altitude"``, viridis, low to high,
+with the range stamped); obstacles as their outlines in that view. The view follows the swarm (its bounding box, ignoring the 0.1% most
 outlying UAVs for large swarms) and the point size adapts to n. Files are
 ``frames/frame_<step>.png``, each written to a temporary name and renamed.
 
@@ -52,7 +55,9 @@ def scale_bar_length(view_m: float) -> float:
 class FrameWriter:
     """Writes one PNG per call of :meth:`write` into ``run_dir/frames``."""
 
-    def __init__(self, run_dir: Path, size: int, color_level: int, discs: tuple):
+    def __init__(self, run_dir: Path, size: int, color_level: int, discs: tuple,
+                 view: str = "top", color: str = "group", spheres: tuple = (),
+                 floor_z: float | None = None):
         import taichi as ti
 
         self.dir = Path(run_dir) / "frames"
@@ -60,12 +65,17 @@ class FrameWriter:
         self.size = size
         self.color_level = color_level
         self.discs = np.asarray(discs, np.float64).reshape(-1, 3)
+        self.spheres = np.asarray(spheres, np.float64).reshape(-1, 4)
+        self.view, self.color, self.floor_z = view, color, floor_z
         self.gui = ti.GUI("taichi_swarm", res=(size, size), show_gui=False,
                           background_color=0xFFFFFF)
 
     def write(self, sim: "Engine", phase: str, time_s: float) -> Path:
         """Render the current state; returns the PNG's path."""
-        x = sim.fields.swarm.x.to_numpy()[: sim.n].astype(np.float64)
+        x3 = sim.fields.swarm.x.to_numpy()[: sim.n].astype(np.float64)
+        dim = x3.shape[1]
+        axes = [0, 2] if (dim == 3 and self.view == "side") else [0, 1]
+        x = x3[:, axes]
         na = sim.n_active
         act = x[:na]
         if na > 1000:
@@ -80,23 +90,32 @@ class FrameWriter:
         pos = ((x - centre) * scale + 0.5).astype(np.float32)
         level = min(self.color_level, sim.L)
         colors = np.full(sim.n, FROZEN, np.uint32)
-        if level >= 1:
+        z_range = None
+        if self.color == "altitude" and dim == 3:
+            z = x3[:na, 2]
+            z_range = (float(z.min()), float(z.max())) if na else (0.0, 0.0)
+            colors[:na] = altitude_colours(z, *z_range)
+        elif level >= 1:
             anc = sim.topology.ancestor_of_slots(level)
             colors[:na] = PALETTE[group_colour(anc)]
         else:
             colors[:na] = PALETTE[0]
         radius = float(np.clip(0.6 * self.size / np.sqrt(max(sim.n, 1)), 0.6, 6.0))
         gui = self.gui
-        for cx, cy, rad in self.discs:
-            c = ((np.array([cx, cy]) - centre) * scale + 0.5)
-            gui.circle(tuple(c), radius=max(rad * scale * self.size, 1.0), color=0xBBBBBB)
-        gui.circles(pos, radius=radius, color=colors)
-        if sim.n <= HEADINGS_UP_TO:
+        self._obstacles(gui, centre, scale, axes, dim)
+        order = np.argsort(x3[:, 2], kind="stable") if dim == 3 and self.view == "top" \
+            else np.arange(sim.n)                     # from above: the higher UAVs on top
+        gui.circles(pos[order], radius=radius, color=colors[order])
+        if sim.n <= HEADINGS_UP_TO and axes == [0, 1]:
             psi = sim.fields.swarm.psi.to_numpy()[:na].astype(np.float64)
             d = np.stack([np.cos(psi), np.sin(psi)], 1) * (0.4 * r0 * scale)
             gui.arrows(pos[:na], d.astype(np.float32), radius=1, color=0x333333)
-        gui.text(f"step {sim.step_count}   {phase}   t = {time_s:.2f} s   n = {sim.n_active}",
+        view = "" if dim == 2 else f"   {self.view} view"
+        gui.text(f"step {sim.step_count}   {phase}   t = {time_s:.2f} s   n = {sim.n_active}{view}",
                  (0.02, 0.98), font_size=max(12, self.size // 40), color=0x000000)
+        if z_range is not None:
+            gui.text(f"altitude {z_range[0]:.4g} .. {z_range[1]:.4g} m (dark .. bright)",
+                     (0.02, 0.94), font_size=max(12, self.size // 45), color=0x000000)
         bar = scale_bar_length(2.0 * half)                 # scale bar, bottom left
         gui.line((0.04, 0.04), (0.04 + bar * scale, 0.04), radius=2, color=0x000000)
         gui.text(f"{bar:g} m", (0.04, 0.085), font_size=max(12, self.size // 45), color=0x000000)
@@ -105,6 +124,35 @@ class FrameWriter:
         gui.show(str(tmp))
         os.replace(tmp, path)
         return path
+
+    def _obstacles(self, gui, centre: np.ndarray, scale: float, axes: list[int], dim: int) -> None:
+        """Discs (cylinders in 3-D), spheres and the floor, in the frame's view."""
+        def to_px(p):
+            return tuple((np.asarray(p, np.float64) - centre) * scale + 0.5)
+
+        side = axes == [0, 2]
+        for cx, cy, rad in self.discs:
+            if side:                                   # a cylinder seen from the side
+                gui.rect(to_px([cx - rad, centre[1] + 1e9]), to_px([cx + rad, centre[1] - 1e9]),
+                         radius=1, color=0xBBBBBB)
+            else:
+                gui.circle(to_px([cx, cy]), radius=max(rad * scale * self.size, 1.0),
+                           color=0xBBBBBB)
+        for cx, cy, cz, rad in self.spheres:
+            c = [cx, cz] if side else [cx, cy]
+            gui.circle(to_px(c), radius=max(rad * scale * self.size, 1.0), color=0xBBBBBB)
+        if side and self.floor_z is not None:
+            gui.line(to_px([centre[0] - 1e9, self.floor_z]), to_px([centre[0] + 1e9, self.floor_z]),
+                     radius=2, color=0x886644)
+
+
+def altitude_colours(z: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """0xRRGGBB of altitudes z [m] on matplotlib's viridis, lo dark to hi bright."""
+    from matplotlib import colormaps
+
+    t = (np.asarray(z, np.float64) - lo) / (hi - lo) if hi > lo else np.full(len(z), 0.5)
+    rgb = (colormaps["viridis"](np.clip(t, 0.0, 1.0))[:, :3] * 255).round().astype(np.uint32)
+    return (rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2]
 
 
 def list_frames(run_dir: str | Path) -> list[Path]:

@@ -3,7 +3,6 @@ will need and the facts about it that the manifest records."""
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -15,44 +14,75 @@ from .state import InitialState
 
 
 def initial_state(cfg: Config) -> InitialState:
-    """The run's start: the ``init`` file, or a seeded scatter over [0, side]^2.
+    """The run's start: the ``init`` file, or a seeded scatter over [0, side]^2 (in 3-D
+    the box [0, side]^2 x [altitude, altitude + height]).
 
     side = ``cfg.scatter_side`` (the paper's density unless ``side`` or
-    ``density`` is set). Uniform scatter (the paper's): x uniform over the
-    square. With ``init_min_separation = s > 0``: a jittered lattice, the
-    square cut into m x m cells (m = ceil(sqrt(n)), side a), n of them chosen
-    at random, each UAV uniform in the central (a - s) x (a - s) part of its
-    cell, so no two UAVs are closer than s. v = 0, psi uniform on (-pi, pi].
-    Every draw is the counter-based hash of (seed, stream, index).
+    ``density`` is set; in 3-D the same spacing, a cube unless ``height`` is set).
+    Uniform scatter (the paper's): x uniform over the square (box). With
+    ``init_min_separation = s > 0``: a jittered lattice, the square cut into m x m
+    cells (m = ceil(sqrt(n)), side a; in 3-D the box into ``cfg.lattice_points``
+    cells), n of them chosen at random, each UAV uniform in the central part of its
+    cell, a - s wide per axis, so no two UAVs are closer than s. v = 0, psi uniform on
+    (-pi, pi]. Every draw is the counter-based hash of (seed, stream, index).
     """
     if cfg.init:
         from .config import MAX_COORD
 
-        st = load_state(cfg.init, cfg.n, max_abs=MAX_COORD)
-        for k, (cx, cy, rad) in enumerate(cfg.obstacles.discs):
-            inside = np.nonzero(np.hypot(st.x[:, 0] - cx, st.x[:, 1] - cy) < rad)[0]
-            if inside.size:
-                i0 = int(inside[0])
-                raise ConfigError(f"init: UAV {i0} at ({st.x[i0, 0]:.4g}, {st.x[i0, 1]:.4g}) "
-                                  f"starts inside obstacles.discs[{k}] ({inside.size} UAVs do)")
+        st = load_state(cfg.init, cfg.n, max_abs=MAX_COORD, dim=cfg.dim)
+        check_outside_obstacles(cfg, st.x)
         return st
     i = np.arange(cfg.n, dtype=np.int64)
     side = cfg.scatter_side
-    ux = rng.uniform(cfg.seed, rng.STREAM_X, i)
-    uy = rng.uniform(cfg.seed, rng.STREAM_Y, i)
+    u = [rng.uniform(cfg.seed, rng.STREAM_X, i), rng.uniform(cfg.seed, rng.STREAM_Y, i)]
+    ext = [side, side]
+    if cfg.dim == 3:
+        u.append(rng.uniform(cfg.seed, rng.STREAM_Z, i))
+        ext.append(cfg.scatter_height)
     s = cfg.init_min_separation
     if s > 0:
-        m = math.ceil(math.sqrt(cfg.n))
-        a = side / m
-        cells = np.argsort(rng.hash64(cfg.seed, rng.STREAM_CELL, np.arange(m * m)),
+        pts = cfg.lattice_points
+        total = int(np.prod(pts))
+        cells = np.argsort(rng.hash64(cfg.seed, rng.STREAM_CELL, np.arange(total)),
                            kind="stable")[: cfg.n]
-        col, row = cells % m, cells // m
-        x = np.stack([(col + 0.5) * a + (ux - 0.5) * (a - s),
-                      (row + 0.5) * a + (uy - 0.5) * (a - s)], axis=1)
+        idx = [cells % pts[0], (cells // pts[0]) % pts[1]]       # (col, row[, layer])
+        if cfg.dim == 3:
+            idx.append(cells // (pts[0] * pts[1]))
+        cols = []
+        for d in range(cfg.dim):
+            a = ext[d] / pts[d]
+            cols.append((idx[d] + 0.5) * a + (u[d] - 0.5) * (a - s))
+        x = np.stack(cols, axis=1)
+    elif cfg.dim == 2:
+        x = np.stack(u, axis=1) * side
     else:
-        x = np.stack([ux, uy], axis=1) * side
+        x = np.stack(u, axis=1) * np.asarray(ext)
+    if cfg.dim == 3:
+        x[:, 2] += cfg.altitude
     psi = np.pi - 2 * np.pi * rng.uniform(cfg.seed, rng.STREAM_YAW, i)
     return InitialState(x, np.zeros_like(x), psi, 0)
+
+
+def check_outside_obstacles(cfg: Config, x: np.ndarray) -> None:
+    """ConfigError naming the obstacle when a UAV of the start ``x`` (n, dim) lies inside a
+    disc (a vertical cylinder in 3-D), a sphere, or below the floor."""
+    def fail(inside: np.ndarray, what: str) -> None:
+        i0 = int(inside[0])
+        at = ", ".join(f"{c:.4g}" for c in x[i0])
+        raise ConfigError(f"init: UAV {i0} at ({at}) starts inside {what} ({inside.size} UAVs do)")
+
+    for k, (cx, cy, rad) in enumerate(cfg.obstacles.discs):
+        inside = np.nonzero(np.hypot(x[:, 0] - cx, x[:, 1] - cy) < rad)[0]
+        if inside.size:
+            fail(inside, f"obstacles.discs[{k}]")
+    for k, (cx, cy, cz, rad) in enumerate(cfg.obstacles.spheres):
+        inside = np.nonzero(np.linalg.norm(x - np.array([cx, cy, cz]), axis=1) < rad)[0]
+        if inside.size:
+            fail(inside, f"obstacles.spheres[{k}]")
+    if cfg.obstacles.floor:
+        below = np.nonzero(x[:, 2] < cfg.obstacles.floor_z)[0]
+        if below.size:
+            fail(below, f"the floor (below obstacles.floor_z = {cfg.obstacles.floor_z:g} m)")
 
 
 def starting_state(cfg: Config, given: InitialState | None = None) -> InitialState:
@@ -113,18 +143,24 @@ TAICHI_RESERVE_BYTES = 2**30
 
 def start_facts(cfg: Config, row: dict[str, Any], x: np.ndarray, given: bool) -> dict[str, Any]:
     """The initial configuration, from the first logged row (step 0): the kind of start,
-    its side or extent, density, minimum distance and near misses; x (n, 2) [m] the start
-    positions; given: the state came from the API's arrays."""
+    its side or extent, density, minimum distance and near misses; x (n, dim) [m] the start
+    positions; given: the state came from the API's arrays. The density is per m^2 in
+    2-D and per m^3 in 3-D (``density_per_m3``)."""
     facts: dict[str, Any] = {"step": int(row["step"])}
+    unit = "density_per_m2" if cfg.dim == 2 else "density_per_m3"
     if cfg.init or given:
-        w, h = np.ptp(x[:, 0]), np.ptp(x[:, 1])
+        ext = np.ptp(x, axis=0)
+        vol = float(np.prod(ext))
         facts.update(kind="init file" if cfg.init and not given else "arrays",
                      init=cfg.init if not given else "",
-                     extent_m=[float(w), float(h)],
-                     density_per_m2=float(cfg.n / (w * h)) if w * h > 0 else None)
+                     extent_m=[float(e) for e in ext])
+        facts[unit] = float(cfg.n / vol) if vol > 0 else None
     else:
         facts.update(kind="lattice" if cfg.init_min_separation else "uniform",
-                     side_m=cfg.scatter_side, density_per_m2=cfg.scatter_density)
+                     side_m=cfg.scatter_side)
+        if cfg.dim == 3:
+            facts.update(height_m=cfg.scatter_height, altitude_m=cfg.altitude)
+        facts[unit] = cfg.scatter_density
         if cfg.init_min_separation:
             facts["min_separation_m"] = cfg.init_min_separation
     facts["min_dist_m"] = row["min_dist"]          # capped at r_1

@@ -91,8 +91,9 @@ def save_state(path: Path, state: InitialState, **extra: Any) -> None:
     save_npz(path, x=state.x, v=state.v, psi=state.psi, step=np.int64(state.step), **extra)
 
 
-def load_state(path: str | Path, n: int | None = None, max_abs: float = 1e300) -> InitialState:
-    """Read a state file; x is required, v and psi default to 0. A run started from
+def load_state(path: str | Path, n: int | None = None, max_abs: float = 1e300,
+               dim: int = 2) -> InitialState:
+    """Read a state file; x (n, dim) is required, v and psi default to 0. A run started from
     a state file starts at step 0 (the file's own ``step`` is not used).
 
     Raises ValueError with a one-line message on a missing, corrupt or
@@ -108,18 +109,16 @@ def load_state(path: str | Path, n: int | None = None, max_abs: float = 1e300) -
     except Exception as exc:  # zipfile.BadZipFile, ValueError, OSError, ...
         raise ValueError(f"{what}: not a readable .npz state file ({type(exc).__name__})") from None
     if "x" not in data:
-        raise ValueError(f"{what}: no array 'x' (n, 2) in the file")
+        raise ValueError(f"{what}: no array 'x' (n, {dim}) in the file")
     for name in ("x", "v", "psi"):
         if name in data and not (np.issubdtype(data[name].dtype, np.floating)
                                  or np.issubdtype(data[name].dtype, np.integer)):
             raise ValueError(f"{what}: {name} must be an array of real numbers, "
                              f"got dtype {data[name].dtype}")
     x = data["x"].astype(np.float64)
-    if x.ndim != 2 or x.shape[1] != 2:
-        raise ValueError(f"{what}: x must have shape (n, 2), got {x.shape}")
     v = data.get("v", np.zeros_like(x)).astype(np.float64)
-    psi = data.get("psi", np.zeros(x.shape[0])).astype(np.float64)
-    check_state_arrays(x, v, psi, what)
+    psi = data.get("psi", np.zeros(x.shape[0] if x.ndim else 0)).astype(np.float64)
+    check_state_arrays(x, v, psi, what, dim)
     if n is not None and x.shape[0] != n:
         raise ValueError(f"{what}: file has {x.shape[0]} UAVs but n = {n} (set n = {x.shape[0]})")
     for name, arr in (("x", x), ("v", v)):

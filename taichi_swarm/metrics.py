@@ -143,9 +143,10 @@ class MetricsRecorder:
         KM.uav_partials(sw, mp, n, B)
         part = mp.uav.to_numpy()[:nb]
         act = part[:, KM.ACTIVE].sum()
-        vm = part[:, [KM.VX, KM.VY]].sum(0) / max(act, 1.0)
+        vm = part[:, [KM.VX, KM.VY, KM.VZ]].sum(0) / max(act, 1.0)
         mean_yaw = float(np.arctan2(part[:, KM.SIN].sum(), part[:, KM.COS].sum()))
-        KM.uav_deviation_partials(sw, mp, n, B, float(vm[0]), float(vm[1]), mean_yaw)
+        KM.uav_deviation_partials(sw, mp, n, B, float(vm[0]), float(vm[1]), float(vm[2]),
+                                    mean_yaw)
         KM.yaw_hist_reduce(mp, nb)
         part = mp.uav.to_numpy()[:nb]
         row: dict[str, Any] = eng.controller.metric_values()
@@ -230,7 +231,7 @@ def level_centroids(topo: Topology, x_slots: np.ndarray) -> list[np.ndarray]:
     cents = [x_slots]
     for m in range(1, topo.n_layers + 1):
         ptr = topo.uav_ptr(m)
-        csum = np.concatenate([np.zeros((1, 2)), np.cumsum(x_slots, axis=0)])
+        csum = np.concatenate([np.zeros((1, x_slots.shape[1])), np.cumsum(x_slots, axis=0)])
         cents.append((csum[ptr[1:]] - csum[ptr[:-1]]) / np.diff(ptr)[:, None])
     return cents
 

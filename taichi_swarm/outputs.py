@@ -57,7 +57,10 @@ class RunOutputs:
             from .frames import FrameWriter
 
             self.frames = FrameWriter(self.out, o.frame_size, o.frame_color_level,
-                                      self.cfg.obstacles.discs)
+                                      self.cfg.obstacles.discs, view=o.frame_view,
+                                      color=o.frame_color, spheres=self.cfg.obstacles.spheres,
+                                      floor_z=(self.cfg.obstacles.floor_z
+                                               if self.cfg.obstacles.floor else None))
         self.logs["metrics"] = CsvLog(self.out / "metrics.csv", columns)
         if small:
             resuming = trajectory_frames is not None

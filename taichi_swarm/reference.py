@@ -9,7 +9,8 @@ not from the kernels:
 - :class:`NumpyStepper`: the vectorised numpy + ``scipy.spatial.cKDTree``
   step a researcher would write by hand, the benchmark's baseline.
 
-Arrays are in the topology's slot order (hierarchy order); x, v (n, 2) f64.
+Arrays are in the topology's slot order (hierarchy order); x, v (n, D) f64, D = 2 or 3
+(the dimension is the arrays').
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ from .metrics import level_centroids, wrap_angle
 from .topology import Topology
 
 
-def separating_dir(ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
-    """Deterministic antisymmetric unit vector for coincident points (as the kernels)."""
+def separating_dir(ia: np.ndarray, ib: np.ndarray, dim: int = 2) -> np.ndarray:
+    """Deterministic antisymmetric unit vector (dim components) for coincident points
+    (as the kernels)."""
     ia = np.asarray(ia, np.int64)
     ib = np.asarray(ib, np.int64)
     lo = np.minimum(ia, ib).astype(np.uint32)
@@ -31,28 +33,35 @@ def separating_dir(ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
         h ^= h >> np.uint32(15)
         h *= np.uint32(0x2C1B3C6D)
         h ^= h >> np.uint32(12)
+        h2 = h * np.uint32(0x2C1B3C6D)
+        h2 ^= h2 >> np.uint32(15)
     ang = (h >> np.uint32(8)).astype(np.float64) * (2 * np.pi / 16777216.0)
     s = np.where(ia < ib, 1.0, -1.0)
+    if dim == 3:                          # uniform on the sphere
+        z = (h2 >> np.uint32(8)).astype(np.float64) * (2.0 / 16777216.0) - 1.0
+        rho = np.sqrt(np.maximum(1.0 - z * z, 0.0))
+        return np.stack([rho * np.cos(ang), rho * np.sin(ang), z], -1) * s[..., None]
     return np.stack([np.cos(ang), np.sin(ang)], -1) * s[..., None]
 
 
 def _unit(diff: np.ndarray, dist: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
     safe = np.where(dist > 0, dist, 1.0)
-    return np.where((dist > 0)[..., None], diff / safe[..., None], separating_dir(ia, ib))
+    return np.where((dist > 0)[..., None], diff / safe[..., None],
+                    separating_dir(ia, ib, diff.shape[-1]))
 
 
 def layer_forces(topo: Topology, x: np.ndarray, r: list[float], zeta: float,
                  dmin: float) -> np.ndarray:
-    """(n, 2) sum over layers of zeta ln(D/r_m) (X_b - X_a)/D on every UAV, brute force."""
-    n = x.shape[0]
+    """(n, D) sum over layers of zeta ln(D/r_m) (X_b - X_a)/D on every UAV, brute force."""
+    n, dim = x.shape
     cents = level_centroids(topo, x)
-    F = np.zeros((n, 2))
+    F = np.zeros((n, dim))
     for m in range(1, topo.n_layers + 1):
         anc = topo.ancestor_of_slots(m - 1)         # level-(m-1) node of each UAV
         par = topo.parent(m)                         # level-m parent of each level-(m-1) node
         Xc = cents[m - 1]
         k = Xc.shape[0]
-        node_f = np.zeros((k, 2))
+        node_f = np.zeros((k, dim))
         for a in range(k):
             for b in range(k):
                 if a == b or par[a] != par[b]:
@@ -83,13 +92,16 @@ def collision_energy(d: np.ndarray, eta: float, r0: float, dmin: float,
 
 def obstacle_repulsion(topo: Topology, x: np.ndarray, eta: float, r0: float, dmin: float,
                        discs: np.ndarray | None = None,
-                       sub: np.ndarray | None = None, law: str = "paper") -> np.ndarray:
-    """(n, 2) collision avoidance of all non-sibling UAVs within r0 and of the discs
-    (``law``: see :func:`collision_magnitude`)."""
-    n = x.shape[0]
+                       sub: np.ndarray | None = None, law: str = "paper",
+                       spheres: np.ndarray | None = None,
+                       floor_z: float | None = None) -> np.ndarray:
+    """(n, D) collision avoidance of all non-sibling UAVs within r0 and of the static
+    obstacles (``law``: see :func:`collision_magnitude`): discs [x, y, R] (in 3-D vertical
+    cylinders), spheres [x, y, z, R] and the floor plane z = floor_z (3-D)."""
+    n, dim = x.shape
     if sub is None:
         sub = topo.ancestor_of_slots(1) if topo.n_layers else np.zeros(n, np.int64)
-    F = np.zeros((n, 2))
+    F = np.zeros((n, dim))
     for i in range(n):
         for j in range(n):
             if i == j or (sub[i] >= 0 and sub[i] == sub[j]):
@@ -99,14 +111,28 @@ def obstacle_repulsion(topo: Topology, x: np.ndarray, eta: float, r0: float, dmi
             if d < r0:
                 u = _unit(diff[None], np.array([d]), np.array([i]), np.array([j]))[0]
                 F[i] -= collision_magnitude(np.float64(d), eta, r0, dmin, law) * u
+    axis_pts = []                                    # (centre, radius, horizontal only?)
     if discs is not None:
-        for cx, cy, R in np.asarray(discs, np.float64).reshape(-1, 3):
-            diff = x - np.array([cx, cy])
-            dc = np.linalg.norm(diff, axis=1)
-            surf = dc - R
-            u = np.where((dc > 0)[:, None], diff / np.where(dc > 0, dc, 1)[:, None], [1.0, 0.0])
-            hit = surf < r0
-            F[hit] += collision_magnitude(surf[hit], eta, r0, dmin, law)[:, None] * u[hit]
+        axis_pts += [(np.array([cx, cy] + [0.0] * (dim - 2)), R, True)
+                     for cx, cy, R in np.asarray(discs, np.float64).reshape(-1, 3)]
+    if spheres is not None:
+        axis_pts += [(np.array([cx, cy, cz]), R, False)
+                     for cx, cy, cz, R in np.asarray(spheres, np.float64).reshape(-1, 4)]
+    away = np.zeros(dim)
+    away[0] = 1.0
+    for c, R, flat in axis_pts:
+        diff = x - c
+        if flat and dim == 3:
+            diff[:, 2] = 0.0
+        dc = np.linalg.norm(diff, axis=1)
+        surf = dc - R
+        u = np.where((dc > 0)[:, None], diff / np.where(dc > 0, dc, 1)[:, None], away)
+        hit = surf < r0
+        F[hit] += collision_magnitude(surf[hit], eta, r0, dmin, law)[:, None] * u[hit]
+    if floor_z is not None:
+        surf = x[:, 2] - floor_z
+        hit = surf < r0
+        F[hit, 2] += collision_magnitude(surf[hit], eta, r0, dmin, law)
     return F
 
 
@@ -205,7 +231,7 @@ class NumpyStepper:
         from scipy.spatial import cKDTree
 
         F = np.zeros_like(x)
-        csum = np.concatenate([np.zeros((1, 2)), np.cumsum(x, axis=0)])
+        csum = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
         node_F = None
         for m in range(self.L, 0, -1):          # top-down accumulation of node forces
             ptr = self.uav_ptr[m - 1]

@@ -20,6 +20,7 @@ STREAM_Y = 2
 STREAM_YAW = 3
 STREAM_FAULT = 4
 STREAM_CELL = 5
+STREAM_Z = 6
 
 
 def _mix(z: np.ndarray) -> np.ndarray:

@@ -54,7 +54,7 @@ class Engine:
         if be is None:
             raise RuntimeError("engine: initialise the backend first (backend.init_backend)")
         self._pool = be.pool
-        self.fields = self._pool.acquire(n)
+        self.fields = self._pool.acquire(n, cfg.dim)
         keep = None if keep_subgroups is None else np.asarray(keep_subgroups)[active]
         self.controller = make_controller(cfg, self.fields, state.x[active], topology=topology,
                                           keep_subgroups=keep)
@@ -96,16 +96,25 @@ class Engine:
 
     def _upload_slots(self) -> None:
         """Each slot's group (-1 for a frozen UAV, which integrate leaves in place) and
-        the static discs."""
+        the static obstacles (kernels.fields.ObstacleFields)."""
         sub = np.zeros(self.fields.cap, np.int32)
         sub[: self.n_active] = self.controller.group_of_slots()
         sub[self.n_active: self.n] = -1
         self.fields.swarm.sub.from_numpy(sub)
         od = self.fields.obstacles
-        discs = np.zeros(od.disc.shape + (3,), np.float64)
-        d = np.asarray(self.cfg.obstacles.discs, np.float64).reshape(-1, 3)
-        discs[: d.shape[0]] = d
-        od.disc.from_numpy(discs.astype(self._np_float))
+        ob = self.cfg.obstacles
+        d = np.asarray(ob.discs, np.float64).reshape(-1, 3)
+        if self.cfg.dim == 2:
+            rows = np.zeros(od.disc.shape + (3,), np.float64)
+            rows[: d.shape[0]] = d
+        else:                          # (x, y, z, radius, kind): cylinders, then spheres
+            rows = np.zeros(od.disc.shape + (5,), np.float64)
+            rows[: d.shape[0], [0, 1, 3]] = d
+            rows[: d.shape[0], 4] = 1.0
+            sp = np.asarray(ob.spheres, np.float64).reshape(-1, 4)
+            rows[d.shape[0]: d.shape[0] + sp.shape[0], :4] = sp
+        od.disc.from_numpy(rows.astype(self._np_float))
+        od.floor.from_numpy(np.array([1.0 if ob.floor else 0.0, ob.floor_z], self._np_float))
 
     def set_state(self, x: np.ndarray, v: np.ndarray, psi: np.ndarray) -> None:
         """Upload a state given by row (ascending UAV id); yaws outside (-pi, pi] are
@@ -116,8 +125,9 @@ class Engine:
         outside = (psi > np.pi) | (psi <= -np.pi)
         if np.any(outside):
             psi = np.where(outside, wrap_angle(psi), psi)
-        for fld, arr, shape in ((self.fields.swarm.x, x, (cap, 2)),
-                                (self.fields.swarm.v, v, (cap, 2)),
+        dim = self.cfg.dim
+        for fld, arr, shape in ((self.fields.swarm.x, x, (cap, dim)),
+                                (self.fields.swarm.v, v, (cap, dim)),
                                 (self.fields.swarm.psi, psi, (cap,))):
             buf = np.zeros(shape, ft)
             buf[:n] = np.asarray(arr, np.float64)[order]
@@ -205,5 +215,5 @@ class Engine:
         return sub
 
     def slot_positions(self) -> np.ndarray:
-        """(n_active, 2) float64 positions of the active UAVs in slot order [m]."""
+        """(n_active, dim) float64 positions of the active UAVs in slot order [m]."""
         return self.fields.swarm.x.to_numpy()[: self.n_active].astype(np.float64)

@@ -16,7 +16,7 @@ import numpy as np
 
 @dataclass
 class SwarmState:
-    """x, v: (n, 2) float64 [m, m/s]; psi: (n,) float64 [rad]; step: the step count;
+    """x, v: (n, dim) float64 [m, m/s] (dim 2 or 3); psi: (n,) float64 [rad]; step: the step count;
     ids: (n,) int64 UAV ids of the rows (None: 0..n-1); frozen: (n,) bool (None: none)."""
 
     x: np.ndarray
@@ -35,11 +35,14 @@ class SwarmState:
 InitialState = SwarmState
 
 
-def check_state_arrays(x: np.ndarray, v: np.ndarray, psi: np.ndarray, what: str) -> None:
-    """Raise ValueError (one line) unless shapes match and values are finite."""
+def check_state_arrays(x: np.ndarray, v: np.ndarray, psi: np.ndarray, what: str,
+                       dim: int = 2) -> None:
+    """Raise ValueError (one line) unless shapes match ((n, dim) positions) and values are
+    finite."""
     n = x.shape[0] if x.ndim == 2 else -1
-    if x.ndim != 2 or x.shape[1] != 2 or n < 1:
-        raise ValueError(f"{what}: x must have shape (n, 2), got {x.shape}")
+    if x.ndim != 2 or x.shape[1] != dim or n < 1:
+        hint = f" (the run has dim = {dim})" if x.ndim == 2 and x.shape[1] in (2, 3) else ""
+        raise ValueError(f"{what}: x must have shape (n, {dim}), got {x.shape}{hint}")
     if v.shape != x.shape:
         raise ValueError(f"{what}: v must have shape {x.shape}, got {v.shape}")
     if psi.shape != (n,):
@@ -49,13 +52,14 @@ def check_state_arrays(x: np.ndarray, v: np.ndarray, psi: np.ndarray, what: str)
             raise ValueError(f"{what}: {name} has non-finite values")
 
 
-def state_from_arrays(data: "SwarmState | dict", n: int, what: str = "init") -> SwarmState:
-    """A SwarmState from a SwarmState or a dict of arrays (x required; v, psi default 0),
-    checked: real numbers, shapes, finite, n rows."""
+def state_from_arrays(data: "SwarmState | dict", n: int, what: str = "init",
+                      dim: int = 2) -> SwarmState:
+    """A SwarmState from a SwarmState or a dict of arrays (x (n, dim) required; v, psi
+    default 0), checked: real numbers, shapes, finite, n rows."""
     if isinstance(data, SwarmState):
         data = {"x": data.x, "v": data.v, "psi": data.psi}
     if not isinstance(data, dict) or "x" not in data:
-        raise ValueError(f"{what}: must be a SwarmState or a dict with an array 'x' (n, 2)")
+        raise ValueError(f"{what}: must be a SwarmState or a dict with an array 'x' (n, {dim})")
     arrays = {}
     for name in ("x", "v", "psi"):
         if name in data and data[name] is not None:
@@ -67,7 +71,7 @@ def state_from_arrays(data: "SwarmState | dict", n: int, what: str = "init") -> 
     x = arrays["x"]
     v = arrays.get("v", np.zeros_like(x))
     psi = arrays.get("psi", np.zeros(x.shape[0] if x.ndim else 0))
-    check_state_arrays(x, v, psi, what)
+    check_state_arrays(x, v, psi, what, dim)
     if x.shape[0] != n:
         raise ValueError(f"{what}: {x.shape[0]} UAVs but n = {n}")
     return SwarmState(x, v, psi, 0)

@@ -2,7 +2,7 @@
 
 Level 0 nodes are the UAVs. Each level-m node groups ``g = N0 + 1`` (up to
 ``2g - 1``) level-(m-1) nodes that are close together: the nodes of a level
-are sorted along a Hilbert curve through their centroids and cut into runs,
+are sorted along a Hilbert curve (2-D or 3-D) through their centroids and cut into runs,
 then each pair of neighbouring runs is re-split if that makes both tighter.
 Levels are built until one node holds the whole swarm.
 
@@ -139,11 +139,53 @@ def _hilbert_table(k: int) -> tuple[np.ndarray, np.ndarray]:
     return dtab, stab
 
 
+HILBERT_BITS_3D = 21     # 3 x 21 bits of the 3-D curve fit in an int64
+
+
+def hilbert_keys_3d(p: np.ndarray, bits: int = HILBERT_BITS_3D) -> np.ndarray:
+    """Hilbert-curve index of points (k, 3) f64 in their bounding cube, (k,) int64.
+
+    Skilling's transform (J. Skilling, "Programming the Hilbert curve", AIP Conf. Proc.
+    707, 2004): the quantised coordinates are turned into the curve's transposed index
+    one bit level at a time, for all points at once, then their bits are interleaved."""
+    lo = p.min(axis=0)
+    span = float(np.max(p.max(axis=0) - lo))
+    if span <= 0:
+        return np.zeros(p.shape[0], dtype=np.int64)
+    side = 1 << bits
+    X = list(np.floor((p - lo) / span * (side - 1)).astype(np.int64).T)
+    q = 1 << (bits - 1)
+    while q > 1:                       # undo the excess work of the Gray code
+        mask = q - 1
+        for i in range(3):
+            hit = (X[i] & q) != 0
+            t = np.where(hit, 0, (X[0] ^ X[i]) & mask)
+            X[0] = np.where(hit, X[0] ^ mask, X[0] ^ t)
+            if i:
+                X[i] = X[i] ^ t
+        q >>= 1
+    for i in range(1, 3):              # Gray encode
+        X[i] = X[i] ^ X[i - 1]
+    t = np.zeros_like(X[0])
+    q = 1 << (bits - 1)
+    while q > 1:
+        t = np.where((X[2] & q) != 0, t ^ (q - 1), t)
+        q >>= 1
+    d = np.zeros(p.shape[0], dtype=np.int64)
+    for b in range(bits - 1, -1, -1):  # interleave: the top bit of every axis first
+        for i in range(3):
+            d = (d << 1) | (((X[i] ^ t) >> b) & 1)
+    return d
+
+
 def hilbert_keys(p: np.ndarray, bits: int = HILBERT_BITS) -> np.ndarray:
-    """Hilbert-curve index of points (k, 2) f64 in their bounding square, (k,) int64.
+    """Hilbert-curve index of points (k, 2) f64 in their bounding square, (k,) int64
+    (points (k, 3): :func:`hilbert_keys_3d`).
 
     The points are quantised to a 2^bits grid over the square; the curve is walked
     HILBERT_CHUNK levels per step through :func:`_hilbert_table`."""
+    if p.shape[1] == 3:
+        return hilbert_keys_3d(p)
     lo = p.min(axis=0)
     span = float(np.max(p.max(axis=0) - lo))
     side = 1 << bits
@@ -232,15 +274,22 @@ def _refine_runs(pos: np.ndarray, w: np.ndarray, seq: np.ndarray, first: np.ndar
     for c0 in range(0, first.shape[0], REFINE_CHUNK):
         idx = first[c0:c0 + REFINE_CHUNK, None] + np.arange(tot)[None, :]  # (R, tot) in seq
         members = seq[idx]
-        P = pos[members]                                            # (R, tot, 2)
+        P = pos[members]                                            # (R, tot, D)
         P = P - P[:, :1, :]
         W = w[members]
-        A = np.stack([W, W * P[..., 0], W * P[..., 1], W * (P[..., 0] ** 2 + P[..., 1] ** 2)],
-                     axis=1)                                        # (R, 4, tot)
+        D = P.shape[2]
+        sq = P[..., 0] ** 2 + P[..., 1] ** 2
+        for d in range(2, D):
+            sq = sq + P[..., d] ** 2
+        A = np.stack([W] + [W * P[..., d] for d in range(D)] + [W * sq],
+                     axis=1)                                        # (R, D + 2, tot)
 
         def cost(m: np.ndarray) -> np.ndarray:
-            sw, sx, sy, sq = np.moveaxis(A @ m.T, 1, 0)             # each (R, S)
-            return sq - (sx * sx + sy * sy) / sw
+            sums = np.moveaxis(A @ m.T, 1, 0)                       # each (R, S)
+            s2 = sums[1] * sums[1] + sums[2] * sums[2]
+            for d in range(3, D + 1):
+                s2 = s2 + sums[d] * sums[d]
+            return sums[D + 1] - s2 / sums[0]
 
         costs = cost(masks) + cost(comp)                            # (R, S)
         best = np.argmin(costs, axis=1)
@@ -277,7 +326,8 @@ def _group_keeping(x: np.ndarray, keep: np.ndarray, g: int,
     kept = np.unique(lab[lab >= 0])
     if free.size == 1 and kept.size:
         cnt = np.bincount(lab[lab >= 0])
-        cx = np.stack([np.bincount(lab[lab >= 0], weights=x[lab >= 0, d]) for d in range(2)], 1)
+        cx = np.stack([np.bincount(lab[lab >= 0], weights=x[lab >= 0, d])
+                       for d in range(x.shape[1])], 1)
         cent = cx[kept] / cnt[kept][:, None]
         nearest = kept[np.argmin(np.linalg.norm(cent - x[free[0]], axis=1))]
         lab[lab == nearest] = -1
@@ -294,7 +344,7 @@ def _group_keeping(x: np.ndarray, keep: np.ndarray, g: int,
 
 def build_topology(x: np.ndarray, N0: int, refine: bool = True,
                    keep_subgroups: np.ndarray | None = None) -> Topology:
-    """Group UAVs at positions ``x`` (n, 2) [m] into the multi-layer graph.
+    """Group UAVs at positions ``x`` (n, 2) or (n, 3) [m] into the multi-layer graph.
 
     keep_subgroups: optional (n,) int labels of level-1 subgroups to keep as
     they are (-1 for UAVs to regroup): the repair after a fault, where only
@@ -320,7 +370,7 @@ def build_topology(x: np.ndarray, N0: int, refine: bool = True,
         q = int(parent.max()) + 1
         new_w = np.bincount(parent, weights=weight, minlength=q)
         new_pos = np.stack([np.bincount(parent, weights=weight * pos[:, d], minlength=q)
-                            for d in range(2)], axis=1) / new_w[:, None]
+                            for d in range(pos.shape[1])], axis=1) / new_w[:, None]
         pos, weight, k = new_pos, new_w, q
 
     # relabel top-down so that children of a node are contiguous
@@ -345,6 +395,7 @@ def subgroup_tightness(x: np.ndarray, groups: np.ndarray) -> float:
     x = np.asarray(x, dtype=np.float64)
     q = int(groups.max()) + 1
     cnt = np.bincount(groups, minlength=q)
-    c = np.stack([np.bincount(groups, weights=x[:, d], minlength=q) for d in range(2)], 1)
+    c = np.stack([np.bincount(groups, weights=x[:, d], minlength=q) for d in range(x.shape[1])],
+                 1)
     c /= cnt[:, None]
     return float(np.linalg.norm(x - c[groups], axis=1).mean())

@@ -69,16 +69,17 @@ class TrajectoryWriter:
         n = state.n
         fr = hoomd.Frame()
         fr.configuration.step = int(state.step)
-        fr.configuration.dimensions = 2
+        dim = state.x.shape[1]
+        fr.configuration.dimensions = dim
         reach = float(np.abs(state.x).max()) if n else 1.0
         side = 2.0 * reach + 2.0
-        fr.configuration.box = [side, side, 0.0, 0.0, 0.0, 0.0]
+        fr.configuration.box = [side, side, side if dim == 3 else 0.0, 0.0, 0.0, 0.0]
         fr.particles.N = n
         fr.particles.types = ["uav", "frozen"]
         pos = np.zeros((n, 3), np.float32)
-        pos[:, :2] = state.x
+        pos[:, :dim] = state.x
         vel = np.zeros((n, 3), np.float32)
-        vel[:, :2] = state.v
+        vel[:, :dim] = state.v
         half = 0.5 * np.asarray(state.psi, np.float64)
         quat = np.zeros((n, 4), np.float32)
         quat[:, 0] = np.cos(half)
@@ -105,7 +106,8 @@ def read_trajectory(run_dir: str | Path) -> dict[str, Any]:
     """A run's ``trajectory.gsd`` as arrays, one entry per frame.
 
     Returns ``step`` (F,) int64 and lists (one array per frame, since N may
-    change after faults) ``x`` (N, 2) float32 [m], ``v`` (N, 2) [m/s],
+    change after faults) ``x`` (N, D) float32 [m], ``v`` (N, D) [m/s] (D = the file's
+    dimensions, 2 or 3),
     ``psi`` (N,) [rad], ``uav_id`` (N,), ``subgroup`` (N,), ``frozen`` (N,) bool.
     """
     hoomd = _gsd()
@@ -118,8 +120,9 @@ def read_trajectory(run_dir: str | Path) -> dict[str, Any]:
     with hoomd.open(path, mode="r") as f:
         for fr in f:
             steps.append(int(fr.configuration.step))
-            out["x"].append(fr.particles.position[:, :2].copy())
-            out["v"].append(fr.particles.velocity[:, :2].copy())
+            dim = int(fr.configuration.dimensions)
+            out["x"].append(fr.particles.position[:, :dim].copy())
+            out["v"].append(fr.particles.velocity[:, :dim].copy())
             q = fr.particles.orientation
             out["psi"].append(2.0 * np.arctan2(q[:, 3].astype(np.float64), q[:, 0]))
             out["uav_id"].append(np.asarray(fr.log["particles/uav_id"]))

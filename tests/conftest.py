@@ -74,8 +74,8 @@ def precise_backend(precision):
     return init_backend("cpu", precision=precision)
 
 
-def scatter(n: int, side: float, seed: int) -> np.ndarray:
-    return np.random.default_rng(seed).uniform(0.0, side, (n, 2))
+def scatter(n: int, side: float, seed: int, dim: int = 2) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(0.0, side, (n, dim))
 
 
 def small_config(**over) -> Config:
@@ -96,9 +96,11 @@ def make_sim(x, N0=2, v=None, psi=None, **over):
     """An engine over positions x (rows in UAV-id order), at rest and heading 0 unless given."""
     from taichi_swarm.simulation import Engine, InitialState
 
-    n = x.shape[0]
+    n, dim = np.shape(x)
+    if dim == 3:
+        over.setdefault("dim", 3)
     cfg = small_config(n=n, N0=N0, **over)
-    st = InitialState(np.asarray(x, float), np.zeros((n, 2)) if v is None else v,
+    st = InitialState(np.asarray(x, float), np.zeros((n, dim)) if v is None else v,
                       np.zeros(n) if psi is None else psi)
     return Engine(cfg, st)
 

@@ -17,7 +17,7 @@ from .sections import *  # noqa: F401,F403
 from .sections import (CLOSING_FACTOR, COLLISION_LAWS, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_GAIN, MAX_N0,
                        MAX_STEPS, PAPER_N, PAPER_SIDE, R_RULES, ConfigError, ConsensusConfig,
                        FaultConfig, FormationConfig, MigrationConfig, ModelConfig, ObstacleConfig,
-                       OutputConfig, SCHEDULES, expected_layers, overlapping_layers, polygon_circumradius,
+                       OutputConfig, SCHEDULES, expected_layers, group_circumradius, overlapping_layers, polygon_circumradius,
                        precision_warnings)
 from .toml import (RENAMED, apply_overrides, config_fields, config_from_dict, config_to_toml,
                    load_config, parse_value, same_config, set_value)
@@ -27,6 +27,6 @@ __all__ = ["Config", "ConfigError", "ConsensusConfig", "FaultConfig", "FlockingC
            "RealismConfig",
            "apply_overrides", "config_fields", "config_from_dict", "config_to_toml",
            "expected_layers", "load_config", "overlapping_layers", "parse_value",
-           "polygon_circumradius", "precision_warnings", "same_config", "set_value",
+           "group_circumradius", "polygon_circumradius", "precision_warnings", "same_config", "set_value",
            "CLOSING_FACTOR", "COLLISION_LAWS", "CONTROLLERS", "MAX_COORD", "MAX_DISCS", "MAX_GAIN", "MAX_N0",
            "MAX_STEPS", "PAPER_N", "PAPER_SIDE", "R_RULES", "SCHEDULES"]

@@ -38,7 +38,7 @@ class FlockingConfig:
     d_beta_ratio: float = 0.6
     """obstacle distance d' = d_beta_ratio * d; its range is 1.2 d'"""
     reference: tuple[float, ...] = ()
-    """(x, y) of the reference point [m]; () = the centroid of the start. It is
+    """(x, y), or (x, y, z) with dim = 3, of the reference point [m]; () = the centroid of the start. It is
     at rest until migration, then moves at migration.speed along the circular
     mean yaw of the swarm at the migration's start"""
 
@@ -56,7 +56,7 @@ class FlockingConfig:
         for k in ("h_alpha", "h_beta"):
             _check(0 < getattr(self, k) < 1, f"flocking.{k}", "in (0, 1)", getattr(self, k))
         _check(self.d_beta_ratio > 0, "flocking.d_beta_ratio", "> 0", self.d_beta_ratio)
-        _check(len(self.reference) in (0, 2), "flocking.reference", "[] or [x, y] in m",
+        _check(len(self.reference) in (0, 2, 3), "flocking.reference", "[], [x, y] or [x, y, z] in m",
                list(self.reference))
         _check(all(abs(c) <= MAX_COORD for c in self.reference), "flocking.reference",
                f"coordinates within +-{MAX_COORD:g} m", list(self.reference))

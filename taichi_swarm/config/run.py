@@ -31,11 +31,19 @@ class Config:
     N0: int = 2
     """neighbours per UAV in its subgroup (group size g = N0 + 1)"""
     seed: int = 0
+    dim: int = 2
+    """2 (the plane, the paper's) or 3 (space: positions and velocities in R^3)"""
     side: float = 0.0
-    """side of the initial scatter square [m]; 0 = from ``density``"""
+    """side of the initial scatter square [m] (with dim = 3: the box's horizontal side);
+    0 = from ``density``"""
     density: float = 0.0
-    """UAVs per m^2 of the scatter square when ``side`` is 0; 0 = the paper's
-    27 UAVs over 25 m x 25 m (0.0432 per m^2), so any n keeps the paper's density"""
+    """UAVs per m^2 of the scatter square (with dim = 3: per m^3 of the box) when
+    ``side`` is 0; 0 = the paper's 27 UAVs over 25 m x 25 m (0.0432 per m^2), so any n
+    keeps the paper's density; in 3-D its spacing, 0.0432^1.5 = 0.00898 per m^3"""
+    height: float = 0.0
+    """dim = 3: the scatter box's height [m]; 0 = a cube (height = side)"""
+    altitude: float = 10.0
+    """dim = 3: the scatter box's floor [m]: it spans z in [altitude, altitude + height]"""
     init_min_separation: float = 0.0
     """> 0: scatter on a jittered lattice whose points are at least this far apart
     [m] (a launch pad); 0 = the paper's uniform scatter"""
@@ -74,7 +82,7 @@ class Config:
         check_files: also require the ``init`` file to exist (``resume`` does not:
         its state comes from the checkpoint).
         """
-        for name, tp in (("n", int), ("N0", int), ("seed", int), ("init", str),
+        for name, tp in (("n", int), ("N0", int), ("seed", int), ("dim", int), ("init", str),
                          ("precision", str), ("controller", str)):
             val = getattr(self, name)
             _check(isinstance(val, tp) and not isinstance(val, bool), name,
@@ -91,6 +99,28 @@ class Config:
         _check(1 <= self.n <= 100_000_000, "n", "an integer in [1, 1e8]", self.n)
         _check(1 <= self.N0 <= MAX_N0, "N0", f"an integer in [1, {MAX_N0}]", self.N0)
         _check(0 <= self.seed < 2**63, "seed", "an integer in [0, 2^63)", self.seed)
+        _check(self.dim in (2, 3), "dim", "2 or 3", self.dim)
+        _check(0 <= self.height <= MAX_COORD, "height", f"in [0, {MAX_COORD:g}] m (0 = a cube)",
+               self.height)
+        _check(math.isfinite(self.altitude) and abs(self.altitude) <= MAX_COORD, "altitude",
+               f"a number within +-{MAX_COORD:g} m", self.altitude)
+        ref = self.flocking.reference
+        _check(len(ref) in (0, self.dim), "flocking.reference",
+               "[] or " + ("[x, y]" if self.dim == 2 else "[x, y, z]") + f" in m with dim = {self.dim}",
+               list(ref))
+        if self.dim == 2:
+            for name, val, off in (("height", self.height, 0.0), ("altitude", self.altitude, 10.0),
+                                   ("obstacles.floor", self.obstacles.floor, False)):
+                _check(val == off, name, f"{off!r} with dim = 2 (it is a 3-D setting)", val)
+            for name, val, off in (("output.frame_color", self.output.frame_color, "group"),
+                                   ("output.frame_view", self.output.frame_view, "top")):
+                _check(val == off, name, f"{off!r} with dim = 2 (it is a 3-D setting)", val)
+            _check(not self.obstacles.spheres, "obstacles.spheres",
+                   "empty with dim = 2 (use obstacles.discs)", list(self.obstacles.spheres))
+        else:
+            _check(not self.realism.active, "realism",
+                   "off with dim = 3 (sensing, broadcast and wind conditions are 2-D only)",
+                   "a condition that is on")
         _check(0 <= self.side <= MAX_COORD, "side", f"in [0, {MAX_COORD:g}] m (0 = from density)",
                self.side)
         _check(self.density >= 0 and math.isfinite(self.density), "density",
@@ -105,9 +135,10 @@ class Config:
         if self.init_min_separation > 0:
             _check(not self.init, "init_min_separation",
                    "0 when the start comes from an init file", self.init_min_separation)
-            cell = self.scatter_side / math.ceil(math.sqrt(self.n))
+            cell = self.lattice_spacing
+            root = "sqrt(n)" if self.dim == 2 else "the lattice's points per axis"
             _check(self.init_min_separation <= cell, "init_min_separation",
-                   f"<= the lattice spacing side / ceil(sqrt(n)) = {cell:.4g} m at this density",
+                   f"<= the lattice spacing side / {root} = {cell:.4g} m at this density",
                    self.init_min_separation)
         _check(self.precision in ("f32", "f64"), "precision", "'f32' or 'f64'", self.precision)
         _check(self.controller in CONTROLLERS, "controller",
@@ -140,8 +171,8 @@ class Config:
         _check(deepest <= MAX_DELAY_STEPS, "realism.delay_per_level",
                f"such that the top relayed centroid is at most {MAX_DELAY_STEPS} steps old "
                f"({deepest} with {expected_layers(self.n, self.N0)} layers)", rz.delay_per_level)
-        _check(len(self.obstacles.discs) <= MAX_DISCS, "obstacles.discs",
-               f"at most {MAX_DISCS} discs", len(self.obstacles.discs))
+        _check(self.obstacles.count <= MAX_DISCS, "obstacles",
+               f"at most {MAX_DISCS} discs and spheres together", self.obstacles.count)
         if self.output.safety_distance:
             _check(self.output.safety_distance <= self.model.r0, "output.safety_distance",
                    f"<= r[0] = {self.model.r0} (the grid's reach)", self.output.safety_distance)
@@ -182,17 +213,54 @@ class Config:
 
     @property
     def scatter_side(self) -> float:
-        """Side of the initial scatter square [m]: ``side``, else sqrt(n / density)."""
+        """Side of the initial scatter square [m] (3-D: the box's horizontal side):
+        ``side``, else from the density (sqrt(n / density); in 3-D the cube's
+        (n / density)^(1/3), or sqrt(n / (density height)) for a set height)."""
         if self.side > 0:
             return self.side
+        if self.dim == 3:
+            if self.height > 0:
+                return math.sqrt(self.n / (self.scatter_density * self.height))
+            return (self.n / self.scatter_density) ** (1.0 / 3.0)
         return math.sqrt(self.n / self.scatter_density)
 
     @property
+    def scatter_height(self) -> float:
+        """dim = 3: the scatter box's height [m] (``height``, else the side: a cube)."""
+        return self.height if self.height > 0 else self.scatter_side
+
+    @property
     def scatter_density(self) -> float:
-        """UAVs per m^2 of the initial scatter."""
+        """UAVs per m^2 of the initial scatter (3-D: per m^3)."""
+        paper = PAPER_N / PAPER_SIDE ** 2
+        if self.dim == 3:
+            if self.side > 0:
+                return self.n / (self.side ** 2 * (self.height if self.height > 0 else self.side))
+            return self.density if self.density > 0 else paper ** 1.5
         if self.side > 0:
             return self.n / self.side ** 2
-        return self.density if self.density > 0 else PAPER_N / PAPER_SIDE ** 2
+        return self.density if self.density > 0 else paper
+
+    @property
+    def lattice_points(self) -> tuple[int, ...]:
+        """Points per axis of the launch-pad lattice (``init_min_separation``): ceil(sqrt(n))
+        per side in 2-D; in 3-D as many layers as the box's shape asks, at least n points."""
+        if self.dim == 2:
+            k = math.ceil(math.sqrt(self.n))
+            return (k, k)
+        ratio = self.scatter_height / self.scatter_side
+        nz = max(1, round((self.n * ratio ** 2) ** (1.0 / 3.0)))
+        k = math.ceil(math.sqrt(self.n / nz))
+        while k * k * nz < self.n:
+            k += 1
+        return (k, k, nz)
+
+    @property
+    def lattice_spacing(self) -> float:
+        """The launch-pad lattice's smallest spacing [m]."""
+        pts = self.lattice_points
+        ext = [self.scatter_side] * 2 + ([self.scatter_height] if self.dim == 3 else [])
+        return min(e / p for e, p in zip(ext, pts))
 
     @property
     def group_size(self) -> int:
@@ -207,7 +275,7 @@ class Config:
     def layer_distances(self, n_layers: int | None = None) -> list[float]:
         """r_m [m] for m = 1..L (L of this n unless given), by ``model.r_rule``."""
         L = self.n_layers if n_layers is None else n_layers
-        return self.model.layer_distances(L, self.group_size)
+        return self.model.layer_distances(L, self.group_size, self.dim)
 
     @property
     def closing_steps(self) -> int:
@@ -248,7 +316,7 @@ class Config:
         if self.controller != "multilayer":
             return out
         r = self.layer_distances()
-        bad = overlapping_layers(r, self.group_size)
+        bad = overlapping_layers(r, self.group_size, self.dim)
         if bad:
             which = ", ".join(f"r_{m} = {rm:.4g} m < {b:.4g} m" for m, rm, b in bad[:4])
             more = f" (and {len(bad) - 4} more)" if len(bad) > 4 else ""
@@ -263,12 +331,13 @@ class Config:
         if not self.init and self.precision == "f32":
             out += precision_warnings(self.scatter_side, self.model.r0)
         if not self.init and not self.init_min_separation and self.n > 1:
-            rho = self.scatter_density
-            nn = 0.5 / math.sqrt(rho)            # mean nearest-neighbour distance, Poisson
+            rho = self.scatter_density               # mean nearest-neighbour distance, Poisson
+            nn = 0.5 / math.sqrt(rho) if self.dim == 2 else 0.554 * rho ** (-1.0 / 3.0)
             if nn < 0.1 * self.model.r0:
                 m = self.model
                 acc = m.eta * m.r0 / max(nn, m.d_clamp)
-                out.append(f"side/density: {rho:.3g} UAVs per m^2 puts the mean nearest neighbour "
+                unit = "m^2" if self.dim == 2 else "m^3"
+                out.append(f"side/density: {rho:.3g} UAVs per {unit} puts the mean nearest neighbour "
                            f"at {nn:.3g} m, under 0.1 r_1: collision forces eta r0 / d of about "
                            f"{acc:.3g} m/s^2 will fling UAVs at up to {acc / max(m.k1, 1e-9):.3g} "
                            "m/s (set side = 0 for the paper's density, or init_min_separation)")

@@ -47,6 +47,16 @@ def polygon_circumradius(group_size: int) -> float:
     return 0.5 if g == 2 else 1.0 / (2.0 * math.sin(math.pi / g))
 
 
+def group_circumradius(group_size: int, dim: int = 2) -> float:
+    """Reach of a settled group from its centroid per unit desired distance: the regular
+    polygon's (:func:`polygon_circumradius`), except a group of four in 3-D, which settles
+    as a regular tetrahedron (circumradius sqrt(6)/4 = 0.612). (No five points in space
+    are all equidistant; groups of five keep the pentagon's 0.851, an upper bound.)"""
+    if dim == 3 and int(group_size) == 4:
+        return math.sqrt(6.0) / 4.0
+    return polygon_circumradius(group_size)
+
+
 def expected_layers(n: int, N0: int) -> int:
     """L, the number of layers the topology builder makes for n UAVs."""
     g, k, L = N0 + 1, n, 0
@@ -115,18 +125,18 @@ class ModelConfig:
     def d_clamp(self) -> float:
         return self.d_min if self.d_min > 0 else 1e-3 * self.r[0]
 
-    def layer_distances(self, n_layers: int, group_size: int) -> list[float]:
+    def layer_distances(self, n_layers: int, group_size: int, dim: int = 2) -> list[float]:
         """Desired distance r_m for m = 1..n_layers [m].
 
         The listed ``r`` first; further layers follow ``r_rule``. Separated: a
         settled level-m group reaches ``R_m`` from its centroid, ``R_1 = c r_1``,
-        ``R_(m+1) = c r_(m+1) + R_m`` (``c`` = :func:`polygon_circumradius` of
-        ``group_size``), and ``r_(m+1) = 2 R_m + r_1 (1 + r_margin)``.
+        ``R_(m+1) = c r_(m+1) + R_m`` (``c`` = :func:`group_circumradius` of
+        ``group_size`` in ``dim`` dimensions), and ``r_(m+1) = 2 R_m + r_1 (1 + r_margin)``.
         Geometric: each distance is the previous one times the list's last
         ratio (2 for a one-element list).
         """
         r = list(self.r[:n_layers])
-        c = polygon_circumradius(group_size)
+        c = group_circumradius(group_size, dim)
         reach = 0.0
         for rm in r:
             reach = c * rm + reach
@@ -151,10 +161,11 @@ def precision_warnings(reach: float, r0: float) -> list[str]:
             "to the origin"]
 
 
-def overlapping_layers(r: list[float], group_size: int) -> list[tuple[int, float, float]]:
+def overlapping_layers(r: list[float], group_size: int,
+                       dim: int = 2) -> list[tuple[int, float, float]]:
     """Distances r_(m+1) below the no-overlap bound 2 R_m + r_1 (two settled
     level-m groups at distance r_(m+1) would overlap): [(m + 1, r_(m+1), bound)]."""
-    c = polygon_circumradius(group_size)
+    c = group_circumradius(group_size, dim)
     out, reach = [], c * r[0] if r else 0.0
     for m in range(1, len(r)):
         bound = 2.0 * reach + r[0]
@@ -238,12 +249,31 @@ class MigrationConfig:
 
 @dataclass(frozen=True)
 class ObstacleConfig:
-    """Static disc obstacles."""
+    """Static obstacles: discs in 2-D; in 3-D the discs are vertical cylinders (the
+    discs extruded), and spheres and a floor plane can be added."""
 
     discs: tuple[tuple[float, float, float], ...] = ()
-    """each disc is [x, y, radius] in metres"""
+    """each disc is [x, y, radius] in metres (with dim = 3: a vertical cylinder)"""
+    spheres: tuple[tuple[float, float, float, float], ...] = ()
+    """dim = 3 only: each sphere is [x, y, z, radius] in metres"""
+    floor: bool = False
+    """dim = 3 only: a ground plane at z = floor_z that repels UAVs like an obstacle"""
+    floor_z: float = 0.0
+    """height of the ground plane [m]"""
+
+    @property
+    def count(self) -> int:
+        """Obstacle rows of the kernels (discs or cylinders, then spheres)."""
+        return len(self.discs) + len(self.spheres)
 
     def validate(self) -> None:
+        for k, d in enumerate(self.spheres):
+            _check(len(d) == 4, f"obstacles.spheres[{k}]", "[x, y, z, radius]", list(d))
+            _check(all(math.isfinite(c) and abs(c) <= MAX_COORD for c in d),
+                   f"obstacles.spheres[{k}]", f"numbers within +-{MAX_COORD:g} m", list(d))
+            _check(d[3] > 0, f"obstacles.spheres[{k}] radius", "> 0", d[3])
+        _check(math.isfinite(self.floor_z) and abs(self.floor_z) <= MAX_COORD, "obstacles.floor_z",
+               f"a number within +-{MAX_COORD:g} m", self.floor_z)
         for k, d in enumerate(self.discs):
             _check(len(d) == 3, f"obstacles.discs[{k}]", "[x, y, radius]", list(d))
             _check(all(math.isfinite(c) and abs(c) <= MAX_COORD for c in d),
@@ -304,6 +334,10 @@ class OutputConfig:
     """frame side [px], a multiple of 16"""
     frame_color_level: int = 1
     """colour UAVs by their level-m group (1 = subgroup)"""
+    frame_color: str = "group"
+    """'group' (by frame_color_level) or, with dim = 3, 'altitude' (z, low to high)"""
+    frame_view: str = "top"
+    """with dim = 3: 'top' (x-y, looking down) or 'side' (x-z, looking along +y)"""
     trajectory_every: int = 0
     """steps between frames of trajectory.gsd (0 = none; needs the gsd package)"""
 
@@ -323,6 +357,10 @@ class OutputConfig:
                "a multiple of 16 in [160, 4096]", self.frame_size)
         _check(self.frame_color_level >= 1, "output.frame_color_level", ">= 1",
                self.frame_color_level)
+        _check(self.frame_color in ("group", "altitude"), "output.frame_color",
+               "'group' or 'altitude'", self.frame_color)
+        _check(self.frame_view in ("top", "side"), "output.frame_view", "'top' or 'side'",
+               self.frame_view)
         _check(self.trajectory_every >= 0, "output.trajectory_every", ">= 0 (0 = off)",
                self.trajectory_every)
 

@@ -211,7 +211,7 @@ class MultiLayerController:
     # -- set-up -----------------------------------------------------------------
     @property
     def n_discs(self) -> int:
-        return len(self.cfg.obstacles.discs)
+        return self.cfg.obstacles.count
 
     def _upload_graph(self) -> None:
         topo, L, off = self.topology, self.n_layers, self.level_off

@@ -99,9 +99,10 @@ class OlfatiSaberController:
         self.topology = topology
         self.params = FlockingParams.of(cfg)
         ref = cfg.flocking.reference
+        dim = cfg.dim
         self.q_r = (np.asarray(ref, np.float64) if len(ref) else
-                    np.asarray(x_active, np.float64).mean(axis=0) if n_active else np.zeros(2))
-        self.p_r = np.zeros(2)
+                    np.asarray(x_active, np.float64).mean(axis=0) if n_active else np.zeros(dim))
+        self.p_r = np.zeros(dim)
 
     # -- the interface ------------------------------------------------------------
     def slot_order(self) -> np.ndarray:
@@ -123,10 +124,12 @@ class OlfatiSaberController:
 
         f, p = self.fields, self.params
         kw = dict(p.__dict__)
-        KF.flocking_forces(swarm if swarm is not None else f.swarm, f.grid, f.obstacles, n=n, qx=float(self.q_r[0]),
-                           qy=float(self.q_r[1]), px=float(self.p_r[0]), py=float(self.p_r[1]),
-                           with_gamma=1, n_active=n_active,
-                           n_discs=len(self.cfg.obstacles.discs), with_metrics=with_metrics,
+        q, pr = np.zeros(3), np.zeros(3)
+        q[:self.q_r.shape[0]], pr[:self.p_r.shape[0]] = self.q_r, self.p_r
+        KF.flocking_forces(swarm if swarm is not None else f.swarm, f.grid, f.obstacles, n=n,
+                           qx=float(q[0]), qy=float(q[1]), qz=float(q[2]), px=float(pr[0]),
+                           py=float(pr[1]), pz=float(pr[2]), with_gamma=1, n_active=n_active,
+                           n_discs=self.cfg.obstacles.count, with_metrics=with_metrics,
                            **kw)
 
     def advance(self, dt: float, v_cruise: float, engine: Any) -> None:
@@ -134,7 +137,7 @@ class OlfatiSaberController:
         if v_cruise and not self.p_r.any():
             psi = engine.state().psi[~engine.frozen]
             mean = math.atan2(float(np.sin(psi).sum()), float(np.cos(psi).sum()))
-            self.p_r = v_cruise * np.array([math.cos(mean), math.sin(mean)])
+            self.p_r = v_cruise * np.array([math.cos(mean), math.sin(mean), 0.0][:self.cfg.dim])
         if v_cruise:
             self.q_r = self.q_r + dt * self.p_r
 
