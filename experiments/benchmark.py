@@ -4,6 +4,7 @@
     python experiments/benchmark.py --n 1e4 1e5 --threads 2 --arch cpu
     python experiments/benchmark.py --arch cuda --n 1e6 1e7 --no-reference
     python experiments/benchmark.py --n 262144 --N0 1 2 3 4 --start paper dense far --no-reference
+    python experiments/benchmark.py --dim 2 3 --n 1e6 --N0 2 3   # space against the plane
 
 Each n runs in its own process (so peak memory is that of the whole process)
 and reports:
@@ -28,7 +29,9 @@ default: about 54 UAVs within r_1 of each; its first steps fling UAVs apart, so
 it is timed after ``--dense-warmup`` steps) and ``far`` (the paper's start with
 1% of the UAVs moved ten swarm sides away along each axis). A step's cost
 should depend on n and the local density only: ``far`` should cost what
-``paper`` costs, ``dense`` what its density costs.
+``paper`` costs, ``dense`` what its density costs. ``--dim`` takes 2 (the plane)
+and/or 3 (space: the paper's density in volume terms, a cube; the reference
+step is the same numpy + cKDTree code in 3-D).
 
 Writes ``benchmark.csv`` and ``benchmark.png`` (log-log) into ``--out``.
 """
@@ -37,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import os
 import platform
@@ -49,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-FIELDS = ["n", "N0", "start", "layers", "ms_step", "uav_steps_per_s", "ref_ms_step", "speedup", "topology_s",
+FIELDS = ["n", "dim", "N0", "start", "layers", "ms_step", "uav_steps_per_s", "ref_ms_step", "speedup", "topology_s",
           "tightness", "greedy_tightness", "first_step_cold_s", "first_step_warm_s",
           "peak_rss_mb", "arch", "threads"]
 
@@ -72,7 +76,7 @@ def start_state(cfg, start: str):
 
 def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: bool,
            N0: int = 2, start: str = "paper", dense_factor: float = 100.0,
-           dense_warmup: int = 10) -> dict:
+           dense_warmup: int = 10, dim: int = 2) -> dict:
     """Measure one n in this process; returns a row of FIELDS."""
     import taichi as ti
 
@@ -83,15 +87,16 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     from taichi_swarm.topology import build_topology, subgroup_tightness
 
     be = init_backend(arch, threads)
-    d: dict = {"n": n, "N0": N0, "output": {"proximity": "no"}}   # as before the proximity columns
+    d: dict = {"n": n, "N0": N0, "dim": dim,
+               "output": {"proximity": "no"}}   # as before the proximity columns
     if start == "dense":
-        d["density"] = dense_factor * PAPER_DENSITY
+        d["density"] = dense_factor * (PAPER_DENSITY if dim == 2 else PAPER_DENSITY ** 1.5)
     cfg = config_from_dict(d)
     st = start_state(cfg, start)
     t = time.perf_counter()
     topo = build_topology(st.x, cfg.N0)
     topo_s = time.perf_counter() - t
-    row: dict = {"n": n, "N0": N0, "start": start, "layers": topo.n_layers, "topology_s": round(topo_s, 3),
+    row: dict = {"n": n, "dim": dim, "N0": N0, "start": start, "layers": topo.n_layers, "topology_s": round(topo_s, 3),
                  "arch": arch, "threads": be.threads}
     row["tightness"] = round(subgroup_tightness(st.x, topo.subgroup_of_ids()), 4)
     if greedy and n <= 100_000:
@@ -126,7 +131,7 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     return row
 
 
-def reference_worker(n: int, log_every: int, N0: int = 2) -> dict:
+def reference_worker(n: int, log_every: int, N0: int = 2, dim: int = 2) -> dict:
     """The same step in numpy + cKDTree (its own process, so the engine's memory is its own)."""
     from taichi_swarm import reference as ref
     from taichi_swarm.config import config_from_dict
@@ -134,7 +139,7 @@ def reference_worker(n: int, log_every: int, N0: int = 2) -> dict:
     from taichi_swarm.runner import initial_state
     from taichi_swarm.topology import build_topology
 
-    cfg = config_from_dict({"n": n, "N0": N0})
+    cfg = config_from_dict({"n": n, "N0": N0, "dim": dim})
     st = initial_state(cfg)
     topo = build_topology(st.x, cfg.N0)
     L = topo.n_layers
@@ -159,14 +164,14 @@ def reference_worker(n: int, log_every: int, N0: int = 2) -> dict:
     metrics_s = time.perf_counter() - t
     return {"ref_ms_step": round((step_s + metrics_s / log_every) * 1e3, 3)}
 def run_worker(n: int, args: argparse.Namespace, cache: str | None, mode: str = "engine",
-               N0: int = 2, start: str = "paper") -> dict:
+               N0: int = 2, start: str = "paper", dim: int = 2) -> dict:
     env = dict(os.environ)
     if cache is not None:
         env["TI_OFFLINE_CACHE_FILE_PATH"] = cache
     cmd = [sys.executable, __file__, "--worker", str(n), "--arch", args.arch, "--threads",
            str(args.threads), "--log-every", str(args.log_every), "--reps", str(args.reps),
            "--mode", mode, "--N0", str(N0), "--start", start, "--dense-factor",
-           str(args.dense_factor), "--dense-warmup", str(args.dense_warmup)]
+           str(args.dense_factor), "--dense-warmup", str(args.dense_warmup), "--dim", str(dim)]
     if args.no_greedy:
         cmd.append("--no-greedy")
     p = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -188,17 +193,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--start", nargs="+", default=["paper"], choices=["paper", "dense", "far"])
     ap.add_argument("--dense-factor", type=float, default=100.0)
     ap.add_argument("--dense-warmup", type=int, default=10)
+    ap.add_argument("--dim", nargs="+", type=int, default=[2], choices=[2, 3],
+                    help="dimensions: 2 (the plane), 3 (space)")
     ap.add_argument("--out", default="runs/benchmark")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--mode", default="engine", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker is not None:
         if args.mode == "reference":
-            row = reference_worker(args.worker, args.log_every, args.N0[0])
+            row = reference_worker(args.worker, args.log_every, args.N0[0], args.dim[0])
         else:
             row = worker(args.worker, args.arch, args.threads, args.log_every, args.reps,
                          not args.no_greedy, args.N0[0], args.start[0], args.dense_factor,
-                         args.dense_warmup)
+                         args.dense_warmup, args.dim[0])
         print(json.dumps(row))
         return 0
     out = Path(args.out)
@@ -206,34 +213,33 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as cache:
         k = 0
-        for N0 in args.N0:
-            for start in args.start:
-                for nf in args.n:
-                    n = int(nf)
-                    if k == 0:                   # empty cache folder: cold compile
-                        cold = run_worker(n, args, cache, N0=N0, start=start)
-                    row = run_worker(n, args, cache, N0=N0, start=start)     # warm cache
-                    if not args.no_reference and start == "paper":
-                        row.update(run_worker(n, args, None, mode="reference", N0=N0))
-                        row["speedup"] = round(row["ref_ms_step"] / row["ms_step"], 2)
-                    row["first_step_cold_s"] = cold["first_step_s"] if k == 0 else ""
-                    row["first_step_warm_s"] = row.pop("first_step_s")
-                    rows.append(row)
-                    k += 1
-                    print(_fmt_row(row), flush=True)
+        for dim, N0, start in itertools.product(args.dim, args.N0, args.start):
+            for nf in args.n:
+                n = int(nf)
+                if k == 0:                   # empty cache folder: cold compile
+                    cold = run_worker(n, args, cache, N0=N0, start=start, dim=dim)
+                row = run_worker(n, args, cache, N0=N0, start=start, dim=dim)  # warm cache
+                if not args.no_reference and start == "paper":
+                    row.update(run_worker(n, args, None, mode="reference", N0=N0, dim=dim))
+                    row["speedup"] = round(row["ref_ms_step"] / row["ms_step"], 2)
+                row["first_step_cold_s"] = cold["first_step_s"] if k == 0 else ""
+                row["first_step_warm_s"] = row.pop("first_step_s")
+                rows.append(row)
+                k += 1
+                print(_fmt_row(row), flush=True)
     with open(out / "benchmark.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=FIELDS, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: r.get(k, "") for k in FIELDS})
     for a, b in zip(rows[:-1], rows[1:]):
-        if (a["N0"], a["start"]) == (b["N0"], b["start"]):
+        if (a["dim"], a["N0"], a["start"]) == (b["dim"], b["N0"], b["start"]):
             ratio = (b["ms_step"] / b["n"]) / (a["ms_step"] / a["n"])
             print(f"N0={a['N0']} {a['start']}: time per UAV, n={b['n']:.0e} vs "
                   f"n={a['n']:.0e}: x{ratio:.2f}")
     for r in rows:
         base = next((p for p in rows if p["start"] == "paper" and p["n"] == r["n"]
-                     and p["N0"] == r["N0"]), None)
+                     and p["N0"] == r["N0"] and p["dim"] == r["dim"]), None)
         if r["start"] != "paper" and base is not None:
             print(f"N0={r['N0']} n={r['n']:.0e}: {r['start']} start x{r['ms_step'] / base['ms_step']:.2f}"
                   " the paper start's step")
@@ -244,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _fmt_row(r: dict) -> str:
     ref = f"{r['ref_ms_step']:.1f} ms (x{r['speedup']:.1f})" if "ref_ms_step" in r else "-"
-    return (f"n={r['n']:>9} N0={r['N0']} {r['start']:<5} L={r['layers']:>2} {r['ms_step']:8.2f} ms/step "
+    return (f"n={r['n']:>9} dim={r['dim']} N0={r['N0']} {r['start']:<5} L={r['layers']:>2} {r['ms_step']:8.2f} ms/step "
             f"{r['uav_steps_per_s'] / 1e6:7.2f} M UAV-steps/s  ref {ref}  topo {r['topology_s']:.2f} s"
             f"  tight {r['tightness']}/{r.get('greedy_tightness', '-')}  rss {r['peak_rss_mb']} MB"
             f"  first step {r.get('first_step_cold_s', '')}/{r.get('first_step_warm_s', '')} s")
@@ -257,13 +263,14 @@ def _plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for key in dict.fromkeys((r["N0"], r["start"]) for r in rows):
-        sel = [r for r in rows if (r["N0"], r["start"]) == key]
+    for key in dict.fromkeys((r["N0"], r["start"], r["dim"]) for r in rows):
+        sel = [r for r in rows if (r["N0"], r["start"], r["dim"]) == key]
         n = np.array([r["n"] for r in sel], float)
-        ax.loglog(n, [r["ms_step"] for r in sel], "o-", label=f"taichi_swarm N0={key[0]} {key[1]}")
+        ax.loglog(n, [r["ms_step"] for r in sel], "o-",
+                  label=f"taichi_swarm {key[2]}-D N0={key[0]} {key[1]}")
         if all("ref_ms_step" in r for r in sel):
             ax.loglog(n, [r["ref_ms_step"] for r in sel], "s--",
-                      label=f"numpy + cKDTree N0={key[0]}")
+                      label=f"numpy + cKDTree {key[2]}-D N0={key[0]}")
     n = np.array([r["n"] for r in rows], float)
     ax.loglog(np.sort(n), rows[0]["ms_step"] * np.sort(n) / rows[0]["n"], ":", color="0.6",
               label="linear in n")

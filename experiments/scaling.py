@@ -3,6 +3,7 @@
     python experiments/scaling.py [--n 27 81 ... 1000000] [--seeds 0 1 2] [--N0 2]
                                   [--max-formation-steps K] [--threads T] [--out runs/scaling]
     python experiments/scaling.py --table-only [--out runs/scaling]
+    python experiments/scaling.py --dim 3 --N0 3 --n 64 256 1024 4096   # in space: tetrahedra
 
 Every run starts from ``experiments/paper_n27.toml`` at the paper's density
 (its side is not set, so the square grows as sqrt(n)) with the default
@@ -11,6 +12,12 @@ The formation phase gets ``1.3 * closing_steps + 1000`` steps (the closing
 law: about 6.9 steps per metre of the top layer's distance r_L), capped by
 ``--max-formation-steps``; it ends earlier once every layer is within
 ``formation.tol_rel`` of its r and the swarm is at rest.
+
+With ``--dim 3`` the runs are in space (``dim = 3``: the paper's spacing in a
+cube) and go to ``runs/scaling_3d`` unless ``--out`` is given; groups of four
+(N0 = 3) get ``Config.closing_times`` (12) closing times instead of 1.3, since
+their top layer first settles as a square, a saddle it takes several closing
+times to leave (``--budget-factor`` sets the factor).
 
 Each run has its own directory ``OUT/N0=<N0>/n=<n>/seed=<s>/``; a completed
 one is reused (an experiment that was stopped continues where it was), never
@@ -39,10 +46,14 @@ CRITERIA = [("settle_l1_2pct", "layer 1 < 2%"), ("settle_all_2pct", "every layer
 
 
 def config(n: int, seed: int, N0: int, cap: int, log_every: int | None = None,
-           extra: list[str] | None = None) -> ts.Config:
-    """The run of one (n, seed): the paper's config at the paper's density."""
+           extra: list[str] | None = None, factor: float = 0.0) -> ts.Config:
+    """The run of one (n, seed): the paper's config at the paper's density; the formation
+    budget is ``factor`` closing times + 1000 steps (0: 1.3, or the config's own
+    ``closing_times`` where that is more than 2)."""
     base = ts.load_config(HERE / "paper_n27.toml", [f"n={n}", f"N0={N0}"] + (extra or []))
-    budget = int(math.ceil(1.3 * base.closing_steps)) + 1000
+    if factor <= 0:
+        factor = 1.3 if base.closing_times <= 2 else base.closing_times
+    budget = int(math.ceil(factor * base.closing_steps)) + 1000
     if cap:
         budget = min(budget, cap)
     every = log_every or (1 if n <= 200 else 10 if n < 100_000 else 50)
@@ -89,17 +100,23 @@ def main(argv: list[str] | None = None) -> int:
                     help="cap on the formation phase (0: 1.3 closing steps + 1000)")
     ap.add_argument("--log-every", type=int, default=None, help="steps between metric rows")
     ap.add_argument("--threads", type=int, default=1, help="CPU threads per run")
-    ap.add_argument("--out", default="runs/scaling", help="folder of the runs and tables")
+    ap.add_argument("--dim", type=int, default=2, choices=[2, 3], help="2: the plane, 3: space")
+    ap.add_argument("--budget-factor", type=float, default=0.0,
+                    help="formation budget in closing times (0: 1.3, or 12 for groups of four in 3-D)")
+    ap.add_argument("--out", default=None,
+                    help="folder of the runs and tables (runs/scaling, runs/scaling_3d)")
     ap.add_argument("--table-only", action="store_true", help="only rebuild the tables")
     ap.add_argument("--markdown", action="store_true",
                     help="print the tables as markdown (seed medians), as in the README")
     args = ap.parse_args(argv)
-    out = Path(args.out)
+    out = Path(args.out or ("runs/scaling" if args.dim == 2 else "runs/scaling_3d"))
+    extra = [] if args.dim == 2 else ["dim=3"]
     out.mkdir(parents=True, exist_ok=True)
     if not args.table_only:
         for n in (int(v) for v in args.n):
             for seed in args.seeds:
-                cfg = config(n, seed, args.N0, args.max_formation_steps, args.log_every)
+                cfg = config(n, seed, args.N0, args.max_formation_steps, args.log_every, extra,
+                             args.budget_factor)
                 d = ensure_run(cfg, out / f"N0={args.N0}" / f"n={n}" / f"seed={seed}",
                                args.threads)
                 f = run_facts(d)
@@ -129,7 +146,8 @@ def markdown(rows: list[dict]) -> str:
     """The README's scaling tables: per (N0, n) the median over seeds (and how many)."""
     lines = []
     for N0 in sorted({r["N0"] for r in rows}):
-        lines += [f"N0 = {N0}:", "",
+        space = " (3-D)" if any(r.get("dim") == 3 for r in rows if r["N0"] == N0) else ""
+        lines += [f"N0 = {N0}{space}:", "",
                   "| n | seeds | layers | r_L [m] | formation steps (budget) | every layer < 2% "
                   "| layer 1 < 2% | at rest | top layer error at formation end / r_L "
                   "| yaw < 3 deg (consensus steps) | < 0.1 deg | migration max error / r_m "
@@ -187,7 +205,8 @@ def _plot(rows: list[dict], fit: list[dict], path: Path) -> None:
                           color=line.get_color(), lw=1)
         ax.set_xlabel("n (UAVs)")
         ax.set_ylabel("settling step (yaw: steps of the consensus phase)")
-        ax.set_title(f"N0 = {N0}, the paper's density")
+        space = " in 3-D" if any(r.get("dim") == 3 for r in sel) else ""
+        ax.set_title(f"N0 = {N0}, the paper's density{space}")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()

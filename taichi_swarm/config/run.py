@@ -154,7 +154,7 @@ class Config:
         _check(self.formation.min_steps <= self.formation_max_steps, "formation.min_steps",
                f"<= formation.max_steps = {self.formation_max_steps}", self.formation.min_steps)
         _check(self.formation_max_steps <= MAX_STEPS, "formation.max_steps",
-               f"(auto: 2 closing times of {self.closing_steps} steps + 1000) at most "
+               f"(auto: {self.closing_times} closing times of {self.closing_steps} steps + 1000) at most "
                f"{MAX_STEPS:g}; set it, or a larger model.dt", self.formation_max_steps)
         _check(self.migration.duration / self.model.dt <= MAX_STEPS, "migration.duration",
                f"<= {MAX_STEPS:g} steps of model.dt = {self.model.dt:g} s "
@@ -296,10 +296,23 @@ class Config:
         return int(math.ceil(CLOSING_FACTOR * m.k1 * r[-1] / (m.zeta * m.dt)))
 
     @property
+    def closing_times(self) -> int:
+        """Closing times in the auto formation budget: 2; 12 for groups of four in 3-D
+        (dim = 3, N0 = 3, multi-layer). Four groups can settle there (a tetrahedron), but
+        the top layer's four nodes, centroids of symmetric parts of the box, start nearly
+        coplanar and first settle as a square, a saddle in space; leaving it takes
+        several closing times (measured at n = 4096: every layer under 2% at step ~4600,
+        at rest at ~7100, with a closing time of 745 steps)."""
+        if self.dim == 3 and self.group_size == 4 and self.controller == "multilayer":
+            return 12
+        return 2
+
+    @property
     def formation_max_steps(self) -> int:
-        """``formation.max_steps``, or when 0 the auto budget 2 closing_steps + 1000."""
+        """``formation.max_steps``, or when 0 the auto budget ``closing_times`` closing_steps
+        + 1000 (the phase ends earlier once settled)."""
         fm = self.formation.max_steps
-        return fm if fm > 0 else 2 * self.closing_steps + 1000
+        return fm if fm > 0 else self.closing_times * self.closing_steps + 1000
 
     @property
     def safety(self) -> float:

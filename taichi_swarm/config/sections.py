@@ -181,7 +181,8 @@ class FormationConfig:
 
     max_steps: int = 0
     """step limit of the phase; 0 = auto: twice the top layer's closing time
-    (``Config.closing_steps``) plus 1000 steps"""
+    (``Config.closing_steps``) plus 1000 steps (with dim = 3 and groups of four: 12
+    closing times, see ``Config.closing_times``)"""
     min_steps: int = 0
     """the phase never ends before this many steps"""
     tol_rel: float = 5e-4
