@@ -33,6 +33,15 @@ def params(eps: float, a: float, b: float, c: float, h_a: float, h_b: float, d_a
 
 
 @ti.func
+def vec_of(x, y, z, D: ti.template()):
+    """(x, y) or, with D = 3, (x, y, z)."""
+    if ti.static(D == 3):
+        return ti.Vector([x, y, z])
+    else:
+        return ti.Vector([x, y])
+
+
+@ti.func
 def bump(s, h):
     """rho_h(s): 1 on [0, h), a cosine down to 0 on [h, 1], 0 beyond."""
     res = 0.0
@@ -105,8 +114,8 @@ def beta_terms(xi, vi, od: ti.template(), p):
                 f += beta_term(p, dq, phat, vi)
     if ti.static(xi.n == 3):                 # the floor: the point below, the velocity
         fl = od.floor[None]                  # projected on the plane
-        if fl[0] > 0.5:
-            dq = ti.Vector([0.0, 0.0, fl[1] - xi[2]])
+        if fl[0] > 0.5 and xi[2] > fl[1]:    # (a UAV below the floor ignores it, as a
+            dq = ti.Vector([0.0, 0.0, fl[1] - xi[2]])   # UAV inside a disc ignores the disc)
             if dq.norm_sqr() < p.rb2:
                 f += beta_term(p, dq, ti.Vector([vi[0], vi[1], 0.0]), vi)
     return f
@@ -151,11 +160,8 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
     the near misses (pairs once)."""
     for i in range(n):
         gm, inv = grid_view(gd)
-        qr = ti.Vector([qx, qy])
-        pr = ti.Vector([px, py])
-        if ti.static(sw.dim == 3):
-            qr = ti.Vector([qx, qy, qz])
-            pr = ti.Vector([px, py, pz])
+        qr = vec_of(qx, qy, qz, sw.dim)
+        pr = vec_of(px, py, pz, sw.dim)
         p = params(eps, a, b, c, h_a, h_b, d_a, r_a, r, c1a, c2a, c1b, c2b, d_b, r_b, c1g, c2g,
                    qr, pr, with_gamma, fx, n_active, n_discs, r0, safety)
         xi = sw.x[i]

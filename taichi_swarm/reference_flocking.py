@@ -2,15 +2,15 @@
 
 Contract
 --------
-- Olfati-Saber's flocking Algorithm 2 (IEEE TAC 51(3), 2006) in 2-D:
+- Olfati-Saber's flocking Algorithm 2 (IEEE TAC 51(3), 2006) in 2-D or 3-D:
   ``u = u_alpha + u_beta + u_gamma`` (:func:`olfati_saber_accel`), with the scalar
   kernels (:func:`sigma_norm`, :func:`sigma_grad`, :func:`bump`, :func:`sigma_1`,
   :func:`phi`, :func:`phi_alpha`, :func:`phi_beta`) and the alpha pair potential
   (:func:`psi_alpha`, :func:`alpha_potential`); a synchronous Vicsek heading step
   (:func:`vicsek_step`); metrics (:func:`deviation_energy`, :func:`velocity_mismatch`,
   :func:`connected_components`, :func:`neighbour_counts`).
-- Positions ``q`` (n, 2) [m], velocities ``p`` (n, 2) [m/s], accelerations (n, 2)
-  [m/s^2], headings [rad]; everything float64. Inputs are not modified.
+- Positions ``q`` (n, D) [m], velocities ``p`` (n, D) [m/s], accelerations (n, D)
+  [m/s^2] (D = 2 or 3), headings [rad]; everything float64. Inputs are not modified.
 - Every pairwise quantity is an exact O(n^2) sweep over all pairs (no cell lists),
   done ``chunk`` rows at a time (default: about 2**21 pairs per block, reused buffers
   of ~40 MB; n = 30000 sparse: < 100 MB peak, ~5 s per call on 2 loaded cores).
@@ -32,8 +32,8 @@ _PAIR_BUDGET = 2**21   # pairs per block when chunk is None
 
 def _xy(z, name: str) -> np.ndarray:
     z = np.asarray(z, dtype=np.float64)
-    if z.ndim != 2 or z.shape[1] != 2:
-        raise ValueError(f"{name} must have shape (n, 2), got {z.shape}")
+    if z.ndim != 2 or z.shape[1] not in (2, 3):
+        raise ValueError(f"{name} must have shape (n, 2) or (n, 3), got {z.shape}")
     return z
 
 
@@ -49,13 +49,13 @@ def _pairs(q: np.ndarray, r: float, chunk: int | None, upper: bool = False,
            include_self: bool = False) -> Iterator[tuple]:
     """Yield blocks ``(start, stop, i, j, dz, d2)`` of the pairs with |q_j - q_i| < r.
 
-    ``i`` (global row indices, sorted, then ``j`` ascending), ``dz = q_j - q_i`` (k, 2),
+    ``i`` (global row indices, sorted, then ``j`` ascending), ``dz = q_j - q_i`` (k, D),
     ``d2 = |dz|^2`` (k,). ``upper``: only j > i. ``include_self``: also j == i.
     """
     n = len(q)
     rows = min(_rows(n, chunk), max(n, 1))
     r2 = float(r) ** 2
-    x, y = np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1])
+    cols = [np.ascontiguousarray(q[:, k]) for k in range(q.shape[1])]
     buf_a, buf_b = np.empty((rows, n)), np.empty((rows, n))   # reused: no page faults
     buf_m = np.empty((rows, n), dtype=bool)
     tri = np.triu(np.ones((rows, rows), dtype=bool), 1)        # local j > i
@@ -64,11 +64,12 @@ def _pairs(q: np.ndarray, r: float, chunk: int | None, upper: bool = False,
         j0 = s if upper else 0
         m, w = e - s, n - j0
         A, B, M = buf_a[:m, :w], buf_b[:m, :w], buf_m[:m, :w]
-        np.subtract(x[None, j0:], x[s:e, None], out=A)
+        np.subtract(cols[0][None, j0:], cols[0][s:e, None], out=A)
         np.multiply(A, A, out=A)
-        np.subtract(y[None, j0:], y[s:e, None], out=B)
-        np.multiply(B, B, out=B)
-        np.add(A, B, out=A)
+        for c in cols[1:]:
+            np.subtract(c[None, j0:], c[s:e, None], out=B)
+            np.multiply(B, B, out=B)
+            np.add(A, B, out=A)
         np.less(A, r2, out=M)
         if upper:
             M[:, :m] &= tri[:m, :m]
@@ -78,12 +79,15 @@ def _pairs(q: np.ndarray, r: float, chunk: int | None, upper: bool = False,
         ii += s
         jj += j0
         dz = q[jj] - q[ii]
-        yield s, e, ii, jj, dz, dz[:, 0] ** 2 + dz[:, 1] ** 2
+        d2 = dz[:, 0] ** 2 + dz[:, 1] ** 2
+        for k in range(2, q.shape[1]):
+            d2 = d2 + dz[:, k] ** 2
+        yield s, e, ii, jj, dz, d2
 
 
 # ----------------------------------------------------------------- kernels
 def sigma_norm(z, eps: float = 0.1) -> np.ndarray:
-    """Sigma-norm ``(sqrt(1 + eps |z|^2) - 1) / eps`` of vectors z (..., 2) -> (...)."""
+    """Sigma-norm ``(sqrt(1 + eps |z|^2) - 1) / eps`` of vectors z (..., D) -> (...)."""
     z = np.asarray(z, dtype=np.float64)
     return (np.sqrt(1.0 + eps * np.sum(z * z, axis=-1)) - 1.0) / eps
 
@@ -95,7 +99,7 @@ def sigma_norm_scalar(x, eps: float = 0.1) -> np.ndarray:
 
 
 def sigma_grad(z, eps: float = 0.1) -> np.ndarray:
-    """Gradient of the sigma-norm, ``z / sqrt(1 + eps |z|^2)``: (..., 2) -> (..., 2)."""
+    """Gradient of the sigma-norm, ``z / sqrt(1 + eps |z|^2)``: (..., D) -> (..., D)."""
     z = np.asarray(z, dtype=np.float64)
     return z / np.sqrt(1.0 + eps * np.sum(z * z, axis=-1, keepdims=True))
 
@@ -114,7 +118,7 @@ def sigma_1(z) -> np.ndarray:
 
 
 def sigma_1_vec(z) -> np.ndarray:
-    """Vector sigma_1(z) = z / sqrt(1 + |z|^2): (..., 2) -> (..., 2)."""
+    """Vector sigma_1(z) = z / sqrt(1 + |z|^2): (..., D) -> (..., D)."""
     z = np.asarray(z, dtype=np.float64)
     return z / np.sqrt(1.0 + np.sum(z * z, axis=-1, keepdims=True))
 
@@ -208,19 +212,24 @@ def olfati_saber_accel(q, p, d: float, *, ratio: float = 1.2, eps: float = 0.1,
                        c_beta: float = 1.0, c_beta_v: float = 1.0,
                        d_beta: float | None = None, discs=None, q_r=None, p_r=None,
                        c1: float = 1.0, c2: float = 2.0,
-                       chunk: int | None = None) -> np.ndarray:
-    """Algorithm 2 control input u = u_alpha + u_beta + u_gamma, (n, 2) float64 [m/s^2].
+                       chunk: int | None = None, spheres=None,
+                       floor_z: float | None = None) -> np.ndarray:
+    """Algorithm 2 control input u = u_alpha + u_beta + u_gamma, (n, D) float64 [m/s^2].
 
-    q, p: (n, 2) [m], [m/s]; d: desired distance [m]; r = ratio d.
-    discs: (N, 3) rows (cx, cy, R) [m] or None; d_beta [m] defaults to 0.6 d,
-    r_beta = 1.2 d_beta. A UAV on or inside a disc (|q_i - y| <= R) ignores that disc.
-    Gamma term only when q_r (2,) [m] is given; p_r (2,) [m/s] defaults to zero.
+    q, p: (n, D) [m], [m/s] (D = 2 or 3); d: desired distance [m]; r = ratio d.
+    discs: (N, 3) rows (cx, cy, R) [m] or None (in 3-D: vertical cylinders, whose
+    beta agent slides along the axis with the UAV's vertical speed); spheres (3-D): (N,
+    4) rows (cx, cy, cz, R); floor_z (3-D): a ground plane, its beta agent the point
+    below the UAV moving with its horizontal velocity. d_beta [m] defaults to 0.6 d,
+    r_beta = 1.2 d_beta. A UAV on or inside an obstacle (|q_i - y| <= R, or not above
+    the floor) ignores it. Gamma term only when q_r (D,) [m] is given; p_r (D,) [m/s]
+    defaults to zero.
     """
     q, p = _xy(q, "q"), _xy(p, "p")
     if p.shape != q.shape:
         raise ValueError("q and p must have the same shape")
-    n = len(q)
-    u = np.zeros((n, 2))
+    n, dim = q.shape
+    u = np.zeros((n, dim))
     r_a = sigma_norm_scalar(ratio * d, eps)
     kw = dict(ratio=ratio, eps=eps, a=a, b=b, h_alpha=h_alpha)
     for s, e, i, j, dz, d2 in _pairs(q, ratio * d, chunk):
@@ -229,33 +238,53 @@ def olfati_saber_accel(q, p, d: float, *, ratio: float = 1.2, eps: float = 0.1,
         w = c_alpha * phi_alpha(sn, d, **kw) / root          # times dz gives n_ij
         av = c_alpha_v * bump(sn / r_a, h_alpha)
         dp = p[j] - p[i]
-        for k in range(2):
+        for k in range(dim):
             f = w * dz[:, k] + av * dp[:, k]
             u[s:e, k] += np.bincount(i - s, weights=f, minlength=e - s)
+    db = 0.6 * d if d_beta is None else float(d_beta)
+    r_b, d_bs = 1.2 * db, sigma_norm_scalar(db, eps)
+
+    def beta(dq, phat, pv, use):
+        sn = sigma_norm(dq, eps)
+        fb = c_beta * phi_beta(sn, db, eps=eps, h_beta=h_beta)[..., None] * sigma_grad(dq, eps)
+        fb = fb + c_beta_v * bump(sn / d_bs, h_beta)[..., None] * (phat - pv)
+        return np.sum(np.where(use[..., None], fb, 0.0), axis=1)
+
+    rounds = []                                    # (centres (N, D), radii, cylinders?)
     if discs is not None:
         discs = np.asarray(discs, dtype=np.float64).reshape(-1, 3)
-        db = 0.6 * d if d_beta is None else float(d_beta)
-        r_b, d_bs = 1.2 * db, sigma_norm_scalar(db, eps)
-        for s in range(0, n, _rows(len(discs), chunk)):
-            e = min(n, s + _rows(len(discs), chunk))
-            rel = q[s:e, None, :] - discs[None, :, :2]                 # q_i - y, (m, N, 2)
+        rounds.append((np.pad(discs[:, :2], ((0, 0), (0, dim - 2))), discs[:, 2], dim == 3))
+    if spheres is not None:
+        sp = np.asarray(spheres, dtype=np.float64).reshape(-1, 4)
+        rounds.append((sp[:, :3], sp[:, 3], False))
+    for centre, radius, cylinder in rounds:
+        for s in range(0, n, _rows(len(centre), chunk)):
+            e = min(n, s + _rows(len(centre), chunk))
+            rel = q[s:e, None, :] - centre[None, :, :]                 # q_i - y, (m, N, D)
+            if cylinder:
+                rel[..., 2] = 0.0                                      # the axis point
             dist = np.sqrt(np.sum(rel * rel, axis=-1))
-            R = discs[None, :, 2]
+            R = radius[None, :]
             outside = dist > R
             safe = np.where(outside, dist, 1.0)
             mu = np.where(outside, R / safe, 0.0)
             ak = rel / safe[..., None]
             pv = p[s:e, None, :]
             phat = mu[..., None] * (pv - np.sum(ak * pv, -1, keepdims=True) * ak)
+            if cylinder:
+                phat[..., 2] += (1.0 - mu) * pv[..., 2]
             dq = -(dist - R)[..., None] * ak                           # qhat - q_i
-            use = outside & (dist - R < r_b)
-            sn = sigma_norm(dq, eps)
-            fb = c_beta * phi_beta(sn, db, eps=eps, h_beta=h_beta)[..., None] * sigma_grad(dq, eps)
-            fb = fb + c_beta_v * bump(sn / d_bs, h_beta)[..., None] * (phat - pv)
-            u[s:e] += np.sum(np.where(use[..., None], fb, 0.0), axis=1)
+            u[s:e] += beta(dq, phat, pv, outside & (dist - R < r_b))
+    if floor_z is not None:
+        h = q[:, 2] - floor_z
+        dq = np.zeros((n, 1, 3))
+        dq[:, 0, 2] = -h
+        phat = p[:, None, :].copy()
+        phat[..., 2] = 0.0
+        u += beta(dq, phat, p[:, None, :], ((h > 0) & (h < r_b))[:, None])
     if q_r is not None:
-        q_r = np.asarray(q_r, dtype=np.float64).reshape(2)
-        p_r = np.zeros(2) if p_r is None else np.asarray(p_r, dtype=np.float64).reshape(2)
+        q_r = np.asarray(q_r, dtype=np.float64).reshape(dim)
+        p_r = np.zeros(dim) if p_r is None else np.asarray(p_r, dtype=np.float64).reshape(dim)
         u += -c1 * sigma_1_vec(q - q_r) - c2 * (p - p_r)
     return u
 

@@ -271,7 +271,7 @@ def test_chunked_equals_unchunked_n2000():
 
 def test_bad_shapes_rejected():
     with pytest.raises(ValueError):
-        rf.olfati_saber_accel(np.zeros((3, 3)), np.zeros((3, 3)), D)
+        rf.olfati_saber_accel(np.zeros((3, 4)), np.zeros((3, 4)), D)
     with pytest.raises(ValueError):
         rf.neighbour_counts(np.zeros((3, 2)), 1.0, chunk=0)
 

@@ -328,3 +328,51 @@ def test_paper_claims_in_3d(backend):
             assert met[f"err_max_l{m}"][at[150]] < 2.0, (seed, m)
             assert met[f"err_max_l{m}"][at[800]] < 1e-3, (seed, m)
         assert met["min_dist"][at[800]] > 1.9
+
+
+def test_olfati_saber_3d_matches_the_float64_reference(backend):
+    # the flat baseline in space: lattice, velocity consensus, a cylinder, a sphere and the
+    # floor as beta agents, and the gamma agent, against the brute-force reference
+    from taichi_swarm import reference_flocking as rf
+    from taichi_swarm.config import config_from_dict
+    from taichi_swarm.simulation import Engine
+    from taichi_swarm.state import SwarmState
+
+    n = 4000
+    side = (n * 2.0 ** 3) ** (1 / 3)               # about 2 m spacing: neighbours within r
+    rng = np.random.default_rng(4)
+    x = rng.uniform(0, side, (n, 3))
+    cyl, sph = [0.3 * side, 0.4 * side, 2.0], [0.7 * side, 0.6 * side, 0.5 * side, 2.5]
+    ok = (np.hypot(x[:, 0] - cyl[0], x[:, 1] - cyl[1]) > cyl[2] + 0.1) \
+        & (np.linalg.norm(x - sph[:3], axis=1) > sph[3] + 0.1)
+    x = x[ok]
+    n = x.shape[0]
+    v = rng.normal(0, 0.5, (n, 3))
+    cfg = config_from_dict({"n": n, "dim": 3, "controller": "olfati_saber",
+                            "consensus": {"schedule": "vicsek"},
+                            "obstacles": {"discs": [cyl], "spheres": [sph], "floor": True,
+                                          "floor_z": 0.0}})
+    eng = Engine(cfg, SwarmState(x, v, rng.uniform(-np.pi, np.pi, n), 0))
+    try:
+        eng.compute_forces(with_metrics=True)
+        a = eng.fields.swarm.f.to_numpy()[:n].astype(np.float64)
+        got = np.empty_like(a)
+        got[eng.slot_rows] = a
+        f = cfg.flocking
+        want = rf.olfati_saber_accel(x, v, 2.0, c_alpha=f.c1_alpha, c_alpha_v=f.c2_alpha,
+                                     c_beta=f.c1_beta, c_beta_v=f.c2_beta,
+                                     discs=np.array([cyl]), spheres=np.array([sph]), floor_z=0.0,
+                                     q_r=x.mean(axis=0), c1=f.c1_gamma, c2=f.c2_gamma,
+                                     chunk=2000)
+        assert np.abs(got - want).max() < TOL[cfg.precision]["forces"] * np.abs(want).max()
+        r_b = 1.2 * 0.6 * 2.0
+        assert (np.hypot(x[:, 0] - cyl[0], x[:, 1] - cyl[1]) - cyl[2] < r_b).any()
+        assert (np.linalg.norm(x - sph[:3], axis=1) - sph[3] < r_b).any()
+        assert (x[:, 2] < r_b).any()
+        # without the obstacles the beta terms are gone: they were exercised
+        bare = rf.olfati_saber_accel(x, v, 2.0, c_alpha=f.c1_alpha, c_alpha_v=f.c2_alpha,
+                                     q_r=x.mean(axis=0), c1=f.c1_gamma, c2=f.c2_gamma,
+                                     chunk=2000)
+        assert np.abs(bare - want).max() > 0.1
+    finally:
+        eng.release()
