@@ -1,11 +1,11 @@
 """Uniform neighbour grid: counting sort of UAV slots by cell, rebuilt every step.
 
-Cells are squares whose side is at least the interaction radius. The grid
-adapts to the swarm: normally it is a dense row-major grid over the swarm's
-bounding box with at most ``T`` cells (coarser cells for a sparse swarm; a
-query visits only the cells its disc touches, at most 3 x 3 (3 x 3 x 3 in 3-D:
-cells are cubes there), and each row of them is one contiguous range). When that would make cells too coarse (a far
-outlier, a huge area) the cells are *folded* into ``T`` buckets: a cell's
+Cells are squares (cubes in 3-D) whose side is at least the interaction
+radius. The grid adapts to the swarm: normally it is a dense row-major grid
+over the swarm's bounding box with at most ``T`` cells (coarser cells for a
+sparse swarm; a query visits only the cells its disc or ball touches, at most
+3 per axis, and each row of them is one contiguous range). When that would make
+cells too coarse (a far outlier, a huge area) the cells are *folded* into ``T`` buckets: a cell's
 row-major index over the bounding box, modulo T, so neighbouring cells of a
 row stay neighbouring buckets and a query's reads stay close in memory; a
 query keeps only members of the cells it wants. A folded grid's cell side
