@@ -2,11 +2,14 @@
 
     python experiments/paper_figures.py            # seeds 0-7, figures of seed 0
     python experiments/paper_figures.py --seeds 1  # only seed 0
+    python experiments/paper_figures.py --dim 3    # the same case in space
 
 Runs ``experiments/paper_n27.toml`` for each seed into ``runs/paper/seed<k>``,
 plots seed 0 into ``docs/figures/`` and prints a markdown table of the
 layer distance errors at steps 0, 150, 300, 800 (formation phase alone, as
 the paper's figure 2) and, from the whole runs, the steps to each criterion.
+With ``--dim 3`` the case runs in space (``dim = 3``: 27 UAVs in a 14.4 m cube of
+the paper's spacing) into ``runs/paper_3d``, its figures into ``docs/figures/3d``.
 """
 
 from __future__ import annotations
@@ -30,14 +33,15 @@ FORMATION_ONLY = ["consensus.enabled=false", "migration.enabled=false",
                   "formation.min_steps=800", "formation.max_steps=800"]
 
 
-def run(seed: int, out_root: Path, formation_only: bool = False) -> Path:
+def run(seed: int, out_root: Path, formation_only: bool = False, dim: int = 2) -> Path:
     """Run the paper case for one seed; returns its run directory.
 
     formation_only: 800 steps of the formation phase alone (the error table),
     else the whole run formation -> consensus -> migration.
     """
     out = out_root / (f"formation-seed{seed}" if formation_only else f"seed{seed}")
-    cfg = ts.load_config(CONFIG, [f"seed={seed}"] + (FORMATION_ONLY if formation_only else []))
+    cfg = ts.load_config(CONFIG, [f"seed={seed}"] + (["dim=3"] if dim == 3 else [])
+                         + (FORMATION_ONLY if formation_only else []))
     return ensure_run(cfg, out)          # a completed run of this config is reused
 
 
@@ -65,13 +69,16 @@ def table(run_dirs: list[Path]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=8, help="number of seeds (0..N-1)")
-    ap.add_argument("--out", default="runs/paper", help="folder for the run directories")
-    ap.add_argument("--figures", default=str(HERE.parent / "docs" / "figures"))
+    ap.add_argument("--dim", type=int, default=2, choices=[2, 3], help="2: the plane, 3: space")
+    ap.add_argument("--out", default=None,
+                    help="folder for the run directories (runs/paper, runs/paper_3d)")
+    ap.add_argument("--figures", default=None,
+                    help="folder for seed 0's figures (docs/figures, docs/figures/3d)")
     args = ap.parse_args(argv)
-    out_root = Path(args.out)
-    dirs = [run(s, out_root) for s in range(args.seeds)]
-    form = [run(s, out_root, formation_only=True) for s in range(args.seeds)]
-    figs = Path(args.figures)
+    out_root = Path(args.out or ("runs/paper" if args.dim == 2 else "runs/paper_3d"))
+    dirs = [run(s, out_root, dim=args.dim) for s in range(args.seeds)]
+    form = [run(s, out_root, formation_only=True, dim=args.dim) for s in range(args.seeds)]
+    figs = Path(args.figures or (HERE.parent / "docs" / "figures" / ("" if args.dim == 2 else "3d")))
     figs.mkdir(parents=True, exist_ok=True)
     for p in plot_run(dirs[0]):
         shutil.copy(p, figs / p.name)

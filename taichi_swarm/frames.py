@@ -132,9 +132,13 @@ class FrameWriter:
 
         side = axes == [0, 2]
         for cx, cy, rad in self.discs:
-            if side:                                   # a cylinder seen from the side
-                gui.rect(to_px([cx - rad, centre[1] + 1e9]), to_px([cx + rad, centre[1] - 1e9]),
-                         radius=1, color=0xBBBBBB)
+            if side:                                   # a cylinder seen from the side: a band
+                x0, x1 = (float(np.clip(to_px([c, 0.0])[0], -0.01, 1.01))
+                          for c in (cx - rad, cx + rad))
+                if x1 > x0:
+                    for k in range(int(np.ceil((x1 - x0) * self.size)) + 1):
+                        xk = min(x0 + k / self.size, x1)
+                        gui.line((xk, 0.0), (xk, 1.0), radius=1, color=0xBBBBBB)
             else:
                 gui.circle(to_px([cx, cy]), radius=max(rad * scale * self.size, 1.0),
                            color=0xBBBBBB)
@@ -142,8 +146,8 @@ class FrameWriter:
             c = [cx, cz] if side else [cx, cy]
             gui.circle(to_px(c), radius=max(rad * scale * self.size, 1.0), color=0xBBBBBB)
         if side and self.floor_z is not None:
-            gui.line(to_px([centre[0] - 1e9, self.floor_z]), to_px([centre[0] + 1e9, self.floor_z]),
-                     radius=2, color=0x886644)
+            zf = float(np.clip(to_px([0.0, self.floor_z])[1], 0.0, 1.0))
+            gui.line((0.0, zf), (1.0, zf), radius=2, color=0x886644)
 
 
 def altitude_colours(z: np.ndarray, lo: float, hi: float) -> np.ndarray:

@@ -219,13 +219,15 @@ def plot_run(run_dir: str | Path, yaw: str = "wrapped") -> list[Path]:
         parents = {k: z[k] for k in z.files if k.startswith("parent_")}
     n = x.shape[0]
     sub = parents["parent_1"][ids] if "parent_1" in parents else np.zeros(n, np.int64)
-    fig, ax = plt.subplots(figsize=(6.5, 6))
+    space = x.shape[1] == 3 and n <= DENSITY_ABOVE       # a 3-D view; large swarms from above
+    fig = plt.figure(figsize=(6.5, 6))
+    ax = fig.add_subplot(projection="3d") if space else fig.add_subplot()
     if n <= DENSITY_ABOVE:
         rgb = palette_rgb(group_colour(sub))
         rgb[sub < 0] = 0.33                          # frozen or removed: grey
         size = float(np.clip(4000.0 / max(n, 1), 2.0, 30.0))
-        ax.scatter(x[:, 0], x[:, 1], c=rgb, s=size, linewidths=0)
-        if n <= 500:
+        ax.scatter(*x.T, c=rgb, s=size, linewidths=0)
+        if n <= 500 and not space:
             ax.quiver(x[:, 0], x[:, 1], np.cos(psi), np.sin(psi), color=rgb, scale=30,
                       width=0.003)
         what = "subgroup"
@@ -244,7 +246,10 @@ def plot_run(run_dir: str | Path, yaw: str = "wrapped") -> list[Path]:
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"{state_path.stem}: n = {n}, coloured by {what}", fontsize=10)
+    if space:
+        ax.set_zlabel("z [m]")
+    view = " (from above)" if x.shape[1] == 3 and not space else ""
+    ax.set_title(f"{state_path.stem}: n = {n}, coloured by {what}{view}", fontsize=10)
     fig.tight_layout()
     out.append(run_dir / "formation.png")
     _save(fig, out[-1])
