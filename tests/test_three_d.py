@@ -309,9 +309,32 @@ def test_run_3d_outputs_resume_and_frames(backend, tmp_path):
         out_dir=tmp_path / "side")
     assert side.status == "completed"
     assert frames[0].read_bytes() != list_frames(tmp_path / "side")[0].read_bytes()
-    # migration moves horizontally: the swarm's height stays while it cruises
-    met = full.metrics
-    assert np.isfinite(met["energy"]).all()
+    assert np.isfinite(full.metrics["energy"]).all()
+    # resume from the last checkpoint gives the same bytes (3-D state and checkpoint)
+    from conftest import final_arrays, resume_as_if_interrupted
+
+    out = tmp_path / "full"
+    ref_csv, ref = (out / "metrics.csv").read_bytes(), final_arrays(out)
+    res = resume_as_if_interrupted(out)
+    assert res.status == "completed"
+    assert (out / "metrics.csv").read_bytes() == ref_csv and final_arrays(out) == ref
+
+
+def test_trajectory_3d_and_horizontal_migration(backend, tmp_path):
+    pytest.importorskip("gsd")
+    cfg = small_config(n=27, dim=3, seed=1, output__trajectory_every=50,
+                       formation__max_steps=600, consensus__max_steps=300)
+    res = ts.run(cfg, out_dir=tmp_path / "run")
+    assert res.status == "completed"
+    tr = ts.read_trajectory(tmp_path / "run")
+    assert all(x.shape == (27, 3) for x in tr["x"])
+    np.testing.assert_allclose(tr["x"][-1], res.final_state.x, atol=1e-4)
+    # migration flies horizontally: between two of its frames the centroid's height stays
+    # while its ground track moves (2 m/s for 1 s; the last frame is the final step)
+    before, last = tr["x"][-3], tr["x"][-2]
+    assert tr["step"][-2] - tr["step"][-3] == 50
+    assert abs(last[:, 2].mean() - before[:, 2].mean()) < 1e-2
+    assert np.linalg.norm(last[:, :2].mean(0) - before[:, :2].mean(0)) == pytest.approx(2.0, rel=0.05)
 
 
 def test_paper_claims_in_3d(backend):
@@ -376,3 +399,38 @@ def test_olfati_saber_3d_matches_the_float64_reference(backend):
         assert np.abs(bare - want).max() > 0.1
     finally:
         eng.release()
+
+
+def test_a_flat_3d_swarm_is_the_2d_swarm(backend):
+    # UAVs at one height, the same layer graph: the 3-D engine gives the 2-D engine's forces
+    # (no vertical part) and metrics, and stays in the plane
+    from taichi_swarm.simulation import Engine
+    from taichi_swarm.state import SwarmState
+
+    n = 500
+    x2 = scatter(n, 25.0 * np.sqrt(n / 27), 31)
+    v2 = np.random.default_rng(2).normal(0, 0.3, (n, 2))
+    topo = build_topology(x2, 2)
+    x3 = np.concatenate([x2, np.full((n, 1), 12.5)], axis=1)
+    v3 = np.concatenate([v2, np.zeros((n, 1))], axis=1)
+    psi = np.zeros(n)
+    flat = Engine(small_config(n=n), SwarmState(x2, v2, psi, 0), topology=topo)
+    space = Engine(small_config(n=n, dim=3), SwarmState(x3, v3, psi, 0), topology=topo)
+    try:
+        tol = TOL[flat.cfg.precision]
+        for _ in range(3):
+            flat.compute_forces(with_metrics=True)
+            space.compute_forces(with_metrics=True)
+            f2, f3 = slots(flat, flat.fields.swarm.f), slots(space, space.fields.swarm.f)
+            assert np.all(f3[:, 2] == 0.0)
+            np.testing.assert_allclose(f3[:, :2], f2, rtol=tol["forces"],
+                                       atol=tol["forces"] * np.abs(f2).max())
+            m2, m3 = flat.metrics(), space.metrics()
+            for key in ("energy", "err_max_l1", "err_max_l2", "min_dist", "vel_disagreement"):
+                assert m3[key] == pytest.approx(m2[key], rel=tol["energies"] * 10, abs=1e-6), key
+            flat.integrate()
+            space.integrate()
+        assert np.all(slots(space, space.fields.swarm.x)[:, 2] == np.float32(12.5))
+    finally:
+        flat.release()
+        space.release()
