@@ -43,11 +43,14 @@ def folded_bucket(cx: ti.i32, cy: ti.i32, cz: ti.i32, gm) -> ti.i32:
     """The row-major index of cell (cx, cy[, cz]) over the box from its lowest cell, modulo
     T (a power of two, so the modulo of the two's complement index is a mask, also when it
     is negative). ``gm``: :func:`grid_view`'s parameters; cz is unused in 2-D."""
+    mask = ti.cast(gm[5] - 1, ti.i64)
     row = ti.cast(cy - gm[2], ti.i64)
-    if ti.static(gm.n == 8):                  # 3-D: (z, y) rows of x cells
-        row += ti.cast(cz - gm[6], ti.i64) * ti.cast(gm[4], ti.i64)
-    idx = row * ti.cast(gm[3], ti.i64) + ti.cast(cx - gm[1], ti.i64)
-    return ti.cast(idx & ti.cast(gm[5] - 1, ti.i64), ti.i32)
+    nx = ti.cast(gm[3], ti.i64)
+    if ti.static(gm.n == 8):   # 3-D: (z, y) rows of x cells; the index modulo T from factors
+        row = (row + ti.cast(cz - gm[6], ti.i64) * ti.cast(gm[4], ti.i64)) & mask  # below T,
+        nx = nx & mask                                       # so no product leaves 64 bits
+    idx = row * nx + ti.cast(cx - gm[1], ti.i64)
+    return ti.cast(idx & mask, ti.i32)
 
 
 @ti.func

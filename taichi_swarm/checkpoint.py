@@ -139,7 +139,7 @@ def _read_checkpoint(path: Path, cfg: Config, run_dir: Path | None) -> dict[str,
     if "controller_state" in d:
         state = json.loads(str(d["controller_state"]))
         if not isinstance(state, dict) or not all(
-                isinstance(v, list) and len(v) == 2
+                isinstance(v, list) and len(v) == cfg.dim
                 and all(isinstance(c, float) and np.isfinite(c) for c in v)
                 for v in state.values()) or (cfg.controller == "olfati_saber"
                                              and set(state) != {"q_r", "p_r"}):

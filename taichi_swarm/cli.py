@@ -227,7 +227,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
     else:
         d = cfg.flocking.d or cfg.model.r0
         what = f"controller={cfg.controller}, d={d:.4g} m, r={cfg.flocking.range_ratio * d:.4g} m"
-    print(f"{args.config}: ok (n={cfg.n}, seed={cfg.seed}, {what}, "
+    space = ", dim=3" if cfg.dim == 3 else ""
+    print(f"{args.config}: ok (n={cfg.n}{space}, seed={cfg.seed}, {what}, "
           f"formation.max_steps={cfg.formation_max_steps})")
     return 0
 

@@ -90,7 +90,8 @@ def starting_state(cfg: Config, given: InitialState | None = None) -> InitialSta
     checks that must fail before any file exists: memory, the trajectory writer's
     library; a start far from the origin in float32 warns about the precision lost."""
     check_memory(cfg.n, cfg.precision,
-                 cfg.realism.bytes_per_slot(cfg.model.dt) if cfg.realism.active else 0)
+                 (cfg.realism.bytes_per_slot(cfg.model.dt) if cfg.realism.active else 0)
+                 + (DIM3_BYTES_PER_SLOT if cfg.dim == 3 else 0))
     if cfg.output.trajectory_every:
         from .trajectory import require_gsd
 
@@ -139,6 +140,7 @@ def check_memory(n: int, precision: str, extra_per_slot: int = 0) -> None:
 BASE_BYTES = 150 * 2**20
 BYTES_PER_SLOT = 260
 TAICHI_RESERVE_BYTES = 2**30
+DIM3_BYTES_PER_SLOT = 24      # the third component of x, v, f and of the nodes' X, F, Facc
 
 
 def start_facts(cfg: Config, row: dict[str, Any], x: np.ndarray, given: bool) -> dict[str, Any]:

@@ -185,7 +185,7 @@ def hilbert_keys(p: np.ndarray, bits: int = HILBERT_BITS) -> np.ndarray:
     The points are quantised to a 2^bits grid over the square; the curve is walked
     HILBERT_CHUNK levels per step through :func:`_hilbert_table`."""
     if p.shape[1] == 3:
-        return hilbert_keys_3d(p)
+        return hilbert_keys_3d(p, min(bits, HILBERT_BITS_3D))
     lo = p.min(axis=0)
     span = float(np.max(p.max(axis=0) - lo))
     side = 1 << bits

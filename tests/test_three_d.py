@@ -213,7 +213,11 @@ def test_hilbert_3d_is_a_curve_and_groups_as_tight_as_greedy():
     k = hilbert_keys_3d(g, bits=3)
     assert sorted(k.tolist()) == list(range(512))
     assert np.all(np.abs(np.diff(g[np.argsort(k)], axis=0)).sum(1) == 1)
-    assert np.array_equal(np.argsort(hilbert_keys(g)), np.argsort(hilbert_keys_3d(g)))
+    # at the full 21 bits the lattice's points fall in distinct top-level cells, in order:
+    # their keys are distinct and sort them along the same curve
+    k21 = hilbert_keys(g * 1.7 + 3.0)
+    assert np.unique(k21).size == 512 and k21.max() < 2 ** 63
+    assert np.array_equal(np.argsort(k21), np.argsort(k))
     x = scatter(3000, cube(3000), 11, dim=3)
     for N0 in (2, 3):
         topo = build_topology(x, N0)
@@ -252,7 +256,13 @@ def test_scatter_3d_box_density_and_lattice():
     ({"output__frame_view": "side"}, "output.frame_view"),
     ({"dim": 3, "obstacles__spheres": [[1.0, 2.0, 3.0]]}, "obstacles.spheres[0]"),
     ({"dim": 3, "obstacles__spheres": [[1.0, 2.0, 3.0, -1.0]]}, "obstacles.spheres[0] radius"),
-    ({"dim": 3, "realism__p_loss": 0.1}, "realism"),
+    ({"dim": 3, "realism__p_loss": 0.1}, "realism.p_loss"),
+    ({"dim": 3, "realism__wind": [1.0, 0.0]}, "realism.wind"),
+    ({"obstacles__floor_z": 5.0}, "obstacles.floor_z"),
+    ({"output__frame_color": "altitude"}, "output.frame_color"),
+    ({"dim": 3, "obstacles__floor_z": 5.0}, "obstacles.floor_z"),
+    ({"dim": 3, "obstacles__floor": True, "altitude": -5.0}, "altitude"),
+    ({"dim": 3, "obstacles__spheres": [[7.0, 7.0, 17.0, 30.0]]}, "obstacles.spheres[0]"),
     ({"dim": 3, "controller": "olfati_saber", "flocking__reference": [1.0, 2.0]},
      "flocking.reference"),
     ({"dim": 3, "output__frame_view": "front"}, "output.frame_view"),
@@ -260,7 +270,8 @@ def test_scatter_3d_box_density_and_lattice():
 def test_bad_3d_settings_name_their_field(over, field):
     with pytest.raises(ConfigError) as e:
         small_config(**over)
-    assert str(e.value).startswith(field + ":"), str(e.value)
+    msg = str(e.value)
+    assert msg.startswith(field + ":") and "\n" not in msg, msg
 
 
 def test_init_arrays_3d_and_shape_errors(backend, tmp_path):
@@ -434,3 +445,18 @@ def test_a_flat_3d_swarm_is_the_2d_swarm(backend):
     finally:
         flat.release()
         space.release()
+
+
+def test_olfati_saber_3d_resumes_exactly(backend, tmp_path):
+    # its checkpoint holds the reference point as a 3-vector
+    from conftest import final_arrays, resume_as_if_interrupted
+
+    cfg = small_config(n=200, dim=3, seed=3, controller="olfati_saber",
+                       obstacles__floor=True, altitude=1.0, formation__max_steps=150,
+                       consensus__max_steps=60, migration__duration=0.6,
+                       output__checkpoint_every=100)
+    out = tmp_path / "run"
+    assert ts.run(cfg, out_dir=out).status == "completed"
+    ref_csv, ref = (out / "metrics.csv").read_bytes(), final_arrays(out)
+    assert resume_as_if_interrupted(out).status == "completed"
+    assert (out / "metrics.csv").read_bytes() == ref_csv and final_arrays(out) == ref

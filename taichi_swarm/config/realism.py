@@ -4,6 +4,7 @@ off is the paper's model, bit for bit."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -76,6 +77,11 @@ class RealismConfig:
     @property
     def windy(self) -> bool:
         return self.gust_sigma > 0 or any(w != 0 for w in self.wind)
+
+    def changed_fields(self) -> list[str]:
+        """The names of the fields not at their defaults (the conditions that are on)."""
+        base = type(self)()
+        return [f.name for f in dataclasses.fields(self) if getattr(self, f.name) != getattr(base, f.name)]
 
     @property
     def active(self) -> bool:

@@ -108,19 +108,27 @@ class Config:
         _check(len(ref) in (0, self.dim), "flocking.reference",
                "[] or " + ("[x, y]" if self.dim == 2 else "[x, y, z]") + f" in m with dim = {self.dim}",
                list(ref))
+        ob = self.obstacles
         if self.dim == 2:
             for name, val, off in (("height", self.height, 0.0), ("altitude", self.altitude, 10.0),
-                                   ("obstacles.floor", self.obstacles.floor, False)):
-                _check(val == off, name, f"{off!r} with dim = 2 (it is a 3-D setting)", val)
-            for name, val, off in (("output.frame_color", self.output.frame_color, "group"),
+                                   ("obstacles.floor", ob.floor, False),
+                                   ("obstacles.floor_z", ob.floor_z, 0.0),
+                                   ("output.frame_color", self.output.frame_color, "group"),
                                    ("output.frame_view", self.output.frame_view, "top")):
                 _check(val == off, name, f"{off!r} with dim = 2 (it is a 3-D setting)", val)
-            _check(not self.obstacles.spheres, "obstacles.spheres",
-                   "empty with dim = 2 (use obstacles.discs)", list(self.obstacles.spheres))
+            _check(not ob.spheres, "obstacles.spheres",
+                   "empty with dim = 2 (use obstacles.discs)", list(ob.spheres))
         else:
-            _check(not self.realism.active, "realism",
-                   "off with dim = 3 (sensing, broadcast and wind conditions are 2-D only)",
-                   "a condition that is on")
+            on = self.realism.changed_fields()
+            _check(not on, f"realism.{on[0] if on else ''}",
+                   "its default with dim = 3 (sensing, broadcast and wind conditions are 2-D "
+                   "only)", getattr(self.realism, on[0]) if on else None)
+            _check(ob.floor or ob.floor_z == 0.0, "obstacles.floor_z",
+                   "0 unless obstacles.floor = true (the plane is off)", ob.floor_z)
+            if ob.floor and not self.init:
+                _check(self.altitude >= ob.floor_z, "altitude",
+                       f">= obstacles.floor_z = {ob.floor_z:g} m (the starting box above the "
+                       "floor)", self.altitude)
         _check(0 <= self.side <= MAX_COORD, "side", f"in [0, {MAX_COORD:g}] m (0 = from density)",
                self.side)
         _check(self.density >= 0 and math.isfinite(self.density), "density",
@@ -136,7 +144,7 @@ class Config:
             _check(not self.init, "init_min_separation",
                    "0 when the start comes from an init file", self.init_min_separation)
             cell = self.lattice_spacing
-            root = "sqrt(n)" if self.dim == 2 else "the lattice's points per axis"
+            root = "ceil(sqrt(n))" if self.dim == 2 else "the lattice's points per axis"
             _check(self.init_min_separation <= cell, "init_min_separation",
                    f"<= the lattice spacing side / {root} = {cell:.4g} m at this density",
                    self.init_min_separation)
@@ -178,6 +186,13 @@ class Config:
                    f"<= r[0] = {self.model.r0} (the grid's reach)", self.output.safety_distance)
         if not self.init:
             side = self.scatter_side
+            if self.dim == 3:
+                z0, z1 = self.altitude, self.altitude + self.scatter_height
+                for k, (cx, cy, cz, rad) in enumerate(ob.spheres):
+                    far = max(math.dist((px, py, pz), (cx, cy, cz)) for px in (0.0, side)
+                              for py in (0.0, side) for pz in (z0, z1))
+                    _check(far > rad, f"obstacles.spheres[{k}]",
+                           "a sphere that does not cover the whole initial box", [cx, cy, cz, rad])
             for k, (cx, cy, rad) in enumerate(self.obstacles.discs):
                 far = max(math.hypot(px - cx, py - cy) for px in (0.0, side) for py in (0.0, side))
                 _check(far > rad, f"obstacles.discs[{k}]",
@@ -301,8 +316,8 @@ class Config:
         (dim = 3, N0 = 3, multi-layer). Four groups can settle there (a tetrahedron), but
         the top layer's four nodes, centroids of symmetric parts of the box, start nearly
         coplanar and first settle as a square, a saddle in space; leaving it takes
-        several closing times (measured at n = 4096: every layer under 2% at step ~4600,
-        at rest at ~7100, with a closing time of 745 steps)."""
+        several closing times (measured at n = 4096, seeds 0-2: every layer under 2% at
+        steps 2203-4582, at rest at 3091-6338, with a closing time of 746 steps)."""
         if self.dim == 3 and self.group_size == 4 and self.controller == "multilayer":
             return 12
         return 2
@@ -342,7 +357,9 @@ class Config:
         from the origin for float32 (``run`` prints them)."""
         out = []
         if not self.init and self.precision == "f32":
-            out += precision_warnings(self.scatter_side, self.model.r0)
+            reach = self.scatter_side if self.dim == 2 else max(
+                self.scatter_side, abs(self.altitude), abs(self.altitude + self.scatter_height))
+            out += precision_warnings(reach, self.model.r0)
         if not self.init and not self.init_min_separation and self.n > 1:
             rho = self.scatter_density               # mean nearest-neighbour distance, Poisson
             nn = 0.5 / math.sqrt(rho) if self.dim == 2 else 0.554 * rho ** (-1.0 / 3.0)
