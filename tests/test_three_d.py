@@ -460,3 +460,22 @@ def test_olfati_saber_3d_resumes_exactly(backend, tmp_path):
     ref_csv, ref = (out / "metrics.csv").read_bytes(), final_arrays(out)
     assert resume_as_if_interrupted(out).status == "completed"
     assert (out / "metrics.csv").read_bytes() == ref_csv and final_arrays(out) == ref
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_issue_command_n4096_settles_as_tetrahedra(seed, tmp_path):
+    # `taichi-swarm run experiments/paper_n27.toml --set dim=3 --set N0=3 --set n=4096`:
+    # every layer under 2% of its r_m and the swarm at rest within the automatic budget,
+    # and the final row (after consensus and migration) still in formation (-m slow:
+    # about a minute per seed)
+    from conftest import PAPER, cli
+
+    out = tmp_path / "run"
+    p = cli("run", PAPER, "--set", "dim=3", "--set", "N0=3", "--set", "n=4096", "--seed", seed,
+            "--set", "output.log_every=10", "--quiet", "--out", out)
+    assert p.returncode == 0, p.stderr
+    man = ts.load_run(out)["manifest"]
+    settle, fin, r = man["summary"]["settling_step"], man["summary"]["final"], man["layer_distances"]
+    assert settle["all_layers_err_2pct"] is not None and settle["at_rest"] is not None
+    assert all(fin[f"err_max_l{m + 1}"] < 1e-3 * r[m] for m in range(len(r)))
