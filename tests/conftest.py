@@ -105,6 +105,26 @@ def make_sim(x, N0=2, v=None, psi=None, **over):
     return Engine(cfg, st)
 
 
+def brute_neighbours(x, radius):
+    """All-pairs reference of the grid: per UAV the count of others within ``radius``, the
+    sum of their (id + 1)^2, and the distance matrix (inf on the diagonal)."""
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    near = d < radius
+    ids = (np.arange(x.shape[0]) + 1) ** 2
+    return near.sum(1), (near * ids[None]).sum(1), d
+
+
+def energy_trace(sim, steps: int) -> np.ndarray:
+    """The engine's total energy [m^2/s^2] before each of ``steps`` integration steps."""
+    E = []
+    for _ in range(steps):
+        sim.compute_forces(with_metrics=True)
+        E.append(sim.metrics()["energy"])
+        sim.integrate()
+    return np.asarray(E)
+
+
 def slots(sim, fld):
     """A per-UAV field of the engine in slot order, float64."""
     return fld.to_numpy()[: sim.n].astype(np.float64)

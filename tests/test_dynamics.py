@@ -8,7 +8,7 @@ import taichi_swarm as ts
 from taichi_swarm.runner import initial_state
 from taichi_swarm.simulation import Engine, InitialState
 
-from conftest import TOL, make_sim, scatter, slots, small_config
+from conftest import TOL, energy_trace, make_sim, scatter, slots, small_config
 
 
 def check_integration(sim):
@@ -98,12 +98,7 @@ def test_energy_never_increases_for_full_trees(backend, n, seed, law):
     cfg = small_config(n=n, seed=seed, model__collision=law)
     sim = Engine(cfg, initial_state(cfg))
     try:
-        E = []
-        for _ in range(600):
-            sim.compute_forces(with_metrics=True)
-            E.append(sim.metrics()["energy"])
-            sim.integrate()
-        E = np.asarray(E)
+        E = energy_trace(sim, 600)
         assert np.all(np.diff(E) <= 1e-5 * E[0]), np.diff(E).max() / E[0]
         assert E[-1] < 1e-2 * E[0]                    # and it really decays
     finally:

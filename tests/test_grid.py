@@ -4,7 +4,7 @@ against brute force."""
 import numpy as np
 import pytest
 
-from conftest import TOL, make_sim, scatter, slots
+from conftest import TOL, brute_neighbours, make_sim, scatter, slots
 
 
 def border_outlier_cloud():
@@ -13,14 +13,6 @@ def border_outlier_cloud():
     x = np.concatenate([lattice, scatter(60, 12.0, 9), [[1e5, -3e4], [-7e4, 2e4]],
                         [[3.0, 3.0]] * 3, [[-0.0, 4.0], [4.0, -1e-7]]])
     return x
-
-
-def brute_neighbours(x, radius):
-    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
-    np.fill_diagonal(d, np.inf)
-    near = d < radius
-    ids = (np.arange(x.shape[0]) + 1) ** 2
-    return near.sum(1), (near * ids[None]).sum(1), d
 
 
 def clumps(k, spread, step, seed):

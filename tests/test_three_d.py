@@ -12,21 +12,13 @@ from taichi_swarm.config import ConfigError, group_circumradius
 from taichi_swarm.topology import (build_topology, hilbert_keys, hilbert_keys_3d,
                                    subgroup_tightness)
 
-from conftest import TOL, make_sim, scatter, slots, small_config
+from conftest import TOL, brute_neighbours, energy_trace, make_sim, scatter, slots, small_config
 
 RHO3 = (27 / 625) ** 1.5          # the paper's spacing in volume terms [UAVs per m^3]
 
 
 def cube(n):
     return (n / RHO3) ** (1 / 3)
-
-
-def brute_neighbours(x, radius):
-    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
-    np.fill_diagonal(d, np.inf)
-    near = d < radius
-    ids = (np.arange(x.shape[0]) + 1) ** 2
-    return near.sum(1), (near * ids[None]).sum(1), d
 
 
 def faces_corners_outliers():
@@ -162,12 +154,7 @@ def test_energy_3d_never_increases(backend, n, N0, law):
         x = slots(sim, sim.fields.swarm.x)
         want = ref.energy(sim.topology, x, 0 * x, sim.r_layer, m.zeta, m.eta, m.r0, m.d_clamp,
                           law)
-        E = []
-        for _ in range(600):
-            sim.compute_forces(with_metrics=True)
-            E.append(sim.metrics()["energy"])
-            sim.integrate()
-        E = np.asarray(E)
+        E = energy_trace(sim, 600)
         assert E[0] == pytest.approx(want["energy"], rel=TOL[cfg.precision]["energies"])
         assert np.all(np.diff(E) <= 1e-5 * E[0]), np.diff(E).max() / E[0]
         assert E[-1] < 1e-2 * E[0]
