@@ -117,7 +117,7 @@ class Config:
                                    ("output.frame_view", self.output.frame_view, "top")):
                 _check(val == off, name, f"{off!r} with dim = 2 (it is a 3-D setting)", val)
             _check(not ob.spheres, "obstacles.spheres",
-                   "empty with dim = 2 (use obstacles.discs)", list(ob.spheres))
+                   "empty with dim = 2 (use obstacles.discs)", [list(b) for b in ob.spheres])
         else:
             on = self.realism.changed_fields()
             _check(not on, f"realism.{on[0] if on else ''}",
