@@ -131,13 +131,14 @@ class Config:
                        "floor)", self.altitude)
         _check(0 <= self.side <= MAX_COORD, "side", f"in [0, {MAX_COORD:g}] m (0 = from density)",
                self.side)
+        unit = "m^2" if self.dim == 2 else "m^3"
         _check(self.density >= 0 and math.isfinite(self.density), "density",
-               ">= 0 UAVs per m^2 (0 = the paper's)", self.density)
+               f">= 0 UAVs per {unit} (0 = the paper's)", self.density)
         _check(not (self.side > 0 and self.density > 0), "density",
                f"0 when side is set (side = {self.side:g} m fixes the density)", self.density)
         _check(self.scatter_side <= MAX_COORD, "density",
-               f">= n / {MAX_COORD:g}^2 = {self.n / MAX_COORD ** 2:.3g} per m^2 (the scatter's "
-               f"side at most {MAX_COORD:g} m)", self.density)
+               f">= n / {MAX_COORD:g}^{self.dim} = {self.n / MAX_COORD ** self.dim:.3g} per {unit} "
+               f"(the scatter's side at most {MAX_COORD:g} m)", self.density)
         _check(self.init_min_separation >= 0 and math.isfinite(self.init_min_separation),
                "init_min_separation", ">= 0 [m] (0 = uniform scatter)", self.init_min_separation)
         if self.init_min_separation > 0:
