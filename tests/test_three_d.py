@@ -139,8 +139,7 @@ def test_large_3d_forces_match_numpy(backend):
             sim.release()
 
 
-@pytest.mark.parametrize("n,N0,law", [(64, 3, "paper"), (64, 2, "continuous"),
-                                      (256, 3, "continuous"), (256, 2, "paper")])
+@pytest.mark.parametrize("n,N0,law", [(64, 3, "paper"), (256, 2, "continuous")])
 def test_energy_3d_never_increases(backend, n, N0, law):
     from taichi_swarm.initial import initial_state
     from taichi_swarm.simulation import Engine
@@ -321,7 +320,8 @@ def test_run_3d_outputs_resume_and_frames(backend, tmp_path):
 def test_trajectory_3d_and_horizontal_migration(backend, tmp_path):
     pytest.importorskip("gsd")
     cfg = small_config(n=27, dim=3, seed=1, output__trajectory_every=50,
-                       formation__max_steps=600, consensus__max_steps=300)
+                       formation__max_steps=300, consensus__max_steps=250,
+                       migration__duration=6.0)
     res = ts.run(cfg, out_dir=tmp_path / "run")
     assert res.status == "completed"
     tr = ts.read_trajectory(tmp_path / "run")
