@@ -182,6 +182,23 @@ def folded_side(gd: ti.template(), n: ti.i32, sq, min_cell: float) -> float:
 
 
 @ti.func
+def scan_totals(gd: ti.template(), sums: ti.template(), sqs: ti.template(), k: ti.i32, n: ti.i32,
+                min_cell: float):
+    """Serially: ``sums[0:k]`` into their exclusive prefix sums, the total into
+    ``start[T]``, and the next folded side from the total of ``sqs[0:k]`` (the squared
+    bucket counts) into ``fmeta[1]``."""
+    acc = 0
+    sq = ti.cast(0, ti.i64)
+    for b in range(k):
+        t = sums[b]
+        sums[b] = acc
+        acc += t
+        sq += sqs[b]
+    gd.start[gd.T] = acc
+    gd.fmeta[1] = folded_side(gd, n, sq, min_cell)
+
+
+@ti.func
 def box_combine(bx, q):
     """The bounding box (lo, hi: 2 D entries) of the boxes bx and q."""
     D = ti.static(bx.n // 2)
@@ -312,15 +329,7 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
             gd.csq[ch] = s2
         ti.loop_config(serialize=True)
         for _ in range(1):
-            acc = 0
-            sq = ti.cast(0, ti.i64)
-            for ch in range(nch):
-                t = gd.csum[ch]
-                gd.csum[ch] = acc
-                acc += t
-                sq += gd.csq[ch]
-            gd.start[T] = acc
-            gd.fmeta[1] = folded_side(gd, n, sq, min_cell)
+            scan_totals(gd, gd.csum, gd.csq, nch, n, min_cell)
         for ch in range(nch):
             acc = gd.csum[ch]
             for b in range(ch * SCAN_CHUNK, ti.min(nb, (ch + 1) * SCAN_CHUNK)):
@@ -330,15 +339,7 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
     else:
         ti.loop_config(serialize=True)
         for _ in range(1):
-            acc = 0
-            sq = ti.cast(0, ti.i64)
-            for b in range(nb):
-                t = gd.bsum[b]
-                gd.bsum[b] = acc
-                acc += t
-                sq += gd.bsq[b]
-            gd.start[T] = acc
-            gd.fmeta[1] = folded_side(gd, n, sq, min_cell)
+            scan_totals(gd, gd.bsum, gd.bsq, nb, n, min_cell)
     for b in range(nb):
         acc = gd.bsum[b]
         for j in range(B):
