@@ -8,13 +8,14 @@ never leaves a truncated file. CSV logs are appended one complete row per
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, BinaryIO, Iterable, Iterator
 
 import numpy as np
 
@@ -34,14 +35,18 @@ def file_mode() -> int:
     return 0o666 & ~_umask()
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file and a rename (mode: the umask's)."""
+@contextlib.contextmanager
+def atomic_file(path: Path) -> Iterator[BinaryIO]:
+    """A binary file handle whose contents replace ``path`` (a temporary file in the same
+    folder, flushed, fsynced and renamed into place) only when the block ends without an
+    exception; otherwise the temporary file is removed and ``path`` is untouched.
+    Mode: the umask's."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, file_mode())
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+            yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -49,6 +54,12 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file and a rename (mode: the umask's)."""
+    with atomic_file(path) as fh:
+        fh.write(data)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -80,10 +91,10 @@ def _json_default(o: Any) -> Any:
 
 
 def save_npz(path: Path, **arrays: Any) -> None:
-    """np.savez to ``path`` atomically."""
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
+    """np.savez to ``path`` atomically, streamed to the temporary file (no copy of the
+    archive in memory)."""
+    with atomic_file(path) as fh:
+        np.savez(fh, **arrays)
 
 
 def save_state(path: Path, state: InitialState, **extra: Any) -> None:

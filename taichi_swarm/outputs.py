@@ -123,9 +123,10 @@ class RunOutputs:
         return err
 
     def finish(self, engine: Any, status: str, message: str, close_err: str,
-               manifest: Any) -> tuple[str, str]:
+               manifest: Any, state: Any = None) -> tuple[str, str]:
         """Finish the run's files after :meth:`close` (``close_err``: what it reported):
-        the final state of a completed or stopped run; the final manifest,
+        the final state of a completed or stopped run (``state``: the engine's, already
+        read back, or None to read it); the final manifest,
         ``manifest(status, message)``. An interrupted run with no checkpoint to resume
         from becomes 'failed'. Returns the (status, message) the manifest records."""
         err = close_err
@@ -140,7 +141,7 @@ class RunOutputs:
             message += "; no checkpoint was written before it (start the run again)"
         if status in ("completed", "stopped"):
             try:
-                self.save_state("state_final.npz", engine)
+                self.save_state("state_final.npz", engine, state)
             except (OSError, FloatingPointError) as exc:
                 status, message = "failed", one_line(exc)
         err = self.write_manifest(manifest(status, message))
@@ -149,11 +150,12 @@ class RunOutputs:
         return status, message
 
     # -- whole files ----------------------------------------------------------
-    def save_state(self, name: str, engine: Any) -> None:
-        """A state file, only of a finite state (a diverged state is never written)."""
+    def save_state(self, name: str, engine: Any, state: Any = None) -> None:
+        """A state file of ``state`` (None: the engine's, read back), only of a finite state
+        (a diverged state is never written)."""
         if self.out is None:
             return
-        st = engine.state()
+        st = engine.state() if state is None else state
         if not (np.all(np.isfinite(st.x)) and np.all(np.isfinite(st.v))
                 and np.all(np.isfinite(st.psi))):
             raise FloatingPointError(f"{name}: the state is not finite; not written")

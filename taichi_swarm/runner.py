@@ -289,7 +289,8 @@ class Runner:
         status, message = self.outputs.finish(eng, status, message, close_err, lambda st, msg: self._manifest(
             st, {"end": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                  "wall_time_s": round(wall, 3), "steps": eng.step_count, "start_state": ls.start,
-                 "message": msg, "resumed_at": ls.resumed_at, "summary": summary}))
+                 "message": msg, "resumed_at": ls.resumed_at, "summary": summary}),
+            state=final_state)
         if self.lock is not None:
             self.lock.release()
         ids = eng.ids.copy()

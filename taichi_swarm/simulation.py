@@ -193,10 +193,11 @@ class Engine:
         sw, n, order = self.fields.swarm, self.n, self.slot_rows
         out = []
         for fld in (sw.x, sw.v, sw.psi):
-            a = fld.to_numpy()[:n].astype(np.float64)
-            b = np.empty_like(a)
-            b[order] = a
+            a = fld.to_numpy()
+            b = np.empty((n,) + a.shape[1:], np.float64)
+            b[order] = a[:n]                       # float32 -> float64 exactly, by row
             out.append(b)
+            del a
         return InitialState(out[0], out[1], out[2], self.step_count)
 
     def columns(self) -> list[str]:

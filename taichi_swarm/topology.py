@@ -118,6 +118,7 @@ HILBERT_CHUNK = 4        # curve levels per table lookup in :func:`hilbert_keys`
 
 
 @functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=None)
 def _hilbert_table(k: int) -> tuple[np.ndarray, np.ndarray]:
     """The Hilbert curve k levels at a time: for a state (bit 1: x and y swapped, bit 0:
     both complemented) and k bits of x and of y, the curve's 2k bits and the next state;
@@ -136,6 +137,7 @@ def _hilbert_table(k: int) -> tuple[np.ndarray, np.ndarray]:
                 comp ^= rx
                 swap ^= 1
         dtab[idx], stab[idx] = d, (swap << 1) | comp
+    dtab.flags.writeable = stab.flags.writeable = False      # cached: shared by every call
     return dtab, stab
 
 
@@ -191,20 +193,32 @@ def hilbert_keys(p: np.ndarray, bits: int = HILBERT_BITS) -> np.ndarray:
     side = 1 << bits
     if span <= 0:
         return np.zeros(p.shape[0], dtype=np.int64)
-    q = np.floor((p - lo) / span * (side - 1)).astype(np.int64)
-    x, y = q[:, 0], q[:, 1]
+    it = np.int32 if bits <= 31 else np.int64              # the narrowest exact type
+    x, y = (np.floor((p[:, a] - lo[a]) / span * (side - 1)).astype(it) for a in (0, 1))
     d = np.zeros(p.shape[0], dtype=np.int64)
-    state = np.zeros(p.shape[0], dtype=np.int64)
+    state = np.zeros(p.shape[0], dtype=it)
     shift = bits
     while shift > 0:
         k = shift % HILBERT_CHUNK or HILBERT_CHUNK        # the top chunk may be shorter
         shift -= k
         dtab, stab = _hilbert_table(k)
+        stab = stab.astype(it)
         mask = (1 << k) - 1
         idx = (state << (2 * k)) | (((x >> shift) & mask) << k) | ((y >> shift) & mask)
         d = (d << (2 * k)) | dtab[idx]
         state = stab[idx]
     return d
+
+
+def curve_order(keys: np.ndarray) -> np.ndarray:
+    """The stable argsort of ``keys`` (k,) int64: an unstable sort (about twice as fast),
+    and the stable one only where two keys are equal (points in one quantisation cell),
+    the one case where the two can differ."""
+    seq = np.argsort(keys)
+    ks = keys[seq]
+    if ks.shape[0] > 1 and np.any(ks[1:] == ks[:-1]):
+        seq = np.argsort(keys, kind="stable")
+    return seq
 
 
 def _group_sizes(k: int, g: int) -> np.ndarray:
@@ -281,11 +295,12 @@ def _refine_runs(pos: np.ndarray, w: np.ndarray, seq: np.ndarray, first: np.ndar
         sq = P[..., 0] ** 2 + P[..., 1] ** 2
         for d in range(2, D):
             sq = sq + P[..., d] ** 2
+        R = P.shape[0]
         A = np.stack([W] + [W * P[..., d] for d in range(D)] + [W * sq],
-                     axis=1)                                        # (R, D + 2, tot)
+                     axis=1).reshape(R * (D + 2), tot)              # (R (D + 2), tot)
 
-        def cost(m: np.ndarray) -> np.ndarray:
-            sums = np.moveaxis(A @ m.T, 1, 0)                       # each (R, S)
+        def cost(m: np.ndarray) -> np.ndarray:                      # one matrix product
+            sums = np.moveaxis((A @ m.T).reshape(R, D + 2, -1), 1, 0)   # each (R, S)
             s2 = sums[1] * sums[1] + sums[2] * sums[2]
             for d in range(3, D + 1):
                 s2 = s2 + sums[d] * sums[d]
@@ -303,7 +318,7 @@ def _group_level(pos: np.ndarray, weight: np.ndarray, g: int,
                  refine: bool) -> tuple[np.ndarray, np.ndarray]:
     """(parent, rank) of the k nodes at ``pos``: their group and place along the curve."""
     k = pos.shape[0]
-    seq = np.argsort(hilbert_keys(pos), kind="stable")
+    seq = curve_order(hilbert_keys(pos))
     sizes = _group_sizes(k, g)
     if refine:
         for start in (0, 1, 0, 1):
@@ -338,7 +353,7 @@ def _group_keeping(x: np.ndarray, keep: np.ndarray, g: int,
         lab[free] = (lab.max() + 1 if kept.size else 0) + sub
     _, parent = np.unique(lab, return_inverse=True)
     rank = np.empty(n, dtype=np.int64)
-    rank[np.argsort(hilbert_keys(x), kind="stable")] = np.arange(n, dtype=np.int64)
+    rank[curve_order(hilbert_keys(x))] = np.arange(n, dtype=np.int64)
     return parent.astype(np.int64), rank
 
 
@@ -379,14 +394,18 @@ def build_topology(x: np.ndarray, N0: int, refine: bool = True,
     child_ptr: list[np.ndarray] = []
     for m in range(L, 0, -1):
         par = label[parents[m - 1]]              # new label of each level-(m-1) node's parent
-        seq = np.lexsort((ranks[m - 1], par))    # by parent, then along the curve
+        # by parent, then along the curve: one sort of a unique int64 key (rank < k, par < k)
+        k_prev = np.int64(ranks[m - 1].shape[0])
+        seq = np.argsort(par * k_prev + ranks[m - 1])
         new_label = np.empty_like(seq)
         new_label[seq] = np.arange(seq.shape[0], dtype=np.int64)
         counts = np.bincount(par, minlength=label.shape[0])
         child_ptr.append(np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
         label = new_label
     child_ptr.reverse()
-    order = np.argsort(label, kind="stable") if L else np.arange(n, dtype=np.int64)
+    order = np.arange(n, dtype=np.int64)
+    if L:                                        # label is a permutation: invert it
+        order[label] = np.arange(n, dtype=np.int64)
     return Topology(order=order.astype(np.int64), child_ptr=tuple(child_ptr), g=g)
 
 

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ..topology import Topology, hilbert_keys
+from ..topology import Topology, curve_order, hilbert_keys
 
 
 def sigma_norm(z: float, eps: float) -> float:
@@ -90,7 +90,7 @@ class OlfatiSaberController:
         self.cfg, self.fields = cfg, fields
         n_active = x_active.shape[0]
         if topology is None:
-            order = np.argsort(hilbert_keys(x_active), kind="stable").astype(np.int64) \
+            order = curve_order(hilbert_keys(x_active)).astype(np.int64) \
                 if n_active > 1 else np.zeros(n_active, np.int64)
             topology = Topology(order=order, child_ptr=(), g=cfg.g)
         if topology.n != n_active or topology.n_layers:
