@@ -18,12 +18,30 @@ import taichi as ti
 from .limits import HIST_BINS, MAX_DISCS, MAX_LEVELS, SCAN_CHUNK  # noqa: F401  (re-exported)
 
 
-def capacity_for(n: int) -> int:
-    """Power of two >= max(n, 1024): the capacity class of a swarm of n UAVs."""
+#: Above this many slots, capacity classes come in quarter octaves, not octaves.
+FINE_CLASSES_ABOVE = 1 << 20
+
+
+def power_of_two_for(n: int) -> int:
+    """The smallest power of two >= max(n, 1024)."""
     cap = 1024
     while cap < n:
         cap *= 2
     return cap
+
+
+def capacity_for(n: int) -> int:
+    """The capacity class of a swarm of n UAVs: the power of two >= max(n, 1024) up to
+    2^20; above, the smallest 2^k * (5/4, 3/2, 7/4 or 2) >= n, so that fields waste at
+    most a quarter of their rows where they are large (10^7 UAVs: 10485760 slots, not
+    16777216). Kernels compile once per class; the neighbour grid's bucket count and
+    the metric blocks follow the power of two (:func:`power_of_two_for`), so a class
+    changes memory only, never a result."""
+    p2 = power_of_two_for(n)
+    if p2 <= FINE_CLASSES_ABOVE:
+        return p2
+    quarter = p2 // 8                       # p2 / 2 * (1 + j / 4), j = 1..4
+    return p2 // 2 + quarter * -(-(n - p2 // 2) // quarter)
 
 
 class SwarmFields:
@@ -90,7 +108,7 @@ class GridFields:
 
     def __init__(self, cap: int, dim: int = 2):
         self.dim = dim
-        T = self.T = self.BUCKETS_PER_UAV * cap
+        T = self.T = self.BUCKETS_PER_UAV * power_of_two_for(cap)
         assert T & (T - 1) == 0, "the folded grid's bucket index is a mask: T a power of two"
         self.count = ti.field(ti.i32, T)
         self.start = ti.field(ti.i32, T + 1)
@@ -214,6 +232,7 @@ class FieldSet:
         self.metrics = MetricFields(cap, metric_block(cap))
         self.in_use = False
         self._extra: dict[str, object] = {}
+        self._graph_cap = cap
 
     def extra(self, name: str, make):
         """A controller's own container (``make(cap)``), allocated on first use and kept
@@ -222,10 +241,23 @@ class FieldSet:
             self._extra[name] = make(self.cap)
         return self._extra[name]
 
+    def size_graph(self, n_nodes: int) -> None:
+        """Choose the layer graph's container for a graph of ``n_nodes`` nodes (fewer than
+        the UAVs): the set's capacity up to 2^20 slots (one container, compiled once per
+        class), above it the capacity class of the node count (10^7 UAVs in triangles:
+        about 5 * 10^6 nodes in 5242880 rows, not 10485760)."""
+        self._graph_cap = self.cap if self.cap <= FINE_CLASSES_ABOVE \
+            else min(self.cap, capacity_for(n_nodes))
+
     @property
     def graph(self) -> "GraphFields":
-        """The layer graph's container (the multi-layer controller's)."""
-        return self.extra("graph", lambda cap: GraphFields(cap, self.dim))
+        """The layer graph's container (the multi-layer controller's), of the capacity
+        :meth:`size_graph` chose (the set's own by default)."""
+        gc = self._graph_cap
+        name = "graph" if gc == self.cap else f"graph_{gc}"
+        if name not in self._extra:
+            self._extra[name] = GraphFields(gc, self.dim)
+        return self._extra[name]
 
 
 def metric_block(cap: int) -> int:
@@ -237,7 +269,7 @@ def metric_block(cap: int) -> int:
     """
     if not _on_cpu():
         return 256
-    return min(4096, max(64, cap // 4096))
+    return min(4096, max(64, power_of_two_for(cap) // 4096))
 
 
 def _on_cpu() -> bool:

@@ -7,6 +7,7 @@ API and the test fixture call :func:`init_backend` once per process.
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -110,3 +111,27 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
 
 def current_backend() -> Backend | None:
     return _current
+
+
+def release_free_memory() -> None:
+    """Hand the heap's free pages back to the operating system (glibc's ``malloc_trim``),
+    after a phase that freed large temporary arrays (the layer graph's build), so they do
+    not add to the peak memory of what is allocated next. A no-op where the C library
+    has no such call."""
+    global _libc
+    if _libc is None:
+        _libc = False
+        if sys.platform.startswith("linux"):
+            try:
+                import ctypes
+
+                lib = ctypes.CDLL(None)
+                lib.malloc_trim.argtypes = [ctypes.c_size_t]
+                _libc = lib
+            except (OSError, AttributeError):
+                _libc = False
+    if _libc:
+        _libc.malloc_trim(0)
+
+
+_libc: Any = None

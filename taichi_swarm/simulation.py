@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from .controllers import make_controller
+from .backend import release_free_memory
+from .controllers import make_controller, topology_for
 from .headings import make_headings
 from .metrics import MetricsRecorder, wrap_angle
 from .state import InitialState, SwarmState, check_state_arrays  # noqa: F401  (re-exported)
@@ -54,10 +55,15 @@ class Engine:
         if be is None:
             raise RuntimeError("engine: initialise the backend first (backend.init_backend)")
         self._pool = be.pool
-        self.fields = self._pool.acquire(n, cfg.dim)
         keep = None if keep_subgroups is None else np.asarray(keep_subgroups)[active]
-        self.controller = make_controller(cfg, self.fields, state.x[active], topology=topology,
+        x_active = state.x[active]
+        if topology is None:            # built before the fields: its temporaries go first
+            topology = topology_for(cfg, x_active, keep)
+            release_free_memory()
+        self.fields = self._pool.acquire(n, cfg.dim)
+        self.controller = make_controller(cfg, self.fields, x_active, topology=topology,
                                           keep_subgroups=keep)
+        del x_active
         self.slot_rows = np.concatenate([active[self.controller.slot_order()],
                                          np.nonzero(self.frozen)[0]]).astype(np.int64)
         self.slot_ids = self.ids[self.slot_rows]

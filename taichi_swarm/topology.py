@@ -236,8 +236,8 @@ def _group_sizes(k: int, g: int) -> np.ndarray:
     return sizes
 
 
-def _refine_pairs(pos: np.ndarray, w: np.ndarray, seq: np.ndarray, sizes: np.ndarray,
-                  start: int) -> None:
+def _refine_pairs(cols: tuple[np.ndarray, ...], w: np.ndarray, seq: np.ndarray,
+                  sizes: np.ndarray, start: int) -> None:
     """Re-split neighbouring runs (2j+start, 2j+start+1) along the curve if it helps.
 
     Works in place on ``seq`` (node ids along the curve); run sizes are kept.
@@ -251,7 +251,7 @@ def _refine_pairs(pos: np.ndarray, w: np.ndarray, seq: np.ndarray, sizes: np.nda
             sel = runs[(sizes[runs] == s1) & (sizes[runs + 1] == s2)]
             if sel.size == 0 or s1 + s2 > 10:
                 continue
-            _refine_runs(pos, w, seq, ptr[sel], int(s1), int(s2))
+            _refine_runs(cols, w, seq, ptr[sel], int(s1), int(s2))
 
 
 REFINE_CHUNK = 8192      # runs per batch of :func:`_refine_runs` (bounds its memory)
@@ -273,9 +273,10 @@ def _split_masks(s1: int, s2: int) -> tuple[np.ndarray, np.ndarray]:
     return masks, perms
 
 
-def _refine_runs(pos: np.ndarray, w: np.ndarray, seq: np.ndarray, first: np.ndarray,
-                 s1: int, s2: int) -> None:
-    """Best split of the members of each run pair starting at ``first`` (positions in seq).
+def _refine_runs(cols: tuple[np.ndarray, ...], w: np.ndarray, seq: np.ndarray,
+                 first: np.ndarray, s1: int, s2: int) -> None:
+    """Best split of the members of each run pair starting at ``first`` (positions in seq);
+    ``cols``: the nodes' coordinates, one (k,) array per axis.
 
     A group's cost is sum w |p|^2 - |sum w p|^2 / sum w (the weighted sum of squared
     distances to its weighted centroid), every split's sums at once as products with
@@ -284,29 +285,29 @@ def _refine_runs(pos: np.ndarray, w: np.ndarray, seq: np.ndarray, first: np.ndar
     REFINE_RTOL of the identity's cost (rounding never re-splits a pair)."""
     tot = s1 + s2
     masks, perms = _split_masks(s1, s2)
-    comp = 1.0 - masks
+    S = masks.shape[0]
+    both = np.ascontiguousarray(np.concatenate([masks, 1.0 - masks]).T)   # (tot, 2 S)
     for c0 in range(0, first.shape[0], REFINE_CHUNK):
         idx = first[c0:c0 + REFINE_CHUNK, None] + np.arange(tot)[None, :]  # (R, tot) in seq
         members = seq[idx]
-        P = pos[members]                                            # (R, tot, D)
-        P = P - P[:, :1, :]
-        W = w[members]
-        D = P.shape[2]
-        sq = P[..., 0] ** 2 + P[..., 1] ** 2
-        for d in range(2, D):
-            sq = sq + P[..., d] ** 2
-        R = P.shape[0]
-        A = np.stack([W] + [W * P[..., d] for d in range(D)] + [W * sq],
-                     axis=1).reshape(R * (D + 2), tot)              # (R (D + 2), tot)
+        R, D = idx.shape[0], len(cols)
+        A = np.empty((R, D + 2, tot))                               # W, W p_d, W |p|^2
+        A[:, 0] = w[members]
+        sq = None
+        for d, c in enumerate(cols):
+            cm = c[members]
+            pd = cm - cm[:, :1]
+            np.multiply(A[:, 0], pd, out=A[:, 1 + d])
+            sq = pd ** 2 if sq is None else sq + pd ** 2
+        np.multiply(A[:, 0], sq, out=A[:, D + 1])
+        A = A.reshape(R * (D + 2), tot)
 
-        def cost(m: np.ndarray) -> np.ndarray:                      # one matrix product
-            sums = np.moveaxis((A @ m.T).reshape(R, D + 2, -1), 1, 0)   # each (R, S)
-            s2 = sums[1] * sums[1] + sums[2] * sums[2]
-            for d in range(3, D + 1):
-                s2 = s2 + sums[d] * sums[d]
-            return sums[D + 1] - s2 / sums[0]
-
-        costs = cost(masks) + cost(comp)                            # (R, S)
+        sums = np.moveaxis((A @ both).reshape(R, D + 2, 2 * S), 1, 0)   # each (R, 2 S)
+        s2 = sums[1] * sums[1] + sums[2] * sums[2]
+        for d in range(3, D + 1):
+            s2 = s2 + sums[d] * sums[d]
+        part = sums[D + 1] - s2 / sums[0]                           # a run's cost, every split
+        costs = part[:, :S] + part[:, S:]                           # (R, S): both runs
         best = np.argmin(costs, axis=1)
         gain = costs[:, 0] - costs[np.arange(best.shape[0]), best]
         better = np.nonzero((best != 0) & (gain > REFINE_RTOL * np.abs(costs[:, 0])))[0]
@@ -320,9 +321,13 @@ def _group_level(pos: np.ndarray, weight: np.ndarray, g: int,
     k = pos.shape[0]
     seq = curve_order(hilbert_keys(pos))
     sizes = _group_sizes(k, g)
-    if refine:
+    if refine:        # on copies in curve order: the re-splits read neighbouring memory
+        local = np.arange(k, dtype=np.int64)
+        cols = tuple(np.ascontiguousarray(pos[seq, d]) for d in range(pos.shape[1]))
+        w_c = weight[seq]
         for start in (0, 1, 0, 1):
-            _refine_pairs(pos, weight, seq, sizes, start)
+            _refine_pairs(cols, w_c, local, sizes, start)
+        seq = seq[local]
     parent = np.empty(k, dtype=np.int64)
     parent[seq] = np.repeat(np.arange(sizes.shape[0], dtype=np.int64), sizes)
     rank = np.empty(k, dtype=np.int64)

@@ -187,8 +187,18 @@ def test_refinement_takes_the_cheapest_split(n, N0):
         seq = np.argsort(hilbert_keys(x), kind="stable")
         want = seq.copy()
         refine_by_enumeration(x, w, want, sizes, start)
-        T._refine_pairs(x, w, seq, sizes, start)
+        T._refine_pairs(tuple(x[:, d].copy() for d in range(x.shape[1])), w, seq, sizes, start)
         ptr = np.concatenate([[0], np.cumsum(sizes)])
         got_groups = [frozenset(seq[a:b].tolist()) for a, b in zip(ptr[:-1], ptr[1:])]
         want_groups = [frozenset(want[a:b].tolist()) for a, b in zip(ptr[:-1], ptr[1:])]
         assert got_groups == want_groups
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_curve_order_is_the_stable_argsort(ties):
+    # the unstable sort is taken only where it cannot differ from the stable one
+    from taichi_swarm.topology import curve_order
+
+    rng = np.random.default_rng(3)
+    keys = rng.integers(0, 50 if ties else 2**62, 20000)
+    assert np.array_equal(curve_order(keys), np.argsort(keys, kind="stable"))

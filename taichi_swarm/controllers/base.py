@@ -24,6 +24,13 @@ class Controller(Protocol):
     r_layer: list[float]
     """desired distance of each layer [m] (a flat controller: its lattice spacing)"""
 
+    @staticmethod
+    def topology_for(cfg: Any, x_active: np.ndarray,
+                     keep_subgroups: np.ndarray | None = None) -> Any:
+        """The Topology (graph, or slot order alone) the constructor builds when it is
+        given none, from the active UAVs' positions (n_active, dim) [m]; no fields."""
+        ...
+
     def slot_order(self) -> np.ndarray:
         """(n_active,) int64: the active UAV (index into the positions it was built
         from) held in each slot."""

@@ -60,12 +60,18 @@ class MultiLayerController:
 
     name = "multilayer"
 
+    @staticmethod
+    def topology_for(cfg: Any, x_active: np.ndarray,
+                     keep_subgroups: np.ndarray | None = None) -> Topology:
+        """The layer graph over the active UAVs at ``x_active`` (n_active, dim) [m]."""
+        return build_topology(x_active, cfg.N0, keep_subgroups=keep_subgroups)
+
     def __init__(self, cfg: Any, fields: Any, x_active: np.ndarray,
                  topology: Topology | None = None, keep_subgroups: np.ndarray | None = None):
         self.cfg = cfg
         self.fields = fields
         if topology is None:
-            topology = build_topology(x_active, cfg.N0, keep_subgroups=keep_subgroups)
+            topology = self.topology_for(cfg, x_active, keep_subgroups)
         if topology.n != x_active.shape[0]:
             raise ValueError(f"topology: covers {topology.n} UAVs, the swarm has "
                              f"{x_active.shape[0]} active")
@@ -215,7 +221,8 @@ class MultiLayerController:
 
     def _upload_graph(self) -> None:
         topo, L, off = self.topology, self.n_layers, self.level_off
-        cap = self.fields.cap
+        self.fields.size_graph(off[-1])
+        cap = self.fields.graph.cap
         ft = np.float32 if self.cfg.precision == "f32" else np.float64
         clo = np.zeros(cap, np.int32)
         chi = np.zeros(cap, np.int32)
@@ -235,6 +242,7 @@ class MultiLayerController:
             if m < L:
                 parent[sl] = off[m + 1] + topo.parent(m + 1)
         g = self.fields.graph
+        assert off[-1] <= g.cap, "the layer graph has more nodes than its container"
         lo = np.zeros(g.level_off.shape[0], np.int32)
         lo[: L + 2] = off
         lo[L + 2:] = off[-1]

@@ -85,14 +85,22 @@ class OlfatiSaberController:
     n_layers = 0
     r_layer: list[float] = []
 
+    @staticmethod
+    def topology_for(cfg: Any, x_active: np.ndarray,
+                     keep_subgroups: np.ndarray | None = None) -> Topology:
+        """The slot order along the Hilbert curve of ``x_active`` (n_active, dim) [m], no
+        layers."""
+        n_active = x_active.shape[0]
+        order = curve_order(hilbert_keys(x_active)).astype(np.int64) \
+            if n_active > 1 else np.zeros(n_active, np.int64)
+        return Topology(order=order, child_ptr=(), g=cfg.g)
+
     def __init__(self, cfg: Any, fields: Any, x_active: np.ndarray,
                  topology: Topology | None = None, keep_subgroups: np.ndarray | None = None):
         self.cfg, self.fields = cfg, fields
         n_active = x_active.shape[0]
         if topology is None:
-            order = curve_order(hilbert_keys(x_active)).astype(np.int64) \
-                if n_active > 1 else np.zeros(n_active, np.int64)
-            topology = Topology(order=order, child_ptr=(), g=cfg.g)
+            topology = self.topology_for(cfg, x_active, keep_subgroups)
         if topology.n != n_active or topology.n_layers:
             raise ValueError(f"topology: a flat controller needs an order of the {n_active} "
                              "active UAVs and no layers")
