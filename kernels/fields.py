@@ -34,9 +34,11 @@ def capacity_for(n: int) -> int:
     """The capacity class of a swarm of n UAVs: the power of two >= max(n, 1024) up to
     2^20; above, the smallest 2^k * (5/4, 3/2, 7/4 or 2) >= n, so that fields waste at
     most a quarter of their rows where they are large (10^7 UAVs: 10485760 slots, not
-    16777216). Kernels compile once per class; the neighbour grid's bucket count and
-    the metric blocks follow the power of two (:func:`power_of_two_for`), so a class
-    changes memory only, never a result."""
+    16777216). Kernels compile once per class. The neighbour grid's bucket count and the
+    metric blocks follow the power of two (:func:`power_of_two_for`); a dense grid sizes
+    its cells for the class (about one UAV per cell, as below 2^20), which can change
+    which subgroups take the formation kernel's one-walk path, and with it the last
+    float32 bits of a force (the same sums, compiled apart)."""
     p2 = power_of_two_for(n)
     if p2 <= FINE_CLASSES_ABOVE:
         return p2
@@ -100,8 +102,9 @@ class GraphFields:
 
 
 class GridFields:
-    """Neighbour grid (see kernels/grid.py) in ``dim`` dimensions: T = BUCKETS_PER_UAV * cap
-    buckets."""
+    """Neighbour grid (see kernels/grid.py) in ``dim`` dimensions: T = BUCKETS_PER_UAV *
+    (the power of two >= cap) buckets, of which a dense grid sizes its cells for
+    TD = BUCKETS_PER_UAV * cap (the same below 2^20 slots, see :func:`capacity_for`)."""
 
     BLOCK = 1024
     BUCKETS_PER_UAV = 1
@@ -109,6 +112,7 @@ class GridFields:
     def __init__(self, cap: int, dim: int = 2):
         self.dim = dim
         T = self.T = self.BUCKETS_PER_UAV * power_of_two_for(cap)
+        self.TD = self.BUCKETS_PER_UAV * cap
         assert T & (T - 1) == 0, "the folded grid's bucket index is a mask: T a power of two"
         self.count = ti.field(ti.i32, T)
         self.start = ti.field(ti.i32, T + 1)
@@ -120,7 +124,7 @@ class GridFields:
         self.key = ti.field(ti.i32, cap)
         self.slot = ti.field(ti.i32, cap)
         self.sorted = ti.field(ti.i32, cap)
-        self.meta = ti.field(ti.i32, 8)   # [dense?, cx0, cy0, nx, ny, cz0, nz, -]
+        self.meta = ti.field(ti.i32, 8)   # [dense?, cx0, cy0, nx, ny, cz0, nz, blocks used]
         self.fmeta = ti.field(float, 2)   # [1 / cell side, the next folded side]
         self.box = ti.field(ti.types.vector(2 * dim, float), cap // self.BLOCK + 1)
 

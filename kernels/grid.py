@@ -70,9 +70,12 @@ def bucket_of(gm, cc) -> ti.i32:
     if ti.static(gm.n == 8):
         cz = cc[2]
     key = 0
-    if gm[0] == DENSE:
+    if gm[0] == DENSE:               # clamped to the grid's cells (the blocks in use)
+        cells = gm[3] * gm[4]
+        if ti.static(gm.n == 8):
+            cells *= gm[7]
         key = dense_row(gm, cc[1], cz) + cc[0]
-        key = ti.min(ti.max(key, 0), gm[5] - 1)
+        key = ti.min(ti.max(key, 0), cells - 1)
     else:
         key = folded_bucket(cc[0], cc[1], cz, gm)
     return key
@@ -185,7 +188,7 @@ def folded_side(gd: ti.template(), n: ti.i32, sq, min_cell: float) -> float:
 def scan_totals(gd: ti.template(), sums: ti.template(), sqs: ti.template(), k: ti.i32, n: ti.i32,
                 min_cell: float):
     """Serially: ``sums[0:k]`` into their exclusive prefix sums, the total into
-    ``start[T]``, and the next folded side from the total of ``sqs[0:k]`` (the squared
+    ``start[T]`` and into the start of the first bucket block not in use, and the next folded side from the total of ``sqs[0:k]`` (the squared
     bucket counts) into ``fmeta[1]``."""
     acc = 0
     sq = ti.cast(0, ti.i64)
@@ -195,6 +198,7 @@ def scan_totals(gd: ti.template(), sums: ti.template(), sqs: ti.template(), k: t
         acc += t
         sq += sqs[b]
     gd.start[gd.T] = acc
+    gd.start[gd.meta[7] * gd.BLOCK] = acc      # the end of the bucket blocks in use
     gd.fmeta[1] = folded_side(gd, n, sq, min_cell)
 
 
@@ -261,16 +265,18 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
         bhi = box_part(bx, False)
         ext = ti.max(bhi - blo, 0.0)
         side = 0.0
+        TD = ti.static(gd.TD)         # the cells a dense grid aims at (<= T)
         if ti.static(D == 2):
-            side = ti.max(min_cell, ti.sqrt(ext[0] * ext[1] / T) * 1.01)
+            side = ti.max(min_cell, ti.sqrt(ext[0] * ext[1] / TD) * 1.01)
         else:         # in 3-D the partial cells at the box's faces matter: grow the side
-            side = ti.max(min_cell, ti.pow(ext[0] * ext[1] * ext[2] / T, 1.0 / 3.0) * 1.01)
-            for _it in range(4):                     # until the cells (at most) fit in T
+            side = ti.max(min_cell, ti.pow(ext[0] * ext[1] * ext[2] / TD, 1.0 / 3.0) * 1.01)
+            for _it in range(4):                     # until the cells (at most) fit in TD
                 cells = (ext[0] / side + 2.0) * (ext[1] / side + 2.0) * (ext[2] / side + 2.0)
-                if cells > T:
-                    side *= ti.pow(cells / T, 1.0 / 3.0)
+                if cells > TD:
+                    side *= ti.pow(cells / TD, 1.0 / 3.0)
         side = ti.max(side, (ext.max() + min_cell) / (T // 2))
         gd.meta[0] = FOLDED
+        gd.meta[7] = nb                  # bucket blocks in use: all of a folded grid's
         inv = 1.0 / min_cell
         if side <= MAX_COARSEN * min_cell:
             inv = 1.0 / side
@@ -281,6 +287,7 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
                 cells *= ti.cast(c1[d], ti.i64) - c0[d] + 1
             if cells <= T:
                 gd.meta[0] = DENSE
+                gd.meta[7] = ti.cast((cells + B - 1) // B, ti.i32)   # a dense grid's cells
                 gd.meta[1] = c0[0]
                 gd.meta[2] = c0[1]
                 gd.meta[3] = c1[0] - c0[0] + 1
@@ -301,14 +308,15 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
                 gd.meta[5] = c0[2]
                 gd.meta[6] = c1[2] - c0[2] + 1
         gd.fmeta[0] = inv
-    for c in range(T):
+    nbu = gd.meta[7]                          # the passes below cover the blocks in use
+    for c in range(nbu * B):
         gd.count[c] = 0
     for i in range(n):
         gm, inv = grid_view(gd)
         key = bucket_of(gm, cell_of(sw.x[i], inv))
         gd.key[i] = key
         gd.slot[i] = ti.atomic_add(gd.count[key], 1)
-    for b in range(nb):
+    for b in range(nbu):
         s = 0
         s2 = ti.cast(0, ti.i64)
         for j in range(B):
@@ -318,11 +326,11 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
         gd.bsum[b] = s
         gd.bsq[b] = s2
     if ti.static(parallel_forms()):          # the exclusive scan in chunks of SCAN_CHUNK
-        nch = (nb + SCAN_CHUNK - 1) // SCAN_CHUNK
+        nch = (nbu + SCAN_CHUNK - 1) // SCAN_CHUNK
         for ch in range(nch):
             s = 0
             s2 = ti.cast(0, ti.i64)
-            for b in range(ch * SCAN_CHUNK, ti.min(nb, (ch + 1) * SCAN_CHUNK)):
+            for b in range(ch * SCAN_CHUNK, ti.min(nbu, (ch + 1) * SCAN_CHUNK)):
                 s += gd.bsum[b]
                 s2 += gd.bsq[b]
             gd.csum[ch] = s
@@ -332,15 +340,15 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
             scan_totals(gd, gd.csum, gd.csq, nch, n, min_cell)
         for ch in range(nch):
             acc = gd.csum[ch]
-            for b in range(ch * SCAN_CHUNK, ti.min(nb, (ch + 1) * SCAN_CHUNK)):
+            for b in range(ch * SCAN_CHUNK, ti.min(nbu, (ch + 1) * SCAN_CHUNK)):
                 t = gd.bsum[b]
                 gd.bsum[b] = acc
                 acc += t
     else:
         ti.loop_config(serialize=True)
         for _ in range(1):
-            scan_totals(gd, gd.bsum, gd.bsq, nb, n, min_cell)
-    for b in range(nb):
+            scan_totals(gd, gd.bsum, gd.bsq, nbu, n, min_cell)
+    for b in range(nbu):
         acc = gd.bsum[b]
         for j in range(B):
             gd.start[b * B + j] = acc

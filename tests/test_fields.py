@@ -34,3 +34,56 @@ def test_metric_blocks_and_buckets_follow_the_power_of_two(backend):
         assert metric_block(capacity_for(n)) == metric_block(power_of_two_for(n))
     gd = GridFields(3072)                                  # not a power of two itself
     assert gd.T == 4096 * GridFields.BUCKETS_PER_UAV and gd.T & (gd.T - 1) == 0
+
+
+def test_a_fine_class_grid_and_forces(backend, monkeypatch):
+    # fine classes from 1024 slots on, so that a small swarm gets one: 1500 UAVs in 1536
+    # slots, 2048 buckets, a dense grid sized for 1536 cells and a layer graph in 1024
+    # rows. Over dense -> folded -> dense builds (the blocks a dense grid leaves alone keep
+    # the folded grid's counts) every query finds what brute force finds, and forces and
+    # metrics equal those of the power-of-two class to float32 rounding (the larger cells
+    # change which subgroups take the one-walk path: the same sums, compiled apart).
+    import numpy as np
+
+    import taichi_swarm.kernels.fields as F
+    from taichi_swarm.kernels import grid as G
+    from conftest import brute_neighbours, make_sim, scatter, slots
+
+    x = scatter(1500, 180.0, 4)
+    ref = make_sim(x)
+    try:
+        assert ref.fields.cap == 2048 and ref.fields.grid.T == 2048
+        ref.compute_forces(with_metrics=True)
+        f_ref, m_ref = slots(ref, ref.fields.swarm.f), ref.metrics()
+    finally:
+        ref.release()
+    monkeypatch.setattr(F, "FINE_CLASSES_ABOVE", 1024)
+    sim = make_sim(x)
+    try:
+        gd = sim.fields.grid
+        assert (sim.fields.cap, gd.T, gd.TD, sim.fields.graph.cap) == (1536, 2048, 1536, 1024)
+        far = x.copy()
+        far[7] = [1e6, -3e5]
+        r0 = sim.cfg.model.r0
+        for pos, mode in ((x, G.DENSE), (far, G.FOLDED), (x, G.DENSE)):
+            sim.set_state(pos, np.zeros_like(pos), np.zeros(len(pos)))
+            sim.compute_forces(with_metrics=True)
+            assert int(gd.meta[0]) == mode
+            assert int(gd.meta[7]) == (2 if mode == G.FOLDED else -(-int(gd.meta[3]) * int(gd.meta[4]) // 1024))
+            cnt = np.zeros(sim.n, np.int32)
+            ids = np.zeros(sim.n, np.int64)
+            G.grid_neighbours(sim.fields.swarm, gd, sim.n, r0, cnt, ids)
+            want_cnt, want_ids, _ = brute_neighbours(slots(sim, sim.fields.swarm.x), r0)
+            np.testing.assert_array_equal(cnt, want_cnt)
+            np.testing.assert_array_equal(ids, want_ids)
+        f = slots(sim, sim.fields.swarm.f)
+        np.testing.assert_allclose(f, f_ref, rtol=1e-5, atol=1e-5 * np.abs(f_ref).max())
+        m = sim.metrics()
+        assert m.keys() == m_ref.keys()
+        for k in m:
+            if isinstance(m[k], float) and m[k] == m[k]:
+                assert m[k] == pytest.approx(m_ref[k], rel=1e-5, abs=1e-9), k
+            else:
+                assert m[k] == m_ref[k], k
+    finally:
+        sim.release()
