@@ -236,6 +236,7 @@ class FieldSet:
         self.metrics = MetricFields(cap, metric_block(cap))
         self.in_use = False
         self._extra: dict[str, object] = {}
+        self._graphs: dict[int, GraphFields] = {}    # layer graph containers by capacity
         self._graph_cap = cap
 
     def extra(self, name: str, make):
@@ -248,20 +249,25 @@ class FieldSet:
     def size_graph(self, n_nodes: int) -> None:
         """Choose the layer graph's container for a graph of ``n_nodes`` nodes (fewer than
         the UAVs): the set's capacity up to 2^20 slots (one container, compiled once per
-        class), above it the capacity class of the node count (10^7 UAVs in triangles:
-        about 5 * 10^6 nodes in 5242880 rows, not 10485760)."""
-        self._graph_cap = self.cap if self.cap <= FINE_CLASSES_ABOVE \
-            else min(self.cap, capacity_for(n_nodes))
+        class); above it the capacity class of the node count (10^7 UAVs in triangles:
+        about 5 * 10^6 nodes in 5242880 rows, not 10485760), or the smallest container the
+        set already has that holds them (a reused set neither piles up containers nor
+        compiles its kernels again)."""
+        if self.cap <= FINE_CLASSES_ABOVE:
+            self._graph_cap = self.cap
+            return
+        want = min(self.cap, capacity_for(n_nodes))
+        have = [c for c in self._graphs if c >= want]
+        self._graph_cap = min(have) if have else want
 
     @property
     def graph(self) -> "GraphFields":
         """The layer graph's container (the multi-layer controller's), of the capacity
         :meth:`size_graph` chose (the set's own by default)."""
         gc = self._graph_cap
-        name = "graph" if gc == self.cap else f"graph_{gc}"
-        if name not in self._extra:
-            self._extra[name] = GraphFields(gc, self.dim)
-        return self._extra[name]
+        if gc not in self._graphs:
+            self._graphs[gc] = GraphFields(gc, self.dim)
+        return self._graphs[gc]
 
 
 def metric_block(cap: int) -> int:

@@ -188,8 +188,9 @@ def folded_side(gd: ti.template(), n: ti.i32, sq, min_cell: float) -> float:
 def scan_totals(gd: ti.template(), sums: ti.template(), sqs: ti.template(), k: ti.i32, n: ti.i32,
                 min_cell: float):
     """Serially: ``sums[0:k]`` into their exclusive prefix sums, the total into
-    ``start[T]`` and into the start of the first bucket block not in use, and the next folded side from the total of ``sqs[0:k]`` (the squared
-    bucket counts) into ``fmeta[1]``."""
+    ``start[T]`` and into the start of the first bucket block not in use, and the next
+    folded side from the total of ``sqs[0:k]`` (the squared bucket counts) into
+    ``fmeta[1]``."""
     acc = 0
     sq = ti.cast(0, ti.i64)
     for b in range(k):
@@ -225,8 +226,9 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
     """Sort UAV slots 0..n-1 into cells; afterwards bucket b holds
     ``sorted[start[b]:start[b+1]]`` (in no particular order).
 
-    The cell side is ``max(min_cell, (box volume / T)^(1/D))`` (D = 2 or 3) for a dense
-    grid over the swarm's bounding box; if that would exceed ``MAX_COARSEN *
+    The cell side is ``max(min_cell, (box volume / TD)^(1/D))`` (D = 2 or 3; TD the
+    capacity class's buckets, <= T) for a dense grid over the swarm's bounding box, whose
+    passes then cover only the bucket blocks its cells use (``meta[7]``); if that would exceed ``MAX_COARSEN *
     min_cell`` (a very sparse swarm or a far outlier) the grid is folded, with the
     side :func:`folded_side` chose at the previous build (``fmeta[1]``; ``min_cell``
     at the first). ``fmeta[0]`` is 1 / side.

@@ -111,13 +111,16 @@ def check_memory(n: int, precision: str, extra_per_slot: int = 0) -> None:
     """ConfigError (naming n) when the fields for n UAVs cannot fit in the memory
     this process may use (available memory, and the address-space limit if set).
 
-    The fields are allocated for the capacity class of n (the next power of two),
-    about BYTES_PER_SLOT + extra_per_slot bytes per slot in float32 (twice that in
-    float64; extra: the [realism] state, ``RealismConfig.bytes_per_slot``).
+    The fields are allocated for the capacity class of n
+    (:func:`taichi_swarm.kernels.fields.capacity_for`), about BYTES_PER_SLOT +
+    extra_per_slot bytes per slot in float32 (twice that in float64; extra: the
+    [realism] state, ``RealismConfig.bytes_per_slot``).
     """
     import resource
 
-    cap = 1 << max(int(n - 1).bit_length(), 10)
+    from .kernels.fields import capacity_for
+
+    cap = capacity_for(n)
     need = BASE_BYTES + cap * (BYTES_PER_SLOT + extra_per_slot) * (2 if precision == "f64" else 1)
     soft, _ = resource.getrlimit(resource.RLIMIT_AS)
     if soft != resource.RLIM_INFINITY:
@@ -136,7 +139,8 @@ def check_memory(n: int, precision: str, extra_per_slot: int = 0) -> None:
                           f"{min(have) / 2**30:.2g} GiB are available")
 
 
-#: memory model of check_memory (measured: 430 MB at 10^6 and 3.8 GB at 10^7 UAVs, float32)
+#: memory model of check_memory: 410 MB at 10^6 and 2.9 GB at 10^7 UAVs in float32 (peak RSS
+#: measured by experiments/benchmark.py, N0 = 2: 460 MB, a first compile included, and 2.45 GB)
 BASE_BYTES = 150 * 2**20
 BYTES_PER_SLOT = 260
 TAICHI_RESERVE_BYTES = 2**30

@@ -118,7 +118,6 @@ HILBERT_CHUNK = 4        # curve levels per table lookup in :func:`hilbert_keys`
 
 
 @functools.lru_cache(maxsize=None)
-@functools.lru_cache(maxsize=None)
 def _hilbert_table(k: int) -> tuple[np.ndarray, np.ndarray]:
     """The Hilbert curve k levels at a time: for a state (bit 1: x and y swapped, bit 0:
     both complemented) and k bits of x and of y, the curve's 2k bits and the next state;
@@ -303,10 +302,10 @@ def _refine_runs(cols: tuple[np.ndarray, ...], w: np.ndarray, seq: np.ndarray,
         A = A.reshape(R * (D + 2), tot)
 
         sums = np.moveaxis((A @ both).reshape(R, D + 2, 2 * S), 1, 0)   # each (R, 2 S)
-        s2 = sums[1] * sums[1] + sums[2] * sums[2]
+        cen2 = sums[1] * sums[1] + sums[2] * sums[2]                # |sum w p|^2
         for d in range(3, D + 1):
-            s2 = s2 + sums[d] * sums[d]
-        part = sums[D + 1] - s2 / sums[0]                           # a run's cost, every split
+            cen2 = cen2 + sums[d] * sums[d]
+        part = sums[D + 1] - cen2 / sums[0]                         # a run's cost, every split
         costs = part[:, :S] + part[:, S:]                           # (R, S): both runs
         best = np.argmin(costs, axis=1)
         gain = costs[:, 0] - costs[np.arange(best.shape[0]), best]

@@ -1,6 +1,7 @@
 """kernels/fields.py: capacity classes. Fine classes above 2^20 slots change memory only:
 the neighbour grid's bucket count and the metric blocks stay those of the power of two."""
 
+import numpy as np
 import pytest
 
 from taichi_swarm.kernels.fields import (FINE_CLASSES_ABOVE, GridFields, capacity_for, metric_block,
@@ -36,20 +37,29 @@ def test_metric_blocks_and_buckets_follow_the_power_of_two(backend):
     assert gd.T == 4096 * GridFields.BUCKETS_PER_UAV and gd.T & (gd.T - 1) == 0
 
 
-def test_a_fine_class_grid_and_forces(backend, monkeypatch):
-    # fine classes from 1024 slots on, so that a small swarm gets one: 1500 UAVs in 1536
-    # slots, 2048 buckets, a dense grid sized for 1536 cells and a layer graph in 1024
-    # rows. Over dense -> folded -> dense builds (the blocks a dense grid leaves alone keep
-    # the folded grid's counts) every query finds what brute force finds, and forces and
-    # metrics equal those of the power-of-two class to float32 rounding (the larger cells
-    # change which subgroups take the one-walk path: the same sums, compiled apart).
-    import numpy as np
+FINE_CASES = {     # name: (positions, the dense grid's cells)
+    "sparse": (lambda rng: rng.uniform(0, 60.0, (1500, 2)), 30 * 30),     # 1 block of 2
+    "one_block_exactly": (lambda rng: np.concatenate(                      # start[1024]
+        [[[0.0, 0.0], [62.0, 62.0]], rng.uniform(0, 62.0, (1498, 2))]), 32 * 32),
+    "space": (lambda rng: rng.uniform(0, 10.0, (1500, 3)), 5 * 5 * 5),
+}
 
+
+@pytest.mark.parametrize("case", list(FINE_CASES))
+def test_a_fine_class_grid_and_forces(backend, monkeypatch, case):
+    # fine classes from 1024 slots on, so that a small swarm gets one: 1500 UAVs in 1536
+    # slots, 2048 buckets (2 blocks), a dense grid sized for 1536 cells and a layer graph
+    # in 1024 rows. The dense grids here use one block: its passes leave the other alone,
+    # which holds garbage, then a folded grid's counts. Over dense -> folded -> dense
+    # builds every query finds what brute force finds, and forces and metrics equal
+    # those of the power-of-two class to float32 rounding (a different cell side can
+    # change which subgroups take the one-walk path: the same sums, compiled apart).
     import taichi_swarm.kernels.fields as F
     from taichi_swarm.kernels import grid as G
-    from conftest import brute_neighbours, make_sim, scatter, slots
+    from conftest import brute_neighbours, make_sim, slots
 
-    x = scatter(1500, 180.0, 4)
+    make_x, cells = FINE_CASES[case]
+    x = make_x(np.random.default_rng(4))
     ref = make_sim(x)
     try:
         assert ref.fields.cap == 2048 and ref.fields.grid.T == 2048
@@ -62,14 +72,19 @@ def test_a_fine_class_grid_and_forces(backend, monkeypatch):
     try:
         gd = sim.fields.grid
         assert (sim.fields.cap, gd.T, gd.TD, sim.fields.graph.cap) == (1536, 2048, 1536, 1024)
+        gd.count.from_numpy(np.full(gd.T, 7777, np.int32))       # garbage everywhere
+        gd.start.from_numpy(np.full(gd.T + 1, 99999, np.int32))
         far = x.copy()
-        far[7] = [1e6, -3e5]
+        far[7] = 1e6
         r0 = sim.cfg.model.r0
         for pos, mode in ((x, G.DENSE), (far, G.FOLDED), (x, G.DENSE)):
             sim.set_state(pos, np.zeros_like(pos), np.zeros(len(pos)))
             sim.compute_forces(with_metrics=True)
             assert int(gd.meta[0]) == mode
-            assert int(gd.meta[7]) == (2 if mode == G.FOLDED else -(-int(gd.meta[3]) * int(gd.meta[4]) // 1024))
+            if mode == G.DENSE:
+                nz = int(gd.meta[6]) if x.shape[1] == 3 else 1
+                assert int(gd.meta[3]) * int(gd.meta[4]) * nz == cells
+            assert int(gd.meta[7]) == (1 if mode == G.DENSE else 2)
             cnt = np.zeros(sim.n, np.int32)
             ids = np.zeros(sim.n, np.int64)
             G.grid_neighbours(sim.fields.swarm, gd, sim.n, r0, cnt, ids)
@@ -87,3 +102,21 @@ def test_a_fine_class_grid_and_forces(backend, monkeypatch):
                 assert m[k] == m_ref[k], k
     finally:
         sim.release()
+
+
+def test_a_reused_set_keeps_one_graph_container_per_size(backend, monkeypatch):
+    # above the fine-class threshold the graph's container follows the node count; a
+    # set reused for a smaller graph takes the container it has, not a new one
+    import taichi_swarm.kernels.fields as F
+
+    monkeypatch.setattr(F, "FINE_CLASSES_ABOVE", 1024)
+    fs = F.FieldSet(1536)
+    caps = []
+    for nodes in (700, 300, 1200, 700, 1535):
+        fs.size_graph(nodes)
+        caps.append(fs.graph.cap)
+        assert fs.graph.cap >= nodes
+    assert caps == [1024, 1024, 1280, 1024, 1536] and sorted(fs._graphs) == [1024, 1280, 1536]
+    small = F.FieldSet(1024)                 # at or below the threshold: the set's own
+    small.size_graph(100)
+    assert small.graph.cap == 1024

@@ -202,3 +202,68 @@ def test_curve_order_is_the_stable_argsort(ties):
     rng = np.random.default_rng(3)
     keys = rng.integers(0, 50 if ties else 2**62, 20000)
     assert np.array_equal(curve_order(keys), np.argsort(keys, kind="stable"))
+
+
+def reference_topology(x, N0, keep=None):
+    """The layer graph built the plain way (stable argsorts, np.lexsort, the re-splits on
+    the nodes' own arrays): what build_topology's faster bookkeeping must reproduce."""
+    from taichi_swarm import topology as T
+
+    def level(pos, w):
+        if keep is not None and not parents:
+            return T._group_keeping(pos, keep, N0 + 1, True)
+        k = pos.shape[0]
+        seq = np.argsort(hilbert_keys(pos), kind="stable")
+        sizes = T._group_sizes(k, N0 + 1)
+        cols = tuple(pos[:, d].copy() for d in range(pos.shape[1]))
+        for start in (0, 1, 0, 1):
+            T._refine_pairs(cols, w, seq, sizes, start)
+        parent = np.empty(k, np.int64)
+        parent[seq] = np.repeat(np.arange(sizes.shape[0]), sizes)
+        rank = np.empty(k, np.int64)
+        rank[seq] = np.arange(k)
+        return parent, rank
+
+    pos, w, parents, ranks = np.asarray(x, float), np.ones(len(x)), [], []
+    while pos.shape[0] > 1:
+        parent, rank = level(pos, w)
+        parents.append(parent)
+        ranks.append(rank)
+        q = parent.max() + 1
+        nw = np.bincount(parent, weights=w, minlength=q)
+        pos = np.stack([np.bincount(parent, weights=w * pos[:, d], minlength=q)
+                        for d in range(pos.shape[1])], 1) / nw[:, None]
+        w = nw
+    label, ptrs = np.zeros(1, np.int64), []
+    for m in range(len(parents), 0, -1):
+        par = label[parents[m - 1]]
+        seq = np.lexsort((ranks[m - 1], par))
+        label = np.empty_like(seq)
+        label[seq] = np.arange(seq.shape[0])
+        ptrs.append(np.concatenate([[0], np.cumsum(np.bincount(par, minlength=par.max() + 1))]))
+    return np.argsort(label, kind="stable"), ptrs[::-1]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("N0", [1, 2, 3, 4])
+@pytest.mark.parametrize("case", ["scatter", "ties", "keep"])
+def test_build_equals_the_plain_reference(dim, N0, case, monkeypatch):
+    # small re-split batches, so that a level spans several of them
+    from taichi_swarm import topology as T
+
+    monkeypatch.setattr(T, "REFINE_CHUNK", 7)
+    rng = np.random.default_rng(10 * N0 + dim)
+    n = 700
+    x = rng.uniform(0, 60.0, (n, dim))
+    keep = None
+    if case == "ties":                      # repeated points: equal Hilbert keys
+        x = rng.integers(0, 6, (n, dim)).astype(float)
+    elif case == "keep":                    # a repair: 10% of the UAVs regrouped
+        keep = np.arange(n) // (N0 + 1)
+        keep[rng.choice(n, n // 10, replace=False)] = -1
+    got = build_topology(x, N0, keep_subgroups=keep)
+    order, ptrs = reference_topology(x, N0, keep)
+    np.testing.assert_array_equal(got.order, order)
+    assert len(got.child_ptr) == len(ptrs)
+    for a, b in zip(got.child_ptr, ptrs):
+        np.testing.assert_array_equal(a, b)

@@ -223,6 +223,8 @@ class MultiLayerController:
         topo, L, off = self.topology, self.n_layers, self.level_off
         self.fields.size_graph(off[-1])
         cap = self.fields.graph.cap
+        if off[-1] > cap:
+            raise RuntimeError(f"layer graph: {off[-1]} nodes, its container holds {cap}")
         ft = np.float32 if self.cfg.precision == "f32" else np.float64
         clo = np.zeros(cap, np.int32)
         chi = np.zeros(cap, np.int32)
@@ -242,7 +244,6 @@ class MultiLayerController:
             if m < L:
                 parent[sl] = off[m + 1] + topo.parent(m + 1)
         g = self.fields.graph
-        assert off[-1] <= g.cap, "the layer graph has more nodes than its container"
         lo = np.zeros(g.level_off.shape[0], np.int32)
         lo[: L + 2] = off
         lo[L + 2:] = off[-1]
