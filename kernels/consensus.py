@@ -11,7 +11,7 @@ wrapped to (-pi, pi]. In float32, sin/cos and atan2 are polynomials
 
 import taichi as ti
 
-from .fastmath import sincos_f
+from .fastmath import _single, sincos_f
 
 PI = 3.141592653589793
 TWO_PI = 6.283185307179586
@@ -35,6 +35,18 @@ def wrap_near(a):
     elif w <= -PI:
         w += TWO_PI
     return w
+
+
+@ti.func
+def same_bits(a, b) -> ti.i32:
+    """Whether two floats of the default type have the same bits (so -0 differs from 0,
+    and a NaN equals itself)."""
+    res = 0
+    if ti.static(_single()):
+        res = ti.cast(ti.bit_cast(a, ti.i32) == ti.bit_cast(b, ti.i32), ti.i32)
+    else:
+        res = ti.cast(ti.bit_cast(a, ti.i64) == ti.bit_cast(b, ti.i64), ti.i32)
+    return res
 
 
 @ti.func
@@ -73,13 +85,15 @@ def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: 
     Concurrent: target = mu of the root (the mean of means).
     psi <- wrap(psi + clip(kappa * wrap(target - psi), +-max_turn)); max_turn <= 0: no limit.
     max_yaw_dev = max |wrap(target - psi)| before the update (the agreement test).
+    A subgroup none of whose yaws changed (a settled swarm: the steps round away)
+    keeps its S and MMu: they are the sums of the same yaws, so the bits are those a
+    recomputation gives (the caller makes S valid on entry: ``yaw_sums_level1``).
     """
     sw.max_yaw_dev[None] = 0.0
     for k in range(n_sub):
         target = gr.mu[root] if concurrent == 1 else gr.tgt[k]
-        s = 0.0
-        c = 0.0
         dev = 0.0
+        moved = 0
         for i in range(gr.clo[k], gr.chi[k]):
             psi = sw.psi[i]
             err = wrap_near(target - psi)          # both in (-pi, pi]
@@ -88,11 +102,17 @@ def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: 
             if max_turn > 0:
                 step = ti.min(ti.max(step, -max_turn), max_turn)
             p = wrap_near(psi + step)
-            sw.psi[i] = p
-            sp, cp = sincos_f(p)
-            s += sp
-            c += cp
+            if same_bits(p, psi) == 0:
+                sw.psi[i] = p
+                moved = 1
         ti.atomic_max(sw.max_yaw_dev[None], dev)   # once per subgroup
-        S = ti.Vector([s, c])
-        gr.S[k] = S
-        gr.MMu[k] = unit(S)
+        if moved == 1:       # else S holds the sums of these very yaws (valid on entry)
+            s = 0.0
+            c = 0.0
+            for i in range(gr.clo[k], gr.chi[k]):
+                sp, cp = sincos_f(sw.psi[i])
+                s += sp
+                c += cp
+            S = ti.Vector([s, c])
+            gr.S[k] = S
+            gr.MMu[k] = unit(S)

@@ -183,3 +183,37 @@ def test_heading_step_matches_reference_on_a_large_graph(backend, layer):
         check_heading_step(sim, layer)
     finally:
         sim.release()
+
+
+def test_settled_subgroups_keep_sums_equal_to_a_recomputation(backend):
+    # yaw_update refreshes a subgroup's (sum sin, sum cos) only where a yaw moved; run
+    # until the yaws stop moving (their steps round away), nudge a few, step once: the
+    # kept and the refreshed sums must equal, bit for bit, the sums recomputed from the
+    # yaws
+    from taichi_swarm.kernels import consensus as C
+
+    sim = make(3000, 4, consensus__kappa=0.5, consensus__omega_max_deg=200.0)
+    try:
+        sw, gr, n_sub = sim.fields.swarm, sim.fields.graph, sim.controller.n_sub
+        settled = []
+        for it in range(200):
+            before = sw.psi.to_numpy()[: sim.n].copy()
+            sim.heading_step(1)
+            if it % 50 == 49:
+                after = sw.psi.to_numpy()[: sim.n]
+                settled.append(np.mean(after.view(np.int32) == before.view(np.int32)))
+        assert max(settled) > 0.9                  # most yaws settled at some point
+        psi = sw.psi.to_numpy()
+        psi[: sim.n: 97] += np.float32(1e-3)       # then one step with a few moving
+        sw.psi.from_numpy(psi)
+        sim.headings.invalidate()
+        before = psi[: sim.n].copy()
+        sim.heading_step(1)
+        moved = sw.psi.to_numpy()[: sim.n].view(np.int32) != before.view(np.int32)
+        assert 0 < moved.mean() < 0.2
+        kept = gr.S.to_numpy()[:n_sub].copy(), gr.MMu.to_numpy()[:n_sub].copy()
+        C.yaw_sums_level1(sw, gr, n_sub)
+        np.testing.assert_array_equal(kept[0], gr.S.to_numpy()[:n_sub])
+        np.testing.assert_array_equal(kept[1], gr.MMu.to_numpy()[:n_sub])
+    finally:
+        sim.release()
