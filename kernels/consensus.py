@@ -60,19 +60,25 @@ def unit(S):
     return res
 
 
+@ti.func
+def subgroup_yaw_sums(sw: ti.template(), gr: ti.template(), k: ti.i32):
+    """S = (sum sin, sum cos) of subgroup k's yaws, in member order, and MMu = S / |S|."""
+    s = 0.0
+    c = 0.0
+    for i in range(gr.clo[k], gr.chi[k]):
+        si, ci = sincos_f(sw.psi[i])
+        s += si
+        c += ci
+    S = ti.Vector([s, c])
+    gr.S[k] = S
+    gr.MMu[k] = unit(S)
+
+
 @ti.kernel
 def yaw_sums_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
     """Per subgroup: S = (sum sin, sum cos) of its UAVs' yaws; MMu = S / |S|."""
     for k in range(n_sub):
-        s = 0.0
-        c = 0.0
-        for i in range(gr.clo[k], gr.chi[k]):
-            si, ci = sincos_f(sw.psi[i])
-            s += si
-            c += ci
-        S = ti.Vector([s, c])
-        gr.S[k] = S
-        gr.MMu[k] = unit(S)
+        subgroup_yaw_sums(sw, gr, k)
 
 
 @ti.kernel
@@ -107,12 +113,4 @@ def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: 
                 moved = 1
         ti.atomic_max(sw.max_yaw_dev[None], dev)   # once per subgroup
         if moved == 1:       # else S holds the sums of these very yaws (valid on entry)
-            s = 0.0
-            c = 0.0
-            for i in range(gr.clo[k], gr.chi[k]):
-                sp, cp = sincos_f(sw.psi[i])
-                s += sp
-                c += cp
-            S = ti.Vector([s, c])
-            gr.S[k] = S
-            gr.MMu[k] = unit(S)
+            subgroup_yaw_sums(sw, gr, k)
