@@ -20,6 +20,10 @@ from .limits import HIST_BINS, MAX_DISCS, MAX_LEVELS, SCAN_CHUNK  # noqa: F401  
 
 #: Above this many slots, capacity classes come in quarter octaves, not octaves.
 FINE_CLASSES_ABOVE = 1 << 20
+#: Above this many slots, the layer graph's container has its own class (quarter
+#: octaves of its node count): a graph has at most half as many nodes as UAVs in groups
+#: of three or more, and its container is a large part of the memory.
+GRAPH_CLASSES_ABOVE = 1 << 18
 
 
 def power_of_two_for(n: int) -> int:
@@ -40,7 +44,13 @@ def capacity_for(n: int) -> int:
     which subgroups take the formation kernel's one-walk path, and with it the last
     float32 bits of a force (the same sums, compiled apart)."""
     p2 = power_of_two_for(n)
-    if p2 <= FINE_CLASSES_ABOVE:
+    return p2 if p2 <= FINE_CLASSES_ABOVE else quarter_octave_for(n)
+
+
+def quarter_octave_for(n: int) -> int:
+    """The smallest 2^k * (5/4, 3/2, 7/4 or 2) >= n, or 1024 if that is more."""
+    p2 = power_of_two_for(n)
+    if p2 <= 1024:
         return p2
     quarter = p2 // 8                       # p2 / 2 * (1 + j / 4), j = 1..4
     return p2 // 2 + quarter * -(-(n - p2 // 2) // quarter)
@@ -248,15 +258,16 @@ class FieldSet:
 
     def size_graph(self, n_nodes: int) -> None:
         """Choose the layer graph's container for a graph of ``n_nodes`` nodes (fewer than
-        the UAVs): the set's capacity up to 2^20 slots (one container, compiled once per
-        class); above it the capacity class of the node count (10^7 UAVs in triangles:
-        about 5 * 10^6 nodes in 5242880 rows, not 10485760), or the smallest container the
-        set already has that holds them (a reused set neither piles up containers nor
-        compiles its kernels again)."""
-        if self.cap <= FINE_CLASSES_ABOVE:
+        the UAVs): the set's capacity up to GRAPH_CLASSES_ABOVE slots (one container,
+        compiled once per class); above, the quarter-octave class of the node count
+        (2^20 UAVs in triangles: 524294 nodes in 655360 rows, not 1048576; 10^7: about
+        5 * 10^6 in 5242880, not 10485760), or the smallest container the set already
+        has that holds them (a reused set neither piles up containers nor compiles its
+        kernels again)."""
+        if self.cap <= GRAPH_CLASSES_ABOVE:
             self._graph_cap = self.cap
             return
-        want = min(self.cap, capacity_for(n_nodes))
+        want = min(self.cap, quarter_octave_for(n_nodes))
         have = [c for c in self._graphs if c >= want]
         self._graph_cap = min(have) if have else want
 

@@ -94,6 +94,7 @@ class Runner:
         try:
             self.start_iso = datetime.now(timezone.utc).isoformat(timespec="seconds")
             eng = self.engine = Engine(cfg, state0)
+            del state0                        # uploaded: its arrays are not needed again
             self.n_layers0, self.r_layer0 = eng.L, list(eng.r_layer)
             if self.out is not None:
                 atomic_write_text(self.out / "config.toml", config_to_toml(cfg))

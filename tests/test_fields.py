@@ -68,6 +68,7 @@ def test_a_fine_class_grid_and_forces(backend, monkeypatch, case):
     finally:
         ref.release()
     monkeypatch.setattr(F, "FINE_CLASSES_ABOVE", 1024)
+    monkeypatch.setattr(F, "GRAPH_CLASSES_ABOVE", 1024)
     sim = make_sim(x)
     try:
         gd = sim.fields.grid
@@ -110,6 +111,7 @@ def test_a_reused_set_keeps_one_graph_container_per_size(backend, monkeypatch):
     import taichi_swarm.kernels.fields as F
 
     monkeypatch.setattr(F, "FINE_CLASSES_ABOVE", 1024)
+    monkeypatch.setattr(F, "GRAPH_CLASSES_ABOVE", 1024)
     fs = F.FieldSet(1536)
     caps = []
     for nodes in (700, 300, 1200, 700, 1535):
@@ -120,3 +122,15 @@ def test_a_reused_set_keeps_one_graph_container_per_size(backend, monkeypatch):
     small = F.FieldSet(1024)                 # at or below the threshold: the set's own
     small.size_graph(100)
     assert small.graph.cap == 1024
+
+
+def test_graph_classes_below_the_fine_classes(backend, monkeypatch):
+    # a set of 4096 slots (a power of two: no fine UAV class) above the graph threshold
+    # keeps its graph in the quarter-octave class of the node count
+    import taichi_swarm.kernels.fields as F
+
+    monkeypatch.setattr(F, "GRAPH_CLASSES_ABOVE", 2048)
+    fs = F.FieldSet(4096)
+    fs.size_graph(2049)                        # just over half: 2560 rows, not 4096
+    assert fs.graph.cap == 2560 and fs.cap == 4096
+    assert F.quarter_octave_for(524294) == 655360 and F.quarter_octave_for(700) == 1024
