@@ -228,10 +228,10 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
 
     The cell side is ``max(min_cell, (box volume / TD)^(1/D))`` (D = 2 or 3; TD the
     capacity class's buckets, <= T) for a dense grid over the swarm's bounding box, whose
-    passes then cover only the bucket blocks its cells use (``meta[7]``); if that would exceed ``MAX_COARSEN *
-    min_cell`` (a very sparse swarm or a far outlier) the grid is folded, with the
-    side :func:`folded_side` chose at the previous build (``fmeta[1]``; ``min_cell``
-    at the first). ``fmeta[0]`` is 1 / side.
+    passes then cover only the bucket blocks its cells use (``meta[7]``); if that would
+    exceed ``MAX_COARSEN * min_cell`` (a very sparse swarm or a far outlier) the grid is
+    folded, with the side :func:`folded_side` chose at the previous build (``fmeta[1]``;
+    ``min_cell`` at the first). ``fmeta[0]`` is 1 / side.
     """
     D = ti.static(gd.dim)
     T = gd.T
