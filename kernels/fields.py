@@ -16,44 +16,14 @@ from __future__ import annotations
 import taichi as ti
 
 from .limits import HIST_BINS, MAX_DISCS, MAX_LEVELS, SCAN_CHUNK  # noqa: F401  (re-exported)
+from .limits import (FINE_CLASSES_ABOVE, capacity_for, power_of_two_for,  # noqa: F401
+                     quarter_octave_for)
 
 
-#: Above this many slots, capacity classes come in quarter octaves, not octaves.
-FINE_CLASSES_ABOVE = 1 << 20
 #: Above this many slots, the layer graph's container has its own class (quarter
 #: octaves of its node count): a graph has at most half as many nodes as UAVs in groups
 #: of three or more, and its container is a large part of the memory.
 GRAPH_CLASSES_ABOVE = 1 << 18
-
-
-def power_of_two_for(n: int) -> int:
-    """The smallest power of two >= max(n, 1024)."""
-    cap = 1024
-    while cap < n:
-        cap *= 2
-    return cap
-
-
-def capacity_for(n: int) -> int:
-    """The capacity class of a swarm of n UAVs: the power of two >= max(n, 1024) up to
-    2^20; above, the smallest 2^k * (5/4, 3/2, 7/4 or 2) >= n, so that fields waste at
-    most a quarter of their rows where they are large (10^7 UAVs: 10485760 slots, not
-    16777216). Kernels compile once per class. The neighbour grid's bucket count and the
-    metric blocks follow the power of two (:func:`power_of_two_for`); a dense grid sizes
-    its cells for the class (about one UAV per cell, as below 2^20), which can change
-    which subgroups take the formation kernel's one-walk path, and with it the last
-    float32 bits of a force (the same sums, compiled apart)."""
-    p2 = power_of_two_for(n)
-    return p2 if p2 <= FINE_CLASSES_ABOVE else quarter_octave_for(n)
-
-
-def quarter_octave_for(n: int) -> int:
-    """The smallest 2^k * (5/4, 3/2, 7/4 or 2) >= n, or 1024 if that is more."""
-    p2 = power_of_two_for(n)
-    if p2 <= 1024:
-        return p2
-    quarter = p2 // 8                       # p2 / 2 * (1 + j / 4), j = 1..4
-    return p2 // 2 + quarter * -(-(n - p2 // 2) // quarter)
 
 
 class SwarmFields:

@@ -112,13 +112,13 @@ def check_memory(n: int, precision: str, extra_per_slot: int = 0) -> None:
     this process may use (available memory, and the address-space limit if set).
 
     The fields are allocated for the capacity class of n
-    (:func:`taichi_swarm.kernels.fields.capacity_for`), about BYTES_PER_SLOT +
+    (:func:`taichi_swarm.kernels.limits.capacity_for`), about BYTES_PER_SLOT +
     extra_per_slot bytes per slot in float32 (twice that in float64; extra: the
     [realism] state, ``RealismConfig.bytes_per_slot``).
     """
     import resource
 
-    from .kernels.fields import capacity_for
+    from .kernels.limits import capacity_for
 
     cap = capacity_for(n)
     need = BASE_BYTES + cap * (BYTES_PER_SLOT + extra_per_slot) * (2 if precision == "f64" else 1)

@@ -55,6 +55,7 @@ def test_a_fine_class_grid_and_forces(backend, monkeypatch, case):
     # those of the power-of-two class to float32 rounding (a different cell side can
     # change which subgroups take the one-walk path: the same sums, compiled apart).
     import taichi_swarm.kernels.fields as F
+    import taichi_swarm.kernels.limits as L
     from taichi_swarm.kernels import grid as G
     from conftest import brute_neighbours, make_sim, slots
 
@@ -67,7 +68,7 @@ def test_a_fine_class_grid_and_forces(backend, monkeypatch, case):
         f_ref, m_ref = slots(ref, ref.fields.swarm.f), ref.metrics()
     finally:
         ref.release()
-    monkeypatch.setattr(F, "FINE_CLASSES_ABOVE", 1024)
+    monkeypatch.setattr(L, "FINE_CLASSES_ABOVE", 1024)
     monkeypatch.setattr(F, "GRAPH_CLASSES_ABOVE", 1024)
     sim = make_sim(x)
     try:
@@ -109,8 +110,9 @@ def test_a_reused_set_keeps_one_graph_container_per_size(backend, monkeypatch):
     # above the fine-class threshold the graph's container follows the node count; a
     # set reused for a smaller graph takes the container it has, not a new one
     import taichi_swarm.kernels.fields as F
+    import taichi_swarm.kernels.limits as L
 
-    monkeypatch.setattr(F, "FINE_CLASSES_ABOVE", 1024)
+    monkeypatch.setattr(L, "FINE_CLASSES_ABOVE", 1024)
     monkeypatch.setattr(F, "GRAPH_CLASSES_ABOVE", 1024)
     fs = F.FieldSet(1536)
     caps = []
