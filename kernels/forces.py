@@ -73,18 +73,27 @@ def triangle_pair(ctx, acc, j, xj, with_metrics: ti.template()):
     """:func:`kernels.grid.gather` work for the three UAVs ``ctx.lo .. ctx.lo + 2`` of a
     compact subgroup at once (siblings skipped: their pairs are counted separately)."""
     lo = ctx.lo
-    if j < lo or j >= lo + 3:
-        d0 = xj - ctx.x0
-        d1 = xj - ctx.x1
-        d2 = xj - ctx.x2
-        s0 = d0.norm_sqr()
-        s1 = d1.norm_sqr()
-        s2 = d2.norm_sqr()
-        if ti.min(s0, ti.min(s1, s2)) < ctx.c.r0sq:
-            acc.a = avoid_term(ctx.c, acc.a, lo, j, d0, s0, lo, lo + 3, with_metrics)
-            acc.b = avoid_term(ctx.c, acc.b, lo + 1, j, d1, s1, lo, lo + 3, with_metrics)
-            acc.d = avoid_term(ctx.c, acc.d, lo + 2, j, d2, s2, lo, lo + 3, with_metrics)
+    d0 = xj - ctx.x0
+    d1 = xj - ctx.x1
+    d2 = xj - ctx.x2
+    s0 = d0.norm_sqr()
+    s1 = d1.norm_sqr()
+    s2 = d2.norm_sqr()
+    if nearest_outside(j, lo, 3, ti.min(s0, ti.min(s1, s2)), ctx.c.r0sq) < ctx.c.r0sq:
+        acc.a = avoid_term(ctx.c, acc.a, lo, j, d0, s0, lo, lo + 3, with_metrics)
+        acc.b = avoid_term(ctx.c, acc.b, lo + 1, j, d1, s1, lo, lo + 3, with_metrics)
+        acc.d = avoid_term(ctx.c, acc.d, lo + 2, j, d2, s2, lo, lo + 3, with_metrics)
     return acc
+
+
+@ti.func
+def nearest_outside(j: ti.i32, lo: ti.i32, size, nearest, r0sq):
+    """``nearest`` (a squared distance) for a candidate j outside the group lo:lo+size,
+    r0sq (never within reach) for a member. A select, not a branch: a third of a compact
+    group's candidates are its own members, in no predictable order, and a mispredicted
+    branch per candidate cost a quarter of the formation kernel."""
+    member = ti.cast(j - lo, ti.u32) < ti.cast(size, ti.u32)
+    return ti.select(member, r0sq, nearest)
 
 
 COMPACT_MAX = 5       # groups of up to this many UAVs have a compact path (one cell walk)
@@ -97,16 +106,16 @@ def group_pair(ctx, acc, j, xj, with_metrics: ti.template()):
     compact subgroup at once; unused member slots sit at FAR (siblings skipped: their
     pairs are counted separately)."""
     lo, hi = ctx.lo, ctx.hi
-    if j < lo or j >= hi:
-        d0, d1, d2, d3, d4 = xj - ctx.x0, xj - ctx.x1, xj - ctx.x2, xj - ctx.x3, xj - ctx.x4
-        s0, s1, s2, s3, s4 = (d0.norm_sqr(), d1.norm_sqr(), d2.norm_sqr(), d3.norm_sqr(),
-                              d4.norm_sqr())
-        if ti.min(ti.min(s0, s1), ti.min(s2, ti.min(s3, s4))) < ctx.c.r0sq:
-            acc.a0 = avoid_term(ctx.c, acc.a0, lo, j, d0, s0, lo, hi, with_metrics)
-            acc.a1 = avoid_term(ctx.c, acc.a1, lo + 1, j, d1, s1, lo, hi, with_metrics)
-            acc.a2 = avoid_term(ctx.c, acc.a2, lo + 2, j, d2, s2, lo, hi, with_metrics)
-            acc.a3 = avoid_term(ctx.c, acc.a3, lo + 3, j, d3, s3, lo, hi, with_metrics)
-            acc.a4 = avoid_term(ctx.c, acc.a4, lo + 4, j, d4, s4, lo, hi, with_metrics)
+    d0, d1, d2, d3, d4 = xj - ctx.x0, xj - ctx.x1, xj - ctx.x2, xj - ctx.x3, xj - ctx.x4
+    s0, s1, s2, s3, s4 = (d0.norm_sqr(), d1.norm_sqr(), d2.norm_sqr(), d3.norm_sqr(),
+                          d4.norm_sqr())
+    nearest = ti.min(ti.min(s0, s1), ti.min(s2, ti.min(s3, s4)))
+    if nearest_outside(j, lo, hi - lo, nearest, ctx.c.r0sq) < ctx.c.r0sq:
+        acc.a0 = avoid_term(ctx.c, acc.a0, lo, j, d0, s0, lo, hi, with_metrics)
+        acc.a1 = avoid_term(ctx.c, acc.a1, lo + 1, j, d1, s1, lo, hi, with_metrics)
+        acc.a2 = avoid_term(ctx.c, acc.a2, lo + 2, j, d2, s2, lo, hi, with_metrics)
+        acc.a3 = avoid_term(ctx.c, acc.a3, lo + 3, j, d3, s3, lo, hi, with_metrics)
+        acc.a4 = avoid_term(ctx.c, acc.a4, lo + 4, j, d4, s4, lo, hi, with_metrics)
     return acc
 
 
