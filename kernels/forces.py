@@ -13,6 +13,8 @@ import taichi as ti
 from .collision import (avoid_acc, avoid_pair, avoid_term, finish_uav, pair_dir, params,
                         sibling_metrics)
 from .grid import gather, grid_view, reach, reach_box, within_cells
+from .histogram import hist_bin
+from .levels import parallel_forms
 
 
 @ti.func
@@ -28,6 +30,38 @@ def layer_pair(Xa, Xb, ia: ti.i32, ib: ti.i32, r: float, zeta: float, dmin: floa
     dc = ti.max(dist, dmin)
     lg = ti.log(dc / r)
     return zeta * lg * u, ti.abs(dist - r), zeta * (dc * lg - dc + r)
+
+
+EMAX, ESUM, ENERGY = range(3)       # the columns of a layer-metric block (MetricFields.node)
+
+
+@ti.func
+def layer_pair_terms(mp: ti.template(), b: ti.i32, err, pot, wgt, acc):
+    """Add one sibling pair (``err`` = |D - r|, ``pot`` = its energy, both from
+    :func:`layer_pair`; ``wgt`` its weight) to a layer-metric block's (max, sum of
+    |D - r|, energy) ``acc`` (float64) and to histogram row b; returns acc."""
+    e64 = ti.cast(err, ti.f64)
+    q = hist_bin(err, mp.node_hist.shape[1])
+    mp.node_hist[b, q] = mp.node_hist[b, q] + 1       # row b is this thread's: no atomic
+    return ti.Vector([ti.max(acc[0], e64), acc[1] + e64, acc[2] + ti.cast(wgt * pot, ti.f64)],
+                     ti.f64)
+
+
+@ti.func
+def pair_sink(mp: ti.template(), b: ti.i32, err, pot, lacc, fused: ti.template()):
+    """:func:`layer_pair_terms` of a level-1 pair (weight 1) when the formation kernel
+    gathers the layer metrics (``fused``); else lacc unchanged."""
+    if ti.static(fused):
+        lacc = layer_pair_terms(mp, b, err, pot, 1.0, lacc)
+    return lacc
+
+
+def fused_layer_metrics() -> bool:
+    """Whether the formation kernel's metric pass also gathers the level-1 layer metrics
+    (one thread per block of subgroups, in the order of :func:`kernels.metrics.layer_metrics`):
+    on the CPU. The parallel forms (a GPU) keep a thread per subgroup and leave level 1
+    to layer_metrics."""
+    return not parallel_forms()
 
 
 @ti.kernel
@@ -130,10 +164,12 @@ def member(sw: ti.template(), lo: ti.i32, hi: ti.i32, q: ti.template()):
 
 @ti.func
 def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, inv, lo: ti.i32,
-                  hi: ti.i32, r: float, zeta: float, fup, c, with_metrics: ti.template()) -> ti.i32:
+                  hi: ti.i32, r: float, zeta: float, fup, c, with_metrics: ti.template(),
+                  mp: ti.template(), blk: ti.i32, lacc, fused: ti.template()):
     """The forces of a group of 2..COMPACT_MAX UAVs whose members lie within a few cells:
     layer-1 forces among them in registers (each pair once), one cell walk for all of
-    them. Returns 0 (and does nothing) when the group is not compact."""
+    them. Returns (0, lacc) (and does nothing) when the group is not compact, else (1,
+    lacc with the group's pairs, see :func:`pair_sink`)."""
     xm = [member(sw, lo, hi, q) for q in ti.static(range(COMPACT_MAX))]
     bl = sw.x[lo]
     bh = sw.x[lo]
@@ -150,7 +186,8 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
             fa = ti.Vector.zero(float, sw.dim)       # so both give the same bits
             for b in ti.static(range(a + 1, COMPACT_MAX)):
                 if lo + b < hi:
-                    f, _, _ = layer_pair(xm[a], xm[b], lo + a, lo + b, r, zeta, c.dmin)
+                    f, err, pot = layer_pair(xm[a], xm[b], lo + a, lo + b, r, zeta, c.dmin)
+                    lacc = pair_sink(mp, blk, err, pot, lacc, fused)
                     fa += f
                     fl[b] -= f
             fl[a] += fa
@@ -170,18 +207,18 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
         for q in ti.static(range(COMPACT_MAX)):
             if lo + q < hi:
                 finish_uav(sw, od, lo + q, fl[q] + fup, accs[q], c, with_metrics)
-    return done
+    return done, lacc
 
 
 @ti.kernel
 def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
-                     od: ti.template(), n_sub: ti.i32, n_layers: ti.i32, zeta: float,
-                     n_active: ti.i32, n_discs: ti.i32, eta: float, eta_lin: float, r0: float,
-                     dmin: float, safety: float, fx: float, wx: float,
+                     od: ti.template(), mp: ti.template(), n_sub: ti.i32, n_layers: ti.i32,
+                     zeta: float, n_active: ti.i32, n_discs: ti.i32, eta: float,
+                     eta_lin: float, r0: float, dmin: float, safety: float, fx: float, wx: float,
                      with_metrics: ti.template(), compact: ti.template()):
     """Formation force per UAV (no damping) into ``sw.f``; call with keyword arguments.
 
-    One thread per subgroup: the layer-1 forces among its UAVs, the layer
+    Per subgroup (:func:`subgroup_forces`): the layer-1 forces among its UAVs, the layer
     forces of the levels above (``gr.Facc`` of the subgroup, already pushed
     down), the static discs, and the collision avoidance of every non-sibling
     UAV closer than r0, gathered through the grid. A subgroup of three whose
@@ -192,64 +229,101 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     or every UAV when there is no layer) are left to :func:`loose_uav_forces`.
     With metrics: per-UAV kinetic energy, obstacle energy (each pair once),
     minimum distance to any UAV within r0 (r0 if none) and near-miss count
-    (pairs once). The collision parameters (n_active .. wx) are those of
-    :func:`kernels.collision.params`.
+    (pairs once); where :func:`fused_layer_metrics`, also the level-1 layer metrics
+    (``mp``'s node blocks and histogram rows of level 1, in the order of
+    :func:`kernels.metrics.layer_metrics`, from the same :func:`layer_pair` values).
+    The collision parameters (n_active .. wx) are those of :func:`kernels.collision.params`.
     """
-    for k in range(n_sub):
-        gm, inv = grid_view(gd)              # per iteration: locals the inner loops keep in registers
-        c = params(n_active, n_discs, eta, eta_lin, r0, dmin, safety, fx, wx)
-        lo, hi = gr.clo[k], gr.chi[k]
-        r = gr.r[k]
-        fup = ti.Vector.zero(float, sw.dim)
-        if n_layers >= 2:
-            fup = gr.Facc[k]
-        done = 0
-        if hi - lo == 3:
-            x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
-            c0, c1 = reach_box(gm, inv, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)),
-                               r0)
-            if within_cells(c0, c1, 3) == 1:                     # a compact triangle
-                done = 1
-                f01, _, _ = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
-                f02, _, _ = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
-                f12, _, _ = layer_pair(x1, x2, lo + 1, lo + 2, r, zeta, dmin)
-                acc = gather(gd, sw.x, gm, inv, c0, c1, triangle_pair,
-                             ti.Struct(c=c, lo=lo, x0=x0, x1=x1, x2=x2),
-                             ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
-                                       d=avoid_acc(c, sw.dim)),
-                             with_metrics)
-                if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
-                    acc.a.dmn, acc.b.dmn, acc.a.near = sibling_metrics(
-                        x0, x1, c, acc.a.dmn, acc.b.dmn, acc.a.near)
-                    acc.a.dmn, acc.d.dmn, acc.a.near = sibling_metrics(
-                        x0, x2, c, acc.a.dmn, acc.d.dmn, acc.a.near)
-                    acc.b.dmn, acc.d.dmn, acc.b.near = sibling_metrics(
-                        x1, x2, c, acc.b.dmn, acc.d.dmn, acc.b.near)
-                finish_uav(sw, od, lo, (f01 + f02) + fup, acc.a, c, with_metrics)
-                finish_uav(sw, od, lo + 1, (f12 - f01) + fup, acc.b, c, with_metrics)
-                finish_uav(sw, od, lo + 2, (-f02 - f12) + fup, acc.d, c, with_metrics)
-        elif ti.static(compact):       # pairs, groups of four and five (compiled only for
-            if 2 <= hi - lo and hi - lo <= COMPACT_MAX:    # graphs that have many of them)
-                done = compact_group(sw, od, gd, gm, inv, lo, hi, r, zeta, fup, c,
-                                     with_metrics)
-        if done == 0:
-            for i in range(lo, hi):          # layer-1 forces, each pair once, into sw.f
-                sw.f[i] = ti.Vector.zero(float, sw.dim)
-            for a in range(lo, hi):
-                xa = sw.x[a]
-                fa = ti.Vector.zero(float, sw.dim)
-                for b in range(a + 1, hi):
-                    f, _, _ = layer_pair(xa, sw.x[b], a, b, r, zeta, dmin)
-                    fa += f
-                    sw.f[b] -= f
-                sw.f[a] += fa
-            for i in range(lo, hi):
-                xi = sw.x[i]
-                c0, c1 = reach(gm, inv, xi, r0)
-                acc = gather(gd, sw.x, gm, inv, c0, c1, avoid_pair,
-                             ti.Struct(c=c, i=i, xi=xi, slo=lo, shi=hi),
-                             avoid_acc(c, sw.dim), with_metrics)
-                finish_uav(sw, od, i, sw.f[i] + fup, acc, c, with_metrics)
+    if ti.static(with_metrics and fused_layer_metrics()):
+        B = ti.static(mp.BLOCK)        # level 1's metric blocks: B subgroups each, from 0
+        nbins = ti.static(mp.node_hist.shape[1])
+        ti.loop_config(block_dim=1)
+        for blk in range((n_sub + B - 1) // B):
+            for q in range(nbins):
+                mp.node_hist[blk, q] = 0
+            lacc = ti.Vector([0.0, 0.0, 0.0], ti.f64)  # max |D - r|, sum |D - r|, energy
+            for k in range(blk * B, ti.min(n_sub, (blk + 1) * B)):
+                lacc = subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active, n_discs,
+                                       eta, eta_lin, r0, dmin, safety, fx, wx, with_metrics,
+                                       compact, mp, blk, lacc, True)
+            mp.node[blk, EMAX] = lacc[0]
+            mp.node[blk, ESUM] = lacc[1]
+            mp.node[blk, ENERGY] = lacc[2]
+    else:
+        for k in range(n_sub):
+            subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active, n_discs, eta,
+                            eta_lin, r0, dmin, safety, fx, wx, with_metrics, compact, mp, 0,
+                            ti.Vector([0.0, 0.0, 0.0], ti.f64), False)
+
+
+@ti.func
+def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od: ti.template(),
+                    k: ti.i32, n_layers: ti.i32, zeta: float, n_active: ti.i32,
+                    n_discs: ti.i32, eta: float, eta_lin: float, r0: float, dmin: float,
+                    safety: float, fx: float, wx: float, with_metrics: ti.template(),
+                    compact: ti.template(), mp: ti.template(), blk: ti.i32, lacc,
+                    fused: ti.template()):
+    """:func:`formation_forces` of subgroup k; returns lacc with its level-1 pairs
+    (:func:`pair_sink`)."""
+    gm, inv = grid_view(gd)      # per subgroup: locals the inner loops keep in registers
+    c = params(n_active, n_discs, eta, eta_lin, r0, dmin, safety, fx, wx)
+    lo, hi = gr.clo[k], gr.chi[k]
+    r = gr.r[k]
+    fup = ti.Vector.zero(float, sw.dim)
+    if n_layers >= 2:
+        fup = gr.Facc[k]
+    done = 0
+    if hi - lo == 3:
+        x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
+        c0, c1 = reach_box(gm, inv, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)),
+                           r0)
+        if within_cells(c0, c1, 3) == 1:                     # a compact triangle
+            done = 1
+            f01, e01, p01 = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
+            f02, e02, p02 = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
+            f12, e12, p12 = layer_pair(x1, x2, lo + 1, lo + 2, r, zeta, dmin)
+            lacc = pair_sink(mp, blk, e01, p01, lacc, fused)
+            lacc = pair_sink(mp, blk, e02, p02, lacc, fused)
+            lacc = pair_sink(mp, blk, e12, p12, lacc, fused)
+            acc = gather(gd, sw.x, gm, inv, c0, c1, triangle_pair,
+                         ti.Struct(c=c, lo=lo, x0=x0, x1=x1, x2=x2),
+                         ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
+                                   d=avoid_acc(c, sw.dim)),
+                         with_metrics)
+            if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
+                acc.a.dmn, acc.b.dmn, acc.a.near = sibling_metrics(
+                    x0, x1, c, acc.a.dmn, acc.b.dmn, acc.a.near)
+                acc.a.dmn, acc.d.dmn, acc.a.near = sibling_metrics(
+                    x0, x2, c, acc.a.dmn, acc.d.dmn, acc.a.near)
+                acc.b.dmn, acc.d.dmn, acc.b.near = sibling_metrics(
+                    x1, x2, c, acc.b.dmn, acc.d.dmn, acc.b.near)
+            finish_uav(sw, od, lo, (f01 + f02) + fup, acc.a, c, with_metrics)
+            finish_uav(sw, od, lo + 1, (f12 - f01) + fup, acc.b, c, with_metrics)
+            finish_uav(sw, od, lo + 2, (-f02 - f12) + fup, acc.d, c, with_metrics)
+    elif ti.static(compact):       # pairs, groups of four and five (compiled only for
+        if 2 <= hi - lo and hi - lo <= COMPACT_MAX:    # graphs that have many of them)
+            done, lacc = compact_group(sw, od, gd, gm, inv, lo, hi, r, zeta, fup, c,
+                                       with_metrics, mp, blk, lacc, fused)
+    if done == 0:
+        for i in range(lo, hi):          # layer-1 forces, each pair once, into sw.f
+            sw.f[i] = ti.Vector.zero(float, sw.dim)
+        for a in range(lo, hi):
+            xa = sw.x[a]
+            fa = ti.Vector.zero(float, sw.dim)
+            for b in range(a + 1, hi):
+                f, err, pot = layer_pair(xa, sw.x[b], a, b, r, zeta, dmin)
+                lacc = pair_sink(mp, blk, err, pot, lacc, fused)
+                fa += f
+                sw.f[b] -= f
+            sw.f[a] += fa
+        for i in range(lo, hi):
+            xi = sw.x[i]
+            c0, c1 = reach(gm, inv, xi, r0)
+            acc = gather(gd, sw.x, gm, inv, c0, c1, avoid_pair,
+                         ti.Struct(c=c, i=i, xi=xi, slo=lo, shi=hi),
+                         avoid_acc(c, sw.dim), with_metrics)
+            finish_uav(sw, od, i, sw.f[i] + fup, acc, c, with_metrics)
+    return lacc
 
 
 @ti.kernel

@@ -8,29 +8,13 @@ import taichi as ti
 
 from .consensus import wrap
 from .fastmath import sincos_f
-from .forces import layer_pair
+from .forces import EMAX, ENERGY, ESUM, layer_pair, layer_pair_terms  # noqa: F401
+from .histogram import BIN_OFFSET, BIN_SHIFT, LOG2_MIN, hist_bin  # noqa: F401 (re-exported)
 
 # columns of the per-UAV partials
 KE, W, DMIN, NEAR, KEMAX, VX, VY, SIN, COS, ACTIVE, VDEV, YDEV, VDEV2, VZ = range(14)
 N_UAV_COLS = 14
-# columns of the per-level node partials
-EMAX, ESUM, ENERGY = range(3)
-# histograms: 4 bins per octave, read off a float32's exponent and top two
-# mantissa bits (no log): bin b > 0 holds [lower(b), lower(b + 1)) with
-# lower(b) = the float32 whose bits are (b + BIN_OFFSET) << 21, so 2^LOG2_MIN
-# at b = 0; bin 0 also holds everything below, the last bin everything above.
-BIN_SHIFT = 21
-LOG2_MIN = -40                                  # 2^-40 = 9.1e-13
-BIN_OFFSET = (127 + LOG2_MIN) << 2
-
-
-@ti.func
-def hist_bin(v, nbins: ti.template()) -> ti.i32:
-    """Bin of a value >= 0 (see above); NaN lands in the last bin."""
-    bits = ti.bit_cast(ti.cast(v, ti.f32), ti.i32)
-    return ti.min(ti.max((bits >> BIN_SHIFT) - BIN_OFFSET, 0), nbins - 1)
-
-
+# columns of the per-level node partials: EMAX, ESUM, ENERGY (kernels/forces.py)
 @ti.kernel
 def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
     """Block sums/extrema of the per-UAV metric terms (first pass)."""
@@ -119,15 +103,16 @@ def yaw_hist_reduce(mp: ti.template(), nb: ti.i32):
 
 
 @ti.kernel
-def layer_metrics(sw: ti.template(), gr: ti.template(), mp: ti.template(), n_blocks: ti.i32,
-                  zeta: float, dmin: float):
-    """Per block of nodes (``mp.blk_lo:blk_hi`` of level ``blk_level``), over the
+def layer_metrics(sw: ti.template(), gr: ti.template(), mp: ti.template(), first: ti.i32,
+                  n_blocks: ti.i32, zeta: float, dmin: float):
+    """Per block ``first:n_blocks`` of nodes (``mp.blk_lo:blk_hi`` of level ``blk_level``;
+    level 1's blocks, ``0:first``, are the formation kernel's where it fuses them), over the
     sibling pairs of each node's children: max and sum of |D - r|, the pair
     energy weighted by the mean size of the two (1 for UAVs), into mp.node[b],
     and the histogram of |D - r| into mp.node_hist[b]. Children are UAVs at
     level 1 (positions x) and nodes above (centroids X of the last force pass).
     """
-    for b in range(n_blocks):
+    for b in range(first, n_blocks):
         lev = mp.blk_level[b]
         acc = ti.Vector([0.0, 0.0, 0.0], ti.f64)      # max |D - r|, sum |D - r|, energy
         nbins = mp.node_hist.shape[1]
@@ -156,11 +141,7 @@ def pair_metrics(mp: ti.template(), b: ti.i32, xa, xc, ia: ti.i32, ic: ti.i32, w
     """Add one sibling pair to a block's (max, sum of |D - r|, energy) and histogram row b
     (|D - r| and the energy from :func:`kernels.forces.layer_pair`)."""
     _, err, pot = layer_pair(xa, xc, ia, ic, r, zeta, dmin)
-    e64 = ti.cast(err, ti.f64)
-    q = hist_bin(err, mp.node_hist.shape[1])
-    mp.node_hist[b, q] = mp.node_hist[b, q] + 1       # row b is this thread's: no atomic
-    return ti.Vector([ti.max(acc[0], e64), acc[1] + e64, acc[2] + ti.cast(wgt * pot, ti.f64)],
-                     ti.f64)
+    return layer_pair_terms(mp, b, err, pot, wgt, acc)
 
 
 @ti.kernel

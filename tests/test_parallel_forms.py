@@ -1,5 +1,6 @@
-"""The parallel forms of the serial kernel parts (level sweeps, the grid's box and scan),
-which the GPU backends compile: forced on the CPU, they give the same bytes."""
+"""The parallel forms of the CPU's serial or fused kernel parts (level sweeps, the grid's
+box, count and scan, the level-1 layer metrics gathered by the formation kernel), which
+the GPU backends compile: forced on the CPU, they give the same bytes (metrics included)."""
 
 import subprocess
 import sys

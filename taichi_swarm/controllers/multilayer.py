@@ -161,15 +161,18 @@ class MultiLayerController:
                 K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, m.d_clamp)
                 S.sweep_down(gr, S.PUSH, 1, L, self.n_parallel(1, L), L - 1, 0)
         c = CollisionParams.of(self.cfg, n_active, self.n_discs).kwargs()
-        K.formation_forces(sw, gr, gd, od, n_sub=self.n_sub, n_layers=L, zeta=m.zeta,
-                           with_metrics=with_metrics, compact=self.compact_groups, **c)
+        K.formation_forces(sw, gr, gd, od, f.metrics, n_sub=self.n_sub, n_layers=L,
+                           zeta=m.zeta, with_metrics=with_metrics,
+                           compact=self.compact_groups, **c)
         first = n_active if self.n_sub > 0 else 0
         if first < n:
             K.loose_uav_forces(sw, gd, od, first=first, n=n, with_metrics=with_metrics, **c)
         if with_metrics and L >= 1:
             from taichi_swarm.kernels import metrics as KM
 
-            KM.layer_metrics(sw, gr, f.metrics, self.n_node_blocks, m.zeta, m.d_clamp)
+            # level 1's blocks are formation_forces' where it gathers them
+            first = self.level_blocks[2] if K.fused_layer_metrics() else 0
+            KM.layer_metrics(sw, gr, f.metrics, first, self.n_node_blocks, m.zeta, m.d_clamp)
             KM.err_hist_reduce(f.metrics, L)
 
     def metric_columns(self) -> list[str]:
