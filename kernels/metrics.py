@@ -94,16 +94,12 @@ def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: t
 
 @ti.kernel
 def yaw_hist_reduce(mp: ti.template(), nb: ti.i32):
-    """yaw_hist = the sum of the first ``nb`` rows of uav_hist: integer atomics (an
-    order-free sum) from each row read in memory order (a thread per bin would read a
-    column, one cache line per entry)."""
+    """yaw_hist = the sum of the first ``nb`` rows of uav_hist."""
     for q in range(mp.yaw_hist.shape[0]):
-        mp.yaw_hist[q] = 0
-    for b in range(nb):
-        for q in range(mp.yaw_hist.shape[0]):
-            h = mp.uav_hist[b, q]
-            if h != 0:
-                ti.atomic_add(mp.yaw_hist[q], h)
+        s = 0
+        for b in range(nb):
+            s += mp.uav_hist[b, q]
+        mp.yaw_hist[q] = s
 
 
 @ti.kernel
@@ -149,14 +145,10 @@ def pair_metrics(mp: ti.template(), b: ti.i32, xa, xc, ia: ti.i32, ic: ti.i32, w
 
 
 @ti.kernel
-def err_hist_reduce(mp: ti.template(), n_levels: ti.i32, n_blocks: ti.i32):
-    """err_hist[m] = the sum of the node_hist rows of level m's blocks, m = 1..n_levels
-    (blocks 0:n_blocks), as :func:`yaw_hist_reduce` sums its rows."""
+def err_hist_reduce(mp: ti.template(), n_levels: ti.i32):
+    """err_hist[m] = the sum of the node_hist rows of level m's blocks, m = 1..n_levels."""
     for m, q in ti.ndrange((1, n_levels + 1), mp.err_hist.shape[1]):
-        mp.err_hist[m, q] = 0
-    for b in range(n_blocks):
-        lev = mp.blk_level[b]
-        for q in range(mp.err_hist.shape[1]):
-            h = mp.node_hist[b, q]
-            if h != 0:
-                ti.atomic_add(mp.err_hist[lev, q], h)
+        s = 0
+        for b in range(mp.level_blk[m], mp.level_blk[m + 1]):
+            s += mp.node_hist[b, q]
+        mp.err_hist[m, q] = s

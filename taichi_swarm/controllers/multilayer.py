@@ -173,7 +173,7 @@ class MultiLayerController:
             # level 1's blocks are formation_forces' where it gathers them
             first = self.level_blocks[2] if K.fused_layer_metrics() else 0
             KM.layer_metrics(sw, gr, f.metrics, first, self.n_node_blocks, m.zeta, m.d_clamp)
-            KM.err_hist_reduce(f.metrics, L, self.n_node_blocks)
+            KM.err_hist_reduce(f.metrics, L)
 
     def metric_columns(self) -> list[str]:
         return [layer_column(s, m) for m in range(1, self.n_layers + 1) for s in LAYER_STATS]
