@@ -13,6 +13,9 @@ and reports:
   integration, yaw consensus at the top layer) plus the metrics of a logged
   step amortised over ``--log-every`` steps, after warm-up (without the
   proximity-graph columns, ``output.proximity = "no"``);
+- ``ms_plain_step`` and ``ms_metrics``: a step without metrics, and what a
+  logged step's metrics add to it (medians over ``--reps`` alternating pairs of
+  the two kinds of step, timed after ``ms_step``);
 - ``ref_ms_step``: the same step in vectorised numpy + scipy cKDTree
   (``taichi_swarm.reference.NumpyStepper`` and ``reference.yaw_step``);
 - ``topology_s``: building the multi-layer graph; ``tightness`` and
@@ -53,7 +56,8 @@ from pathlib import Path
 
 import numpy as np
 
-FIELDS = ["n", "dim", "N0", "start", "layers", "ms_step", "uav_steps_per_s", "ref_ms_step", "speedup", "topology_s",
+FIELDS = ["n", "dim", "N0", "start", "layers", "ms_step", "ms_plain_step", "ms_metrics",
+          "uav_steps_per_s", "ref_ms_step", "speedup", "topology_s",
           "tightness", "greedy_tightness", "first_step_cold_s", "first_step_warm_s",
           "peak_rss_mb", "arch", "threads"]
 
@@ -126,6 +130,15 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     ms = (time.perf_counter() - t) / reps * 1e3
     row["ms_step"] = round(ms, 3)
     row["uav_steps_per_s"] = round(n / ms * 1e3)
+    plain, logged = [], []       # the two kinds of step apart, alternating (medians)
+    for _ in range(reps):
+        for with_metrics, times in ((False, plain), (True, logged)):
+            t = time.perf_counter()
+            step(with_metrics)
+            ti.sync()
+            times.append(time.perf_counter() - t)
+    row["ms_plain_step"] = round(float(np.median(plain)) * 1e3, 3)
+    row["ms_metrics"] = round(float(np.median(logged) - np.median(plain)) * 1e3, 3)
     sim.release()
     row["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     return row
@@ -251,6 +264,7 @@ def main(argv: list[str] | None = None) -> int:
 def _fmt_row(r: dict) -> str:
     ref = f"{r['ref_ms_step']:.1f} ms (x{r['speedup']:.1f})" if "ref_ms_step" in r else "-"
     return (f"n={r['n']:>9} dim={r['dim']} N0={r['N0']} {r['start']:<5} L={r['layers']:>2} {r['ms_step']:8.2f} ms/step "
+            f"(plain {r['ms_plain_step']:.2f}, metrics +{r['ms_metrics']:.2f} ms) "
             f"{r['uav_steps_per_s'] / 1e6:7.2f} M UAV-steps/s  ref {ref}  topo {r['topology_s']:.2f} s"
             f"  tight {r['tightness']}/{r.get('greedy_tightness', '-')}  rss {r['peak_rss_mb']} MB"
             f"  first step {r.get('first_step_cold_s', '')}/{r.get('first_step_warm_s', '')} s")

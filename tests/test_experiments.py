@@ -92,6 +92,7 @@ def check_benchmark(tmp_path):
            out, cwd=tmp_path)
     (row,) = rows(out / "benchmark.csv")
     assert row["n"] == "81" and float(row["ms_step"]) > 0 and row["first_step_cold_s"]
+    assert float(row["ms_plain_step"]) > 0 and row["ms_metrics"]     # a logged step apart
     assert (out / "benchmark.png").stat().st_size > 1000
 
 
