@@ -313,22 +313,11 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
     nbu = gd.meta[7]                          # the passes below cover the blocks in use
     for c in range(nbu * B):
         gd.count[c] = 0
-    if ti.static(parallel_forms()):
-        for i in range(n):
-            gm, inv = grid_view(gd)
-            key = bucket_of(gm, cell_of(sw.x[i], inv))
-            gd.key[i] = key
-            gd.slot[i] = ti.atomic_add(gd.count[key], 1)
-    else:              # on the CPU: keys in parallel, then the count on one thread without
-        for i in range(n):                   # atomics (cheaper than two threads with them)
-            gm, inv = grid_view(gd)
-            gd.key[i] = bucket_of(gm, cell_of(sw.x[i], inv))
-        ti.loop_config(serialize=True)
-        for i in range(n):
-            key = gd.key[i]
-            c = gd.count[key]
-            gd.slot[i] = c
-            gd.count[key] = c + 1
+    for i in range(n):
+        gm, inv = grid_view(gd)
+        key = bucket_of(gm, cell_of(sw.x[i], inv))
+        gd.key[i] = key
+        gd.slot[i] = ti.atomic_add(gd.count[key], 1)
     for b in range(nbu):
         s = 0
         s2 = ti.cast(0, ti.i64)
