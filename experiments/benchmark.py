@@ -14,8 +14,9 @@ and reports:
   step amortised over ``--log-every`` steps, after warm-up (without the
   proximity-graph columns, ``output.proximity = "no"``);
 - ``ms_plain_step`` and ``ms_metrics``: a step without metrics, and what a
-  logged step's metrics add to it (medians over ``--reps`` alternating pairs of
-  the two kinds of step, timed after ``ms_step``);
+  logged step's metrics add to it: medians over ``--reps`` more steps, each of
+  which computes its forces twice on the same state, alone and with the metrics
+  (a sync after each part, so on a GPU these include the waits ``ms_step`` hides);
 - ``ref_ms_step``: the same step in vectorised numpy + scipy cKDTree
   (``taichi_swarm.reference.NumpyStepper`` and ``reference.yaw_step``);
 - ``topology_s``: building the multi-layer graph; ``tightness`` and
@@ -130,15 +131,24 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     ms = (time.perf_counter() - t) / reps * 1e3
     row["ms_step"] = round(ms, 3)
     row["uav_steps_per_s"] = round(n / ms * 1e3)
-    plain, logged = [], []       # the two kinds of step apart, alternating (medians)
-    for _ in range(reps):
-        for with_metrics, times in ((False, plain), (True, logged)):
-            t = time.perf_counter()
-            step(with_metrics)
-            ti.sync()
-            times.append(time.perf_counter() - t)
+    plain, metrics = [], []      # per step, on the same state: the forces alone, then
+    for _ in range(reps):        # again with the metrics (their cost: the difference)
+        t0 = time.perf_counter()
+        sim.compute_forces(with_metrics=False)
+        ti.sync()
+        t1 = time.perf_counter()
+        sim.compute_forces(with_metrics=True)
+        sim.metrics()
+        ti.sync()
+        t2 = time.perf_counter()
+        sim.integrate()
+        sim.heading_step(L)
+        ti.sync()
+        t3 = time.perf_counter()
+        plain.append((t1 - t0) + (t3 - t2))
+        metrics.append((t2 - t1) - (t1 - t0))
     row["ms_plain_step"] = round(float(np.median(plain)) * 1e3, 3)
-    row["ms_metrics"] = round(float(np.median(logged) - np.median(plain)) * 1e3, 3)
+    row["ms_metrics"] = round(float(np.median(metrics)) * 1e3, 3)
     sim.release()
     row["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     return row

@@ -126,8 +126,8 @@ def nearest_outside(j: ti.i32, lo: ti.i32, size, nearest, r0sq):
     r0sq (never within reach) for a member. A select, not a branch: a third of a compact
     group's candidates are its own members, in no predictable order, and a mispredicted
     branch per candidate cost a quarter of the formation kernel."""
-    member = ti.cast(j - lo, ti.u32) < ti.cast(size, ti.u32)
-    return ti.select(member, r0sq, nearest)
+    is_member = ti.cast(j - lo, ti.u32) < ti.cast(size, ti.u32)
+    return ti.select(is_member, r0sq, nearest)
 
 
 COMPACT_MAX = 5       # groups of up to this many UAVs have a compact path (one cell walk)
@@ -215,7 +215,7 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                      od: ti.template(), mp: ti.template(), n_sub: ti.i32, n_layers: ti.i32,
                      zeta: float, n_active: ti.i32, n_discs: ti.i32, eta: float,
                      eta_lin: float, r0: float, dmin: float, safety: float, fx: float, wx: float,
-                     with_metrics: ti.template(), compact: ti.template()):
+                     with_metrics: ti.template(), compact: ti.template(), fused: ti.template()):
     """Formation force per UAV (no damping) into ``sw.f``; call with keyword arguments.
 
     Per subgroup (:func:`subgroup_forces`): the layer-1 forces among its UAVs, the layer
@@ -229,12 +229,13 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     or every UAV when there is no layer) are left to :func:`loose_uav_forces`.
     With metrics: per-UAV kinetic energy, obstacle energy (each pair once),
     minimum distance to any UAV within r0 (r0 if none) and near-miss count
-    (pairs once); where :func:`fused_layer_metrics`, also the level-1 layer metrics
-    (``mp``'s node blocks and histogram rows of level 1, in the order of
-    :func:`kernels.metrics.layer_metrics`, from the same :func:`layer_pair` values).
+    (pairs once); with ``fused`` (:func:`fused_layer_metrics`, decided once by the
+    caller), also the level-1 layer metrics (``mp``'s node blocks and histogram rows
+    of level 1, in the order of :func:`kernels.metrics.layer_metrics`, from the same
+    :func:`layer_pair` values).
     The collision parameters (n_active .. wx) are those of :func:`kernels.collision.params`.
     """
-    if ti.static(with_metrics and fused_layer_metrics()):
+    if ti.static(with_metrics and fused):
         B = ti.static(mp.BLOCK)        # level 1's metric blocks: B subgroups each, from 0
         nbins = ti.static(mp.node_hist.shape[1])
         ti.loop_config(block_dim=1)

@@ -8,13 +8,15 @@ import taichi as ti
 
 from .consensus import wrap
 from .fastmath import sincos_f
-from .forces import EMAX, ENERGY, ESUM, layer_pair, layer_pair_terms  # noqa: F401
-from .histogram import BIN_OFFSET, BIN_SHIFT, LOG2_MIN, hist_bin  # noqa: F401 (re-exported)
+from .forces import EMAX, ENERGY, ESUM, layer_pair, layer_pair_terms
+from .histogram import BIN_OFFSET, BIN_SHIFT, hist_bin  # noqa: F401 (the bins: re-exported)
 
 # columns of the per-UAV partials
 KE, W, DMIN, NEAR, KEMAX, VX, VY, SIN, COS, ACTIVE, VDEV, YDEV, VDEV2, VZ = range(14)
 N_UAV_COLS = 14
-# columns of the per-level node partials: EMAX, ESUM, ENERGY (kernels/forces.py)
+# the columns of the per-level node partials, EMAX, ESUM and ENERGY, are kernels/forces.py's
+
+
 @ti.kernel
 def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
     """Block sums/extrema of the per-UAV metric terms (first pass)."""

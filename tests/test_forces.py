@@ -93,8 +93,9 @@ def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
         ctl, m = sim.controller, sim.cfg.model
         c = CollisionParams.of(sim.cfg, sim.n_active, ctl.n_discs).kwargs()
         K.formation_forces(sim.fields.swarm, sim.fields.graph, gd, sim.fields.obstacles,
-                           sim.fields.metrics, n_sub=ctl.n_sub, n_layers=sim.L, zeta=m.zeta, with_metrics=True,
-                           compact=ctl.compact_groups, **c)
+                           sim.fields.metrics, n_sub=ctl.n_sub, n_layers=sim.L, zeta=m.zeta,
+                           with_metrics=True, compact=ctl.compact_groups,
+                           fused=ctl.fused_metrics, **c)
         np.testing.assert_array_equal(sim.fields.swarm.f.to_numpy(), f_a)
         np.testing.assert_array_equal(sim.fields.swarm.w_obs.to_numpy(), w_a)
     finally:

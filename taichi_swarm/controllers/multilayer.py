@@ -92,6 +92,9 @@ class MultiLayerController:
         # common (N0 = 1, 3, 4): it makes the kernel much larger to compile
         sizes1 = np.diff(topology.child_ptr[0]) if L else np.zeros(0)
         self.compact_groups = bool(sizes1.size and np.mean(sizes1 != 3) > 0.01)
+        from taichi_swarm.kernels.forces import fused_layer_metrics
+
+        self.fused_metrics = fused_layer_metrics()   # decided once: compiled into the kernel
 
     # -- the interface ----------------------------------------------------------
     def slot_order(self) -> np.ndarray:
@@ -163,7 +166,7 @@ class MultiLayerController:
         c = CollisionParams.of(self.cfg, n_active, self.n_discs).kwargs()
         K.formation_forces(sw, gr, gd, od, f.metrics, n_sub=self.n_sub, n_layers=L,
                            zeta=m.zeta, with_metrics=with_metrics,
-                           compact=self.compact_groups, **c)
+                           compact=self.compact_groups, fused=self.fused_metrics, **c)
         first = n_active if self.n_sub > 0 else 0
         if first < n:
             K.loose_uav_forces(sw, gd, od, first=first, n=n, with_metrics=with_metrics, **c)
@@ -171,8 +174,9 @@ class MultiLayerController:
             from taichi_swarm.kernels import metrics as KM
 
             # level 1's blocks are formation_forces' where it gathers them
-            first = self.level_blocks[2] if K.fused_layer_metrics() else 0
-            KM.layer_metrics(sw, gr, f.metrics, first, self.n_node_blocks, m.zeta, m.d_clamp)
+            first_blk = self.level_blocks[2] if self.fused_metrics else 0
+            KM.layer_metrics(sw, gr, f.metrics, first_blk, self.n_node_blocks, m.zeta,
+                             m.d_clamp)
             KM.err_hist_reduce(f.metrics, L)
 
     def metric_columns(self) -> list[str]:
@@ -282,3 +286,5 @@ class MultiLayerController:
         lb[len(first):] = first[-1]
         mp.level_blk.from_numpy(lb)
         self.level_blocks = first            # level m: blocks first[m]:first[m+1]
+        # the formation kernel's metric pass walks level 1's blocks as B subgroups from 0
+        assert L == 0 or first[2] == -(-self.n_sub // B), (first[2], self.n_sub, B)
