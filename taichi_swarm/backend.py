@@ -12,6 +12,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 ARCHES = ("cpu", "gpu", "cuda", "vulkan", "metal", "opengl")
+#: Taichi's offline kernel cache (``~/.cache/taichi``, or ``TI_OFFLINE_CACHE_FILE_PATH``) may
+#: grow to this size before it drops its least recently used kernels. Under Taichi's
+#: default, 100 MB, the kernels of a few sizes, group sizes and dimensions filled it, and
+#: the largest (groups of four, about 18 s to compile) were compiled again at every run.
+OFFLINE_CACHE_BYTES = 1 << 30
 
 
 @dataclass(frozen=True)
@@ -101,7 +106,8 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
         ti.reset()                    # the old backend's fields (and its pool) are gone
     ti.init(arch=ti_arch, default_fp=ti.f32 if precision == "f32" else ti.f64,
             default_ip=ti.i32, cpu_max_num_threads=threads, random_seed=seed % 2**31,
-            debug=debug, log_level=ti.WARN, offline_cache=True)
+            debug=debug, log_level=ti.WARN, offline_cache=True,
+            offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES)
     actual = ti.lang.impl.current_cfg().arch
     if arch in ("cuda", "vulkan", "metal", "opengl") and actual == ti.cpu:
         raise RuntimeError(f"--arch {arch}: backend not available on this machine")
