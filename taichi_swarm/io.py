@@ -14,6 +14,7 @@ import io
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any, BinaryIO, Iterable, Iterator
 
@@ -91,15 +92,34 @@ def _json_default(o: Any) -> Any:
 
 
 def save_npz(path: Path, **arrays: Any) -> None:
-    """np.savez to ``path`` atomically, streamed to the temporary file (no copy of the
-    archive in memory)."""
+    """An uncompressed .npz (what np.savez writes) to ``path`` atomically, streamed to the
+    temporary file (no copy of the archive in memory). A value may be an array or a
+    function that returns one: it is called when its turn comes and its array dropped
+    once written, so a large state is held one array at a time. An exception from such a
+    function leaves ``path`` untouched."""
     with atomic_file(path) as fh:
-        np.savez(fh, **arrays)
+        with zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for key, val in arrays.items():
+                arr = np.asanyarray(val() if callable(val) else val)
+                with zf.open(key + ".npy", "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, arr, allow_pickle=False)
+                del arr
 
 
 def save_state(path: Path, state: InitialState, **extra: Any) -> None:
     """State file: x (n,2), v (n,2), psi (n,) float64 by UAV id, step (int), plus extras."""
     save_npz(path, x=state.x, v=state.v, psi=state.psi, step=np.int64(state.step), **extra)
+
+
+def finite_array(name: str, make: Any) -> Any:
+    """For :func:`save_npz`: a function that returns ``make()``, or raises
+    FloatingPointError naming ``name`` when that array is not finite."""
+    def checked() -> np.ndarray:
+        a = make()
+        if not np.all(np.isfinite(a)):
+            raise FloatingPointError(f"{name}: the state is not finite; not written")
+        return a
+    return checked
 
 
 def load_state(path: str | Path, n: int | None = None, max_abs: float = 1e300,

@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .io import CsvLog, overwrite_in_place, read_csv, read_json, save_npz, save_state, write_json
+from .io import (CsvLog, finite_array, overwrite_in_place, read_csv, read_json, save_npz,
+                 write_json)
 from .metrics import layer_column, layer_of_column
 
 
@@ -155,11 +156,16 @@ class RunOutputs:
         (a diverged state is never written)."""
         if self.out is None:
             return
-        st = engine.state() if state is None else state
-        if not (np.all(np.isfinite(st.x)) and np.all(np.isfinite(st.v))
-                and np.all(np.isfinite(st.psi))):
-            raise FloatingPointError(f"{name}: the state is not finite; not written")
-        save_state(self.out / name, st, id=engine.ids, frozen=engine.frozen)
+        if state is None:       # read back and written one array at a time (peak memory)
+            arrays = {k: finite_array(name, lambda k=k: engine.state_array(k))
+                      for k in ("x", "v", "psi")}
+            step = engine.step_count
+        else:
+            arrays = {k: finite_array(name, lambda k=k: getattr(state, k))
+                      for k in ("x", "v", "psi")}
+            step = state.step
+        save_npz(self.out / name, **arrays, step=np.int64(step), id=engine.ids,
+                 frozen=engine.frozen)
 
     def save_topology(self, engine: Any) -> None:
         """topology.npz: the layer graph in force, by UAV id (none for a flat controller)."""

@@ -64,9 +64,12 @@ class Engine:
         self.controller = make_controller(cfg, self.fields, x_active, topology=topology,
                                           keep_subgroups=keep)
         del x_active
-        self.slot_rows = np.concatenate([active[self.controller.slot_order()],
-                                         np.nonzero(self.frozen)[0]]).astype(np.int64)
-        self.slot_ids = self.ids[self.slot_rows]
+        order = np.asarray(self.controller.slot_order(), np.int64)
+        if self.n_active == n:          # nothing frozen: the rows are the slot order itself
+            self.slot_rows = order      # (shared, never written: 8 MB per 10^6 UAVs)
+        else:
+            self.slot_rows = np.concatenate([active[order], np.nonzero(self.frozen)[0]])
+        del order
         self.headings = make_headings(cfg, self.fields, self.controller, self.n_active)
         self.recorder = MetricsRecorder(self)
         self._upload_slots()
@@ -78,6 +81,11 @@ class Engine:
             from .realism import Conditions
 
             self.conditions = Conditions(self)
+
+    @property
+    def slot_ids(self) -> np.ndarray:
+        """(n,) int64: the UAV id in each slot (built on demand, not kept)."""
+        return self.ids[self.slot_rows]
 
     # -- what the controller built --------------------------------------------
     @property
@@ -196,15 +204,16 @@ class Engine:
     def state(self) -> InitialState:
         """Current state by row (ascending UAV id), float64 (exact copies of the kernels'
         values)."""
-        sw, n, order = self.fields.swarm, self.n, self.slot_rows
-        out = []
-        for fld in (sw.x, sw.v, sw.psi):
-            a = fld.to_numpy()
-            b = np.empty((n,) + a.shape[1:], np.float64)
-            b[order] = a[:n]                       # float32 -> float64 exactly, by row
-            out.append(b)
-            del a
-        return InitialState(out[0], out[1], out[2], self.step_count)
+        return InitialState(self.state_array("x"), self.state_array("v"),
+                            self.state_array("psi"), self.step_count)
+
+    def state_array(self, name: str) -> np.ndarray:
+        """One array of :meth:`state`: ``x`` (n, dim) [m], ``v`` (n, dim) [m/s] or ``psi``
+        (n,) [rad], float64 by row (a state file is written one array at a time)."""
+        a = getattr(self.fields.swarm, name).to_numpy()
+        b = np.empty((self.n,) + a.shape[1:], np.float64)
+        b[self.slot_rows] = a[: self.n]            # float32 -> float64 exactly, by row
+        return b
 
     def columns(self) -> list[str]:
         """The metrics.csv header of this engine."""
