@@ -115,18 +115,26 @@ class MetricFields:
     Per-UAV partials come in blocks of ``BLOCK`` consecutive slots; the node
     partials in blocks of ``BLOCK`` nodes of one level (block b covers nodes
     ``blk_lo[b]:blk_hi[b]`` of level ``blk_level[b]``; level m's blocks are
-    ``level_blk[m]:level_blk[m+1]``). Each block has its own histogram row, so
-    no two threads ever count into the same bin.
+    ``level_blk[m]:level_blk[m+1]``). Each node block has its own histogram row,
+    and the yaw histogram has a row per ``HIST_GROUP`` UAV blocks, so no two
+    threads ever count into the same bin. ``HIST_GROUP`` is 1 on a GPU (a thread
+    per block); on the CPU it keeps the rows near ``CPU_HIST_ROWS``: fewer rows to
+    zero and sum (at 2^20 UAVs 1025 rather than 4097, 3.3 MB less), and still enough
+    that Taichi's CPU loop, which hands out pieces of up to 512 iterations, keeps
+    every thread busy (with 257 rows the count took twice as long, as on one thread).
     """
+
+    CPU_HIST_ROWS = 1024
 
     def __init__(self, cap: int, block: int):
         from .metrics import N_UAV_COLS
 
         self.BLOCK = block
         nb = cap // block + 1
+        self.HIST_GROUP = max(1, nb // self.CPU_HIST_ROWS) if _on_cpu() else 1
         self.max_node_blocks = nbn = cap // block + MAX_LEVELS + 1
         self.uav = ti.field(ti.f64, (nb, N_UAV_COLS))
-        self.uav_hist = ti.field(ti.i32, (nb, HIST_BINS))
+        self.uav_hist = ti.field(ti.i32, (-(-nb // self.HIST_GROUP), HIST_BINS))
         self.node = ti.field(ti.f64, (nbn, 3))
         self.node_hist = ti.field(ti.i32, (nbn, HIST_BINS))
         self.blk_lo = ti.field(ti.i32, nbn)

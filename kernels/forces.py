@@ -236,14 +236,13 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     The collision parameters (n_active .. wx) are those of :func:`kernels.collision.params`.
     """
     if ti.static(with_metrics and fused):
-        B = ti.static(mp.BLOCK)        # level 1's metric blocks: B subgroups each, from 0
         nbins = ti.static(mp.node_hist.shape[1])
         ti.loop_config(block_dim=1)
-        for blk in range((n_sub + B - 1) // B):
+        for blk in range(mp.level_blk[2]):    # level 1's metric blocks (subgroups blk_lo:blk_hi)
             for q in range(nbins):
                 mp.node_hist[blk, q] = 0
             lacc = ti.Vector([0.0, 0.0, 0.0], ti.f64)  # max |D - r|, sum |D - r|, energy
-            for k in range(blk * B, ti.min(n_sub, (blk + 1) * B)):
+            for k in range(mp.blk_lo[blk], mp.blk_hi[blk]):
                 lacc = subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active, n_discs,
                                        eta, eta_lin, r0, dmin, safety, fx, wx, with_metrics,
                                        compact, mp, blk, lacc, True)

@@ -64,42 +64,45 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
 
 @ti.kernel
 def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32,
-                           vmx: ti.f64, vmy: ti.f64, vmz: ti.f64, mean_yaw: ti.f64):
+                           G: ti.i32, vmx: ti.f64, vmy: ti.f64, vmz: ti.f64, mean_yaw: ti.f64):
     """Block maxima of |v - mean v| and of |wrap(psi - mean yaw)|, the sum of
-    |v - mean v|^2 (second pass),
-    and per block the histogram of the yaw deviations [deg] (mp.uav_hist rows)."""
-    for b in range((n + B - 1) // B):
-        vdev = ti.cast(0.0, ti.f64)
-        vdev2 = ti.cast(0.0, ti.f64)
-        ydev = ti.cast(0.0, ti.f64)
+    |v - mean v|^2 (second pass), and the histogram of the yaw deviations [deg]: one
+    mp.uav_hist row per ``G`` consecutive blocks (``mp.HIST_GROUP``), each row counted
+    by one thread (integer counts: the same totals for any G)."""
+    nb = (n + B - 1) // B
+    for g in range((nb + G - 1) // G):
         for q in range(mp.uav_hist.shape[1]):
-            mp.uav_hist[b, q] = 0
-        for i in range(b * B, ti.min(n, (b + 1) * B)):
-            if sw.sub[i] >= 0:
-                v = sw.v[i]
-                dx = ti.cast(v[0], ti.f64) - vmx
-                dy = ti.cast(v[1], ti.f64) - vmy
-                d2 = dx * dx + dy * dy
-                if ti.static(sw.dim == 3):
-                    dz = ti.cast(v[2], ti.f64) - vmz
-                    d2 += dz * dz
-                vdev = ti.max(vdev, ti.sqrt(d2))
-                vdev2 += d2
-                yd = ti.abs(wrap(ti.cast(sw.psi[i], ti.f64) - mean_yaw))
-                ydev = ti.max(ydev, yd)
-                q = hist_bin(yd * 57.29577951308232, mp.uav_hist.shape[1])
-                mp.uav_hist[b, q] = mp.uav_hist[b, q] + 1    # row b is this thread's
-        mp.uav[b, VDEV] = vdev
-        mp.uav[b, YDEV] = ydev
-        mp.uav[b, VDEV2] = vdev2
+            mp.uav_hist[g, q] = 0
+        for b in range(g * G, ti.min(nb, (g + 1) * G)):
+            d2max = ti.cast(0.0, ti.f64)
+            vdev2 = ti.cast(0.0, ti.f64)
+            ydev = ti.cast(0.0, ti.f64)
+            for i in range(b * B, ti.min(n, (b + 1) * B)):
+                if sw.sub[i] >= 0:
+                    v = sw.v[i]
+                    dx = ti.cast(v[0], ti.f64) - vmx
+                    dy = ti.cast(v[1], ti.f64) - vmy
+                    d2 = dx * dx + dy * dy
+                    if ti.static(sw.dim == 3):
+                        dz = ti.cast(v[2], ti.f64) - vmz
+                        d2 += dz * dz
+                    d2max = ti.max(d2max, d2)
+                    vdev2 += d2
+                    yd = ti.abs(wrap(ti.cast(sw.psi[i], ti.f64) - mean_yaw))
+                    ydev = ti.max(ydev, yd)
+                    q = hist_bin(yd * 57.29577951308232, mp.uav_hist.shape[1])
+                    mp.uav_hist[g, q] = mp.uav_hist[g, q] + 1    # row g is this thread's
+            mp.uav[b, VDEV] = ti.sqrt(d2max)     # the largest |v - mean v| (sqrt is monotone)
+            mp.uav[b, YDEV] = ydev
+            mp.uav[b, VDEV2] = vdev2
 
 
 @ti.kernel
-def yaw_hist_reduce(mp: ti.template(), nb: ti.i32):
-    """yaw_hist = the sum of the first ``nb`` rows of uav_hist."""
+def yaw_hist_reduce(mp: ti.template(), rows: ti.i32):
+    """yaw_hist = the sum of the first ``rows`` rows of uav_hist."""
     for q in range(mp.yaw_hist.shape[0]):
         s = 0
-        for b in range(nb):
+        for b in range(rows):
             s += mp.uav_hist[b, q]
         mp.yaw_hist[q] = s
 

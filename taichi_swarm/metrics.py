@@ -145,9 +145,10 @@ class MetricsRecorder:
         act = part[:, KM.ACTIVE].sum()
         vm = part[:, [KM.VX, KM.VY, KM.VZ]].sum(0) / max(act, 1.0)
         mean_yaw = float(np.arctan2(part[:, KM.SIN].sum(), part[:, KM.COS].sum()))
-        KM.uav_deviation_partials(sw, mp, n, B, float(vm[0]), float(vm[1]), float(vm[2]),
-                                    mean_yaw)
-        KM.yaw_hist_reduce(mp, nb)
+        G = mp.HIST_GROUP
+        KM.uav_deviation_partials(sw, mp, n, B, G, float(vm[0]), float(vm[1]), float(vm[2]),
+                                  mean_yaw)
+        KM.yaw_hist_reduce(mp, (nb + G - 1) // G)
         part = mp.uav.to_numpy()[:nb]
         row: dict[str, Any] = eng.controller.metric_values()
         kin = float(part[:, KM.KE].sum())

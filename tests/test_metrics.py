@@ -114,3 +114,47 @@ def test_recorder_row_has_exactly_the_declared_columns(backend):
         assert sorted(row) == sorted(c for c in cols if c not in RUN_COLUMNS)
     finally:
         sim.release()
+
+
+@pytest.mark.parametrize("block", [1, 64])
+def test_yaw_histogram_and_deviation_partials_match_numpy(backend, block):
+    """The second metric pass against numpy: each block's largest |v - mean v|, largest
+    yaw deviation and sum of |v - mean v|^2, and the yaw-deviation histogram, with several
+    blocks per histogram row (block 1: HIST_GROUP = 4 on the CPU) and with one."""
+    from taichi_swarm.kernels import metrics as KM
+    from taichi_swarm.kernels.fields import MetricFields, SwarmFields
+    from taichi_swarm.kernels.histogram import BIN_OFFSET, BIN_SHIFT
+    from taichi_swarm.kernels.limits import HIST_BINS
+    from taichi_swarm.metrics import wrap_angle
+
+    n, cap = 3000, 4096
+    sw, mp = SwarmFields(cap), MetricFields(cap, block)
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(cap, 2)).astype(np.float32)
+    psi = rng.uniform(-np.pi, np.pi, cap).astype(np.float32)
+    sub = np.zeros(cap, np.int32)
+    sub[rng.choice(n, 40, replace=False)] = -1                  # frozen: not counted
+    sw.v.from_numpy(v)
+    sw.psi.from_numpy(psi)
+    sw.sub.from_numpy(sub)
+    vm, mean_yaw = (0.1, -0.2), 0.4
+    G, nb = mp.HIST_GROUP, -(-n // block)
+    KM.uav_deviation_partials(sw, mp, n, block, G, vm[0], vm[1], 0.0, mean_yaw)
+    KM.yaw_hist_reduce(mp, -(-nb // G))
+
+    act = sub[:n] >= 0
+    d2 = ((v[:n].astype(np.float64) - vm) ** 2).sum(1)
+    yd = np.abs(wrap_angle(psi[:n].astype(np.float64) - mean_yaw))
+    deg = (yd[act] * 57.29577951308232).astype(np.float32)
+    bins = np.clip((deg.view(np.int32) >> BIN_SHIFT) - BIN_OFFSET, 0, HIST_BINS - 1)
+    assert np.array_equal(mp.yaw_hist.to_numpy(), np.bincount(bins, minlength=HIST_BINS))
+    part = mp.uav.to_numpy()[:nb]
+    for b in range(nb):
+        sl = slice(b * block, min(n, (b + 1) * block))
+        a = act[sl]
+        vdev = np.sqrt(d2[sl][a]).max() if a.any() else 0.0
+        ydev = yd[sl][a].max() if a.any() else 0.0
+        assert part[b, KM.VDEV] == pytest.approx(vdev, rel=1e-12, abs=1e-300), b
+        # the kernel wraps angles with the default float's pi: 1e-7 relative
+        assert part[b, KM.YDEV] == pytest.approx(ydev, rel=1e-6), b
+        assert part[b, KM.VDEV2] == pytest.approx(d2[sl][a].sum(), rel=1e-12, abs=1e-300), b

@@ -286,5 +286,3 @@ class MultiLayerController:
         lb[len(first):] = first[-1]
         mp.level_blk.from_numpy(lb)
         self.level_blocks = first            # level m: blocks first[m]:first[m+1]
-        # the formation kernel's metric pass walks level 1's blocks as B subgroups from 0
-        assert L == 0 or first[2] == -(-self.n_sub // B), (first[2], self.n_sub, B)
