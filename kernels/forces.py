@@ -89,6 +89,17 @@ def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, d
             gr.F[a] = fab + fac
             gr.F[b] = fbc - fab
             gr.F[c] = -fac - fbc
+        elif chi - clo == 4:                 # groups of four (N0 = 3): the loop below,
+            for q in ti.static(range(4)):    # unrolled (the same sums in the same order)
+                gr.F[clo + q] = ti.Vector.zero(float, gr.dim)
+            for a in ti.static(range(4)):
+                xa = gr.X[clo + a]
+                fa = ti.Vector.zero(float, gr.dim)
+                for b in ti.static(range(a + 1, 4)):
+                    f, _, _ = layer_pair(xa, gr.X[clo + b], clo + a, clo + b, r, zeta, dmin)
+                    fa += f
+                    gr.F[clo + b] -= f
+                gr.F[clo + a] += fa
         else:
             for q in range(clo, chi):
                 gr.F[q] = ti.Vector.zero(float, gr.dim)
