@@ -12,7 +12,7 @@ import taichi as ti
 
 from .collision import (avoid_acc, avoid_pair, avoid_term, finish_uav, pair_dir, params,
                         sibling_metrics)
-from .grid import gather, grid_view, reach, reach_box, within_cells
+from .grid import FLAT_ROWS, gather, gather_within, grid_view, reach, reach_box, within_cells
 from .histogram import hist_bin
 from .levels import parallel_forms
 
@@ -190,7 +190,7 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
             bh = ti.max(bh, xm[q])
     c0, c1 = reach_box(gm, inv, bl, bh, c.r0)
     done = 0
-    if within_cells(c0, c1, 3) == 1:
+    if within_cells(c0, c1, FLAT_ROWS - 1) == 1:
         done = 1
         fl = [ti.Vector.zero(float, sw.dim) for _ in ti.static(range(COMPACT_MAX))]
         for a in ti.static(range(COMPACT_MAX)):      # in the order of the per-member path,
@@ -202,7 +202,7 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
                     fa += f
                     fl[b] -= f
             fl[a] += fa
-        acc = gather(gd, sw.x, gm, inv, c0, c1, group_pair,
+        acc = gather_within(gd, sw.x, gm, inv, c0, c1, group_pair,
                      ti.Struct(c=c, lo=lo, hi=hi, x0=xm[0], x1=xm[1], x2=xm[2], x3=xm[3],
                                x4=xm[4]),
                      ti.Struct(a0=avoid_acc(c, sw.dim), a1=avoid_acc(c, sw.dim),
@@ -288,7 +288,7 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
         x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
         c0, c1 = reach_box(gm, inv, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)),
                            r0)
-        if within_cells(c0, c1, 3) == 1:                     # a compact triangle
+        if within_cells(c0, c1, FLAT_ROWS - 1) == 1:                     # a compact triangle
             done = 1
             f01, e01, p01 = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
             f02, e02, p02 = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
@@ -296,7 +296,7 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
             lacc = pair_sink(mp, blk, e01, p01, lacc, fused)
             lacc = pair_sink(mp, blk, e02, p02, lacc, fused)
             lacc = pair_sink(mp, blk, e12, p12, lacc, fused)
-            acc = gather(gd, sw.x, gm, inv, c0, c1, triangle_pair,
+            acc = gather_within(gd, sw.x, gm, inv, c0, c1, triangle_pair,
                          ti.Struct(c=c, lo=lo, x0=x0, x1=x1, x2=x2),
                          ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
                                    d=avoid_acc(c, sw.dim)),

@@ -26,6 +26,7 @@ from .limits import SCAN_CHUNK
 
 CELL_CLAMP = 1.0e9
 MAX_COARSEN = 8.0
+FLAT_ROWS = 4          # a dense reach of up to this many rows is walked as one loop
 
 
 @ti.func
@@ -361,15 +362,35 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
 
 @ti.func
 def gather_rows(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, cz: ti.i32,
-                pair: ti.template(), ctx, acc, opts: ti.template()):
-    """:func:`gather` over the rows cy = c0[1]..c1[1] of the z layer ``cz`` (0 in 2-D)."""
+                pair: ti.template(), ctx, acc, opts: ti.template(), flat: ti.template()):
+    """:func:`gather` over the rows cy = c0[1]..c1[1] of the z layer ``cz`` (0 in 2-D);
+    ``flat``: at most FLAT_ROWS of them (see :func:`gather_within`)."""
     if gm[0] == DENSE:              # each row of the reach is one bucket range, no stranger
         if c0[0] <= c1[0]:
-            for cy in range(c0[1], c1[1] + 1):
-                row = dense_row(gm, cy, cz)
-                for e in range(gd.start[row + c0[0]], gd.start[row + c1[0] + 1]):
-                    j = gd.sorted[e]
+            if ti.static(flat):     # the rows' ranges as one loop: one exit to mispredict
+                last = c1[1]
+                base = [0 for _ in ti.static(range(FLAT_ROWS))]
+                ends = [0 for _ in ti.static(range(FLAT_ROWS))]
+                tot = 0
+                for q in ti.static(range(FLAT_ROWS)):     # rows past the reach: empty
+                    row = dense_row(gm, ti.min(c0[1] + q, last), cz)
+                    lo = gd.start[row + c0[0]]
+                    cnt = ti.select(c0[1] + q <= last, gd.start[row + c1[0] + 1] - lo, 0)
+                    base[q] = lo - tot                # candidate t of this row: entry base + t
+                    tot += cnt
+                    ends[q] = tot
+                for t in range(tot):
+                    b = base[FLAT_ROWS - 1]
+                    for q in ti.static(range(FLAT_ROWS - 2, -1, -1)):
+                        b = ti.select(t < ends[q], base[q], b)
+                    j = gd.sorted[b + t]
                     acc = pair(ctx, acc, j, x[j], opts)
+            else:
+                for cy in range(c0[1], c1[1] + 1):
+                    row = dense_row(gm, cy, cz)
+                    for e in range(gd.start[row + c0[0]], gd.start[row + c1[0] + 1]):
+                        j = gd.sorted[e]
+                        acc = pair(ctx, acc, j, x[j], opts)
     else:
         for cy in range(c0[1], c1[1] + 1):
             for q in range(2):
@@ -396,11 +417,27 @@ def gather(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.templa
     must accumulate order-free (integer or fixed-point sums, min, max) for results
     that do not depend on the thread count. Filtering by distance is ``pair``'s job.
     """
+    return gather_layers(gd, x, gm, inv, c0, c1, pair, ctx, acc, opts, False)
+
+
+@ti.func
+def gather_within(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.template(),
+                  ctx, acc, opts: ti.template()):
+    """:func:`gather` for a reach of at most FLAT_ROWS cells along every axis (the caller
+    checked ``within_cells(c0, c1, FLAT_ROWS - 1)``): in a dense grid the rows of each z
+    layer are walked as one loop, so the short rows' loop exits, a mispredicted branch
+    each, cost one per layer. The same candidates in the same order."""
+    return gather_layers(gd, x, gm, inv, c0, c1, pair, ctx, acc, opts, True)
+
+
+@ti.func
+def gather_layers(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.template(),
+                  ctx, acc, opts: ti.template(), flat: ti.template()):
     if ti.static(gm.n == 8):        # 3-D: the (y, x) rows of every z layer of the reach
         for cz in range(c0[2], c1[2] + 1):
-            acc = gather_rows(gd, x, gm, inv, c0, c1, cz, pair, ctx, acc, opts)
+            acc = gather_rows(gd, x, gm, inv, c0, c1, cz, pair, ctx, acc, opts, flat)
     else:
-        acc = gather_rows(gd, x, gm, inv, c0, c1, 0, pair, ctx, acc, opts)
+        acc = gather_rows(gd, x, gm, inv, c0, c1, 0, pair, ctx, acc, opts, flat)
     return acc
 
 
