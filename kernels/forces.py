@@ -142,6 +142,8 @@ def nearest_outside(j: ti.i32, lo: ti.i32, size, nearest, r0sq):
 
 
 COMPACT_MAX = 5       # groups of up to this many UAVs have a compact path (one cell walk)
+COMPACT_EXTENT = 3    # ... when their reach spans at most COMPACT_EXTENT + 1 cells per axis
+assert COMPACT_EXTENT < FLAT_ROWS     # so their walk is gather_within's (kernels/grid.py)
 FAR = 1.0e18          # where a compact path's unused member slots sit (never within r0)
 
 
@@ -190,7 +192,7 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
             bh = ti.max(bh, xm[q])
     c0, c1 = reach_box(gm, inv, bl, bh, c.r0)
     done = 0
-    if within_cells(c0, c1, FLAT_ROWS - 1) == 1:
+    if within_cells(c0, c1, COMPACT_EXTENT) == 1:
         done = 1
         fl = [ti.Vector.zero(float, sw.dim) for _ in ti.static(range(COMPACT_MAX))]
         for a in ti.static(range(COMPACT_MAX)):      # in the order of the per-member path,
@@ -288,7 +290,7 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
         x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
         c0, c1 = reach_box(gm, inv, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)),
                            r0)
-        if within_cells(c0, c1, FLAT_ROWS - 1) == 1:                     # a compact triangle
+        if within_cells(c0, c1, COMPACT_EXTENT) == 1:        # a compact triangle
             done = 1
             f01, e01, p01 = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
             f02, e02, p02 = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)

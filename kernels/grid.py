@@ -368,23 +368,8 @@ def gather_rows(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, cz: ti.i32
     if gm[0] == DENSE:              # each row of the reach is one bucket range, no stranger
         if c0[0] <= c1[0]:
             if ti.static(flat):     # the rows' ranges as one loop: one exit to mispredict
-                last = c1[1]
-                base = [0 for _ in ti.static(range(FLAT_ROWS))]
-                ends = [0 for _ in ti.static(range(FLAT_ROWS))]
-                tot = 0
-                for q in ti.static(range(FLAT_ROWS)):     # rows past the reach: empty
-                    row = dense_row(gm, ti.min(c0[1] + q, last), cz)
-                    lo = gd.start[row + c0[0]]
-                    cnt = ti.select(c0[1] + q <= last, gd.start[row + c1[0] + 1] - lo, 0)
-                    base[q] = lo - tot                # candidate t of this row: entry base + t
-                    tot += cnt
-                    ends[q] = tot
-                for t in range(tot):
-                    b = base[FLAT_ROWS - 1]
-                    for q in ti.static(range(FLAT_ROWS - 2, -1, -1)):
-                        b = ti.select(t < ends[q], base[q], b)
-                    j = gd.sorted[b + t]
-                    acc = pair(ctx, acc, j, x[j], opts)
+                if c0[1] <= c1[1]:  # (no row: nothing to read, as in the row loop)
+                    acc = flat_rows(gd, x, gm, c0, c1, cz, pair, ctx, acc, opts)
             else:
                 for cy in range(c0[1], c1[1] + 1):
                     row = dense_row(gm, cy, cz)
@@ -400,6 +385,32 @@ def gather_rows(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, cz: ti.i32
                     xj = x[j]
                     if in_folded_row(inv, xj, c0, c1, cy, cz) == 1:
                         acc = pair(ctx, acc, j, xj, opts)
+    return acc
+
+
+@ti.func
+def flat_rows(gd: ti.template(), x: ti.template(), gm, c0, c1, cz: ti.i32, pair: ti.template(),
+              ctx, acc, opts: ti.template()):
+    """The dense rows c0[1]..c1[1] (1 to FLAT_ROWS of them) of the z layer ``cz`` as one
+    loop over their entries, row after row: candidate t of the row it falls in is entry
+    ``base + t`` of that row, chosen by selects."""
+    last = c1[1]
+    base = [0 for _ in ti.static(range(FLAT_ROWS))]
+    ends = [0 for _ in ti.static(range(FLAT_ROWS))]
+    tot = 0
+    for q in ti.static(range(FLAT_ROWS)):          # rows past the reach: empty
+        row = dense_row(gm, ti.min(c0[1] + q, last), cz)
+        lo = gd.start[row + c0[0]]
+        cnt = ti.select(c0[1] + q <= last, gd.start[row + c1[0] + 1] - lo, 0)
+        base[q] = lo - tot
+        tot += cnt
+        ends[q] = tot
+    for t in range(tot):
+        b = base[FLAT_ROWS - 1]
+        for q in ti.static(range(FLAT_ROWS - 2, -1, -1)):
+            b = ti.select(t < ends[q], base[q], b)
+        j = gd.sorted[b + t]
+        acc = pair(ctx, acc, j, x[j], opts)
     return acc
 
 

@@ -33,8 +33,9 @@ class Engine:
     whose field pool it draws from (default: the current one).
 
     Slots: the controller stores the active UAVs in its own order, frozen ones
-    after them; ``slot_ids[s]`` is the UAV id in slot s (the one map from UAV
-    to slot), ``slot_rows[s]`` its row.
+    after them; ``slot_rows[s]`` is the row of slot s (the one map from UAV to slot;
+    with nothing frozen, the controller's slot order itself, never written) and
+    ``slot_ids[s]`` its UAV id (built from it on demand).
     """
 
     def __init__(self, cfg: Any, state: InitialState, *, ids: np.ndarray | None = None,

@@ -326,3 +326,30 @@ def test_resume_with_groups_of_four_in_a_folded_grid_is_exact(backend, tmp_path)
     assert resume_as_if_interrupted(out).status == "completed"
     assert (out / "metrics.csv").read_bytes() == ref_csv
     assert final_arrays(out) == ref
+
+
+def test_a_state_file_of_a_non_finite_state_is_not_written(backend, tmp_path):
+    """A state file is written one array at a time (taichi_swarm.io.save_npz): a NaN in
+    the second array (v) still leaves no file and no temporary behind, while a finite
+    state gives the arrays np.load reads back."""
+    from taichi_swarm.outputs import RunOutputs
+
+    from conftest import make_sim, scatter
+
+    n = 40
+    x = scatter(n, 30.0, 3)
+    sim = make_sim(x)
+    try:
+        outs = RunOutputs(tmp_path, sim.cfg)
+        outs.save_state("good.npz", sim)
+        with np.load(tmp_path / "good.npz") as z:
+            assert z.files == ["x", "v", "psi", "step", "id", "frozen"]
+            assert np.array_equal(z["x"], sim.state().x) and z["x"].dtype == np.float64
+        v = np.zeros((n, 2))
+        v[5, 1] = np.nan
+        sim.set_state(x, v, np.zeros(n))
+        with pytest.raises(FloatingPointError, match="bad.npz"):
+            outs.save_state("bad.npz", sim)
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["good.npz"]
+    finally:
+        sim.release()

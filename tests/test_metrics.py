@@ -127,8 +127,9 @@ def test_yaw_histogram_and_deviation_partials_match_numpy(backend, block):
     from taichi_swarm.kernels.limits import HIST_BINS
     from taichi_swarm.metrics import wrap_angle
 
-    n, cap = 3000, 4096
+    n, cap = 3001, 4096                 # block 1: 3001 blocks, a last row of one block
     sw, mp = SwarmFields(cap), MetricFields(cap, block)
+    mp.uav_hist.from_numpy(np.full(mp.uav_hist.shape, 7, np.int32))   # rows are reset
     rng = np.random.default_rng(5)
     v = rng.normal(size=(cap, 2)).astype(np.float32)
     psi = rng.uniform(-np.pi, np.pi, cap).astype(np.float32)
