@@ -16,7 +16,7 @@ import os
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import Any, BinaryIO, Iterable, Iterator
+from typing import Any, BinaryIO, Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -111,7 +111,7 @@ def save_state(path: Path, state: InitialState, **extra: Any) -> None:
     save_npz(path, x=state.x, v=state.v, psi=state.psi, step=np.int64(state.step), **extra)
 
 
-def finite_array(name: str, make: Any) -> Any:
+def finite_array(name: str, make: Callable[[], np.ndarray]) -> Callable[[], np.ndarray]:
     """For :func:`save_npz`: a function that returns ``make()``, or raises
     FloatingPointError naming ``name`` when that array is not finite."""
     def checked() -> np.ndarray:

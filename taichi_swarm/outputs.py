@@ -156,14 +156,10 @@ class RunOutputs:
         (a diverged state is never written)."""
         if self.out is None:
             return
-        if state is None:       # read back and written one array at a time (peak memory)
-            arrays = {k: finite_array(name, lambda k=k: engine.state_array(k))
-                      for k in ("x", "v", "psi")}
-            step = engine.step_count
-        else:
-            arrays = {k: finite_array(name, lambda k=k: getattr(state, k))
-                      for k in ("x", "v", "psi")}
-            step = state.step
+        # the engine's state is read back and written one array at a time (peak memory)
+        get = engine.state_array if state is None else functools.partial(getattr, state)
+        arrays = {k: finite_array(name, functools.partial(get, k)) for k in ("x", "v", "psi")}
+        step = engine.step_count if state is None else state.step
         save_npz(self.out / name, **arrays, step=np.int64(step), id=engine.ids,
                  frozen=engine.frozen)
 
