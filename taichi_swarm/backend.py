@@ -17,6 +17,13 @@ ARCHES = ("cpu", "gpu", "cuda", "vulkan", "metal", "opengl")
 #: default, 100 MB, the kernels of a few sizes, group sizes and dimensions filled it, and
 #: the largest (groups of four, about 18 s to compile) were compiled again at every run.
 OFFLINE_CACHE_BYTES = 1 << 30
+#: Backends on which Taichi's own control-flow-graph optimisation pass (store-to-load
+#: forwarding and dead-store elimination over each kernel's CFG) is switched off. On
+#: Taichi's LLVM backends LLVM does the same work afterwards; the pass took about 60% of
+#: a cold compile of the step's kernels at N0 = 2 and 70% at N0 = 3 (a first step from
+#: 9.0 to 5.5 s and from 28 to 11 s at 10^4 UAVs) and the compiled kernels ran as fast
+#: and gave the same bytes. The other backends keep Taichi's default (not measured).
+NO_CFG_OPTIMIZATION = ("cpu", "cuda")
 
 
 @dataclass(frozen=True)
@@ -107,7 +114,8 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
     ti.init(arch=ti_arch, default_fp=ti.f32 if precision == "f32" else ti.f64,
             default_ip=ti.i32, cpu_max_num_threads=threads, random_seed=seed % 2**31,
             debug=debug, log_level=ti.WARN, offline_cache=True,
-            offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES)
+            offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES,
+            **({"cfg_optimization": False} if arch in NO_CFG_OPTIMIZATION else {}))
     actual = ti.lang.impl.current_cfg().arch
     if arch in ("cuda", "vulkan", "metal", "opengl") and actual == ti.cpu:
         raise RuntimeError(f"--arch {arch}: backend not available on this machine")
