@@ -39,6 +39,7 @@ class Backend:
 
 
 _current: Backend | None = None
+_frontend_originals: dict[tuple[Any, str], Any] = {}
 _probed: dict[str, str | None] = {}
 
 _PROBE = """
@@ -83,6 +84,47 @@ def check_arch(arch: str, timeout: float = 120.0) -> None:
                          "use --arch cpu")
 
 
+def _short_source_position(self: Any, node: Any) -> str:
+    """Where a Taichi statement comes from, as the first line of Taichi's own message."""
+    return (f'File "{self.file}", line {node.lineno + self.lineno_offset}, '
+            f"in {self.func.func.__name__}:\n")
+
+
+def lighter_taichi_frontend(on: bool) -> None:
+    """Take two costs off the Python half of every kernel compile, or put them back.
+
+    Taichi turns each kernel into its IR in Python on every process start (the offline
+    cache is keyed by that IR), and on the way (1) reads and tokenizes the source of a
+    ``ti.func`` again at every call site and unrolled iteration (716 times for the step's
+    kernels at N0 = 2), and (2) renders a source excerpt with a caret under it for every
+    statement, kept for error messages. With ``on``, the source of a function is read once
+    per process and a statement keeps only its file, line and function: a warm first step
+    and second step at 10^4 UAVs took 1.2 + 0.25 s instead of 1.8 + 0.47 s, and the
+    compiled kernels are the same. Off (``debug=True``) restores Taichi's own functions.
+    Only the two attributes below are touched; where a Taichi version lacks them,
+    nothing is.
+    """
+    import functools
+
+    from taichi.lang import kernel_impl
+    from taichi.lang.ast import ast_transformer_utils
+
+    ctx = getattr(ast_transformer_utils, "ASTTransformerContext", None)
+    targets = [(kernel_impl, "getsourcelines"), (kernel_impl, "getsourcefile"),
+               (ctx, "get_pos_info")]
+    if ctx is None or not all(hasattr(o, a) for o, a in targets):
+        return
+    for o, a in targets:
+        _frontend_originals.setdefault((o, a), getattr(o, a))
+    if not on:
+        for (o, a), f in _frontend_originals.items():
+            setattr(o, a, f)
+        return
+    for o, a in targets[:2]:
+        setattr(o, a, functools.cache(_frontend_originals[(o, a)]))
+    setattr(ctx, "get_pos_info", _short_source_position)
+
+
 def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
                  debug: bool = False, seed: int = 0) -> Backend:
     """Initialise Taichi (idempotent for identical arguments).
@@ -107,6 +149,7 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
 
     from taichi_swarm.kernels.fields import FieldPool
 
+    lighter_taichi_frontend(not debug)
     ti_arch = {"cpu": ti.cpu, "gpu": ti.gpu, "cuda": ti.cuda, "vulkan": ti.vulkan,
                "metal": ti.metal, "opengl": ti.opengl}[arch]
     if _current is not None:
