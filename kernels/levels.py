@@ -6,7 +6,10 @@ One kernel per level would cost a launch per level (about 50 us each on the
 CPU, most of a step at n = 10^4). A sweep runs the large levels as
 consecutive parallel loops of one kernel (unrolled for up to ``PAR_LEVELS``
 levels) and all small ones in one serial loop: Taichi's CPU backend runs a
-loop of fewer than ~1024 iterations on one thread anyway. On a GPU, where a
+loop of fewer than ~1024 iterations on one thread anyway. How many levels get a
+parallel loop is a compile-time argument, so a kernel holds exactly the loops it
+runs: every parallel loop costs its dispatch to the thread pool (20-60 us on the
+CPU) even when its range is empty. On a GPU, where a
 serial loop runs on one thread, every level gets its parallel loop
 (:func:`parallel_forms`); a node's operation is the same in both, so are the
 results.
@@ -45,17 +48,6 @@ def n_parallel(level_sizes: list[int]) -> int:
     while k < min(PAR_LEVELS, len(level_sizes)) and level_sizes[k] >= PAR_MIN:
         k += 1
     return k
-
-
-@ti.func
-def level_bounds(gr: ti.template(), lev: ti.i32, on: ti.i32):
-    """Nodes ``lo:hi`` of level lev; empty unless ``on``."""
-    lo = 0
-    hi = 0
-    if on == 1:
-        lo = gr.level_off[lev]
-        hi = gr.level_off[lev + 1]
-    return lo, hi
 
 
 @ti.func
@@ -102,12 +94,11 @@ def node_op(gr: ti.template(), op: ti.template(), k: ti.i32, lev: ti.i32, a0: ti
 
 @ti.kernel
 def sweep_up(gr: ti.template(), op: ti.template(), lev_lo: ti.i32, lev_hi: ti.i32,
-             n_par: ti.i32, a0: ti.i32, a1: ti.i32):
+             n_par: ti.template(), a0: ti.i32, a1: ti.i32):
     """``op`` on levels lev_lo, ..., lev_hi - 1 in this order; the first ``n_par``
     levels in parallel, the rest serially."""
-    for s in ti.static(range(GPU_PAR_LEVELS if parallel_forms() else PAR_LEVELS)):
-        lo, hi = level_bounds(gr, lev_lo + s, 1 if s < n_par else 0)
-        for k in range(lo, hi):
+    for s in ti.static(range(n_par)):
+        for k in range(gr.level_off[lev_lo + s], gr.level_off[lev_lo + s + 1]):
             node_op(gr, op, k, lev_lo + s, a0, a1)
     ti.loop_config(serialize=True)
     for lev in range(lev_lo + n_par, lev_hi):
@@ -117,7 +108,7 @@ def sweep_up(gr: ti.template(), op: ti.template(), lev_lo: ti.i32, lev_hi: ti.i3
 
 @ti.kernel
 def sweep_down(gr: ti.template(), op: ti.template(), lev_lo: ti.i32, lev_hi: ti.i32,
-               n_par: ti.i32, a0: ti.i32, a1: ti.i32):
+               n_par: ti.template(), a0: ti.i32, a1: ti.i32):
     """``op`` on levels lev_hi - 1, ..., lev_lo in this order; the bottom ``n_par``
     levels in parallel, the others (first) serially."""
     ti.loop_config(serialize=True)
@@ -125,8 +116,7 @@ def sweep_down(gr: ti.template(), op: ti.template(), lev_lo: ti.i32, lev_hi: ti.
         lev = lev_hi - 1 - t
         for k in range(gr.level_off[lev], gr.level_off[lev + 1]):
             node_op(gr, op, k, lev, a0, a1)
-    for s in ti.static(range(GPU_PAR_LEVELS if parallel_forms() else PAR_LEVELS)):
+    for s in ti.static(range(n_par)):
         lev = lev_lo + n_par - 1 - s
-        lo, hi = level_bounds(gr, lev, 1 if s < n_par else 0)
-        for k in range(lo, hi):
+        for k in range(gr.level_off[lev], gr.level_off[lev + 1]):
             node_op(gr, op, k, lev, a0, a1)
