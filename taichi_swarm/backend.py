@@ -17,12 +17,16 @@ ARCHES = ("cpu", "gpu", "cuda", "vulkan", "metal", "opengl")
 #: default, 100 MB, the kernels of a few sizes, group sizes and dimensions filled it, and
 #: the largest (groups of four, about 18 s to compile) were compiled again at every run.
 OFFLINE_CACHE_BYTES = 1 << 30
-#: Backends on which Taichi's own control-flow-graph optimisation pass (store-to-load
-#: forwarding and dead-store elimination over each kernel's CFG) is switched off. On
-#: Taichi's LLVM backends LLVM does the same work afterwards; the pass took about 60% of
-#: a cold compile of the step's kernels at N0 = 2 and 70% at N0 = 3 (a first step from
-#: 9.0 to 5.5 s and from 28 to 11 s at 10^4 UAVs) and the compiled kernels ran as fast
-#: and gave the same bytes. The other backends keep Taichi's default (not measured).
+#: Backends (as Taichi names the one it runs on) where Taichi's own control-flow-graph
+#: optimisation pass (store-to-load forwarding and dead-store elimination over each
+#: kernel's CFG) is switched off. On Taichi's LLVM backends LLVM's own passes run after
+#: it; on the CPU the pass took about 60% of a cold compile of the step's kernels at
+#: N0 = 2 and 70% at N0 = 3 (Taichi's compile calls from 7.4 to 3.2 s and from 25 to
+#: 8.1 s at 10^4 UAVs), and the kernels compiled without it ran as fast (kernel
+#: profiler minima at 10^6) and gave the same bytes in every comparison run. CUDA, the
+#: other LLVM backend, follows the CPU untimed (no GPU was at hand); the SPIR-V backends
+#: keep Taichi's default. The engine uses neither autodiff nor block-local storage, the
+#: features known to lean on the pass.
 NO_CFG_OPTIMIZATION = ("cpu", "cuda")
 
 
@@ -41,6 +45,7 @@ class Backend:
 _current: Backend | None = None
 _frontend_originals: dict[tuple[Any, str], Any] = {}
 _probed: dict[str, str | None] = {}
+_probed_arch: dict[str, str] = {}      # arch asked for -> the backend Taichi chose
 
 _PROBE = """
 import sys, taichi as ti
@@ -77,11 +82,16 @@ def check_arch(arch: str, timeout: float = 120.0) -> None:
                 _probed[arch] = "Taichi fell back to the CPU"
             else:
                 _probed[arch] = None
+                _probed_arch[arch] = got
         except subprocess.TimeoutExpired:
             _probed[arch] = f"the probe did not finish in {timeout:g} s"
     if _probed[arch] is not None:
         raise ValueError(f"--arch {arch}: no such device on this machine ({_probed[arch]}); "
                          "use --arch cpu")
+
+
+#: The Taichi release (major, minor) whose frontend :func:`lighter_taichi_frontend` patches.
+FRONTEND_TAICHI = (1, 7)
 
 
 def _short_source_position(self: Any, node: Any) -> str:
@@ -100,19 +110,22 @@ def lighter_taichi_frontend(on: bool) -> None:
     statement, kept for error messages. With ``on``, the source of a function is read once
     per process and a statement keeps only its file, line and function: a warm first step
     and second step at 10^4 UAVs took 1.2 + 0.25 s instead of 1.8 + 0.47 s, and the
-    compiled kernels are the same. Off (``debug=True``) restores Taichi's own functions.
-    Only the two attributes below are touched; where a Taichi version lacks them,
-    nothing is.
+    compiled kernels are the same (Taichi's offline-cache key leaves positions out). Off
+    (``debug=True``) restores Taichi's own functions. It acts for the whole process, on
+    a user's own kernels too. Only the three attributes below are touched, and only on
+    the Taichi versions it was written against (``FRONTEND_TAICHI``); on others, nothing.
     """
     import functools
 
+    import taichi as ti
     from taichi.lang import kernel_impl
     from taichi.lang.ast import ast_transformer_utils
 
     ctx = getattr(ast_transformer_utils, "ASTTransformerContext", None)
     targets = [(kernel_impl, "getsourcelines"), (kernel_impl, "getsourcefile"),
                (ctx, "get_pos_info")]
-    if ctx is None or not all(hasattr(o, a) for o, a in targets):
+    if tuple(ti.__version__[:2]) != FRONTEND_TAICHI or ctx is None \
+            or not all(hasattr(o, a) for o, a in targets):
         return
     for o, a in targets:
         _frontend_originals.setdefault((o, a), getattr(o, a))
@@ -150,6 +163,7 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
     from taichi_swarm.kernels.fields import FieldPool
 
     lighter_taichi_frontend(not debug)
+    runs_on = arch if arch != "gpu" else _probed_arch.get(arch, "")
     ti_arch = {"cpu": ti.cpu, "gpu": ti.gpu, "cuda": ti.cuda, "vulkan": ti.vulkan,
                "metal": ti.metal, "opengl": ti.opengl}[arch]
     if _current is not None:
@@ -158,7 +172,7 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
             default_ip=ti.i32, cpu_max_num_threads=threads, random_seed=seed % 2**31,
             debug=debug, log_level=ti.WARN, offline_cache=True,
             offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES,
-            **({"cfg_optimization": False} if arch in NO_CFG_OPTIMIZATION else {}))
+            **({"cfg_optimization": False} if runs_on in NO_CFG_OPTIMIZATION else {}))
     actual = ti.lang.impl.current_cfg().arch
     if arch in ("cuda", "vulkan", "metal", "opengl") and actual == ti.cpu:
         raise RuntimeError(f"--arch {arch}: backend not available on this machine")
