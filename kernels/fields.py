@@ -119,9 +119,10 @@ class MetricFields:
     and the yaw histogram has a row per ``HIST_GROUP`` UAV blocks, so no two
     threads ever count into the same bin. ``HIST_GROUP`` is 1 on a GPU (a thread
     per block); on the CPU it keeps the rows near ``CPU_HIST_ROWS``: fewer rows to
-    zero and sum (at 2^20 UAVs 1025 rather than 4097, 3.3 MB less), and still enough
-    that Taichi's CPU loop, which hands out pieces of up to 512 iterations, keeps
-    every thread busy (with 257 rows the count took twice as long, as on one thread).
+    zero and sum (at 2^20 UAVs 1025 rather than 4097, 3.3 MB less). A plain loop hands
+    its threads pieces of 512 iterations (257 rows had run on one thread), so the heavy
+    passes over blocks and rows (the formation kernel's level-1 metric pass, the layer
+    metrics, the deviation pass) spread them over the pieces (kernels/pieces.py).
     """
 
     CPU_HIST_ROWS = 1024
@@ -262,9 +263,10 @@ class FieldSet:
 def metric_block(cap: int) -> int:
     """Entries per metric block: 256 on a GPU; on the CPU about cap / 4096 (64..4096).
 
-    Taichi's CPU backend hands a parallel loop to its threads in pieces of at
-    least 512 iterations, so a loop over fewer than ~1024 blocks runs on one
-    thread: the CPU wants a few thousand blocks at the sizes that matter.
+    Taichi's CPU backend hands a parallel loop to its threads in pieces of 512
+    iterations, so a plain loop over fewer than ~1024 blocks runs on one thread (the
+    heavy block passes spread their blocks over the pieces, kernels/pieces.py); a few
+    thousand blocks keep the serial work of each small.
     """
     if not _on_cpu():
         return 256

@@ -15,6 +15,7 @@ from .collision import (avoid_acc, avoid_pair, avoid_term, finish_uav, pair_dir,
 from .grid import FLAT_ROWS, gather, gather_within, grid_view, reach, reach_box, within_cells
 from .histogram import hist_bin
 from .levels import parallel_forms
+from .pieces import spread_count, spread_item
 
 
 @ti.func
@@ -250,18 +251,20 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     """
     if ti.static(with_metrics and fused):
         nbins = ti.static(mp.node_hist.shape[1])
-        ti.loop_config(block_dim=1)
-        for blk in range(mp.level_blk[2]):    # level 1's metric blocks (subgroups blk_lo:blk_hi)
-            for q in range(nbins):
-                mp.node_hist[blk, q] = 0
-            lacc = ti.Vector([0.0, 0.0, 0.0], ti.f64)  # max |D - r|, sum |D - r|, energy
-            for k in range(mp.blk_lo[blk], mp.blk_hi[blk]):
-                lacc = subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active, n_discs,
-                                       eta, eta_lin, r0, dmin, safety, fx, wx, with_metrics,
-                                       compact, mp, blk, lacc, True)
-            mp.node[blk, EMAX] = lacc[0]
-            mp.node[blk, ESUM] = lacc[1]
-            mp.node[blk, ENERGY] = lacc[2]
+        nb1 = mp.level_blk[2]                # level 1's metric blocks (subgroups blk_lo:blk_hi),
+        for t in range(spread_count(nb1)):   # evenly over the CPU's loop pieces
+            blk = spread_item(t, nb1)
+            if blk < nb1:
+                for q in range(nbins):
+                    mp.node_hist[blk, q] = 0
+                lacc = ti.Vector([0.0, 0.0, 0.0], ti.f64)  # max |D - r|, sum |D - r|, energy
+                for k in range(mp.blk_lo[blk], mp.blk_hi[blk]):
+                    lacc = subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active,
+                                           n_discs, eta, eta_lin, r0, dmin, safety, fx, wx,
+                                           with_metrics, compact, mp, blk, lacc, True)
+                mp.node[blk, EMAX] = lacc[0]
+                mp.node[blk, ESUM] = lacc[1]
+                mp.node[blk, ENERGY] = lacc[2]
     else:
         for k in range(n_sub):
             subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active, n_discs, eta,

@@ -10,6 +10,7 @@ from .consensus import wrap
 from .fastmath import sincos_f
 from .forces import EMAX, ENERGY, ESUM, layer_pair, layer_pair_terms
 from .histogram import BIN_OFFSET, BIN_SHIFT, hist_bin  # noqa: F401 (the bins: re-exported)
+from .pieces import spread_count, spread_item
 
 # columns of the per-UAV partials
 KE, W, DMIN, NEAR, KEMAX, VX, VY, SIN, COS, ACTIVE, VDEV, YDEV, VDEV2, VZ = range(14)
@@ -20,7 +21,7 @@ N_UAV_COLS = 14
 @ti.kernel
 def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
     """Block sums/extrema of the per-UAV metric terms (first pass)."""
-    for b in range((n + B - 1) // B):
+    for b in range((n + B - 1) // B):    # (spreading this light, streaming pass was slower)
         ke = ti.cast(0.0, ti.f64)
         w = ti.cast(0.0, ti.f64)
         dmn = ti.cast(1e300, ti.f64)
@@ -70,31 +71,34 @@ def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: t
     mp.uav_hist row per ``G`` consecutive blocks (``mp.HIST_GROUP``), each row counted
     by one thread (integer counts: the same totals for any G)."""
     nb = (n + B - 1) // B
-    for g in range((nb + G - 1) // G):
-        for q in range(mp.uav_hist.shape[1]):
-            mp.uav_hist[g, q] = 0
-        for b in range(g * G, ti.min(nb, (g + 1) * G)):
-            d2max = ti.cast(0.0, ti.f64)
-            vdev2 = ti.cast(0.0, ti.f64)
-            ydev = ti.cast(0.0, ti.f64)
-            for i in range(b * B, ti.min(n, (b + 1) * B)):
-                if sw.sub[i] >= 0:
-                    v = sw.v[i]
-                    dx = ti.cast(v[0], ti.f64) - vmx
-                    dy = ti.cast(v[1], ti.f64) - vmy
-                    d2 = dx * dx + dy * dy
-                    if ti.static(sw.dim == 3):
-                        dz = ti.cast(v[2], ti.f64) - vmz
-                        d2 += dz * dz
-                    d2max = ti.max(d2max, d2)
-                    vdev2 += d2
-                    yd = ti.abs(wrap(ti.cast(sw.psi[i], ti.f64) - mean_yaw))
-                    ydev = ti.max(ydev, yd)
-                    q = hist_bin(yd * 57.29577951308232, mp.uav_hist.shape[1])
-                    mp.uav_hist[g, q] = mp.uav_hist[g, q] + 1    # row g is this thread's
-            mp.uav[b, VDEV] = ti.sqrt(d2max)     # the largest |v - mean v| (sqrt is monotone)
-            mp.uav[b, YDEV] = ydev
-            mp.uav[b, VDEV2] = vdev2
+    ng = (nb + G - 1) // G
+    for t in range(spread_count(ng)):        # the rows evenly over the CPU's loop pieces
+        g = spread_item(t, ng)
+        if g < ng:
+            for q in range(mp.uav_hist.shape[1]):
+                mp.uav_hist[g, q] = 0
+            for b in range(g * G, ti.min(nb, (g + 1) * G)):
+                d2max = ti.cast(0.0, ti.f64)
+                vdev2 = ti.cast(0.0, ti.f64)
+                ydev = ti.cast(0.0, ti.f64)
+                for i in range(b * B, ti.min(n, (b + 1) * B)):
+                    if sw.sub[i] >= 0:
+                        v = sw.v[i]
+                        dx = ti.cast(v[0], ti.f64) - vmx
+                        dy = ti.cast(v[1], ti.f64) - vmy
+                        d2 = dx * dx + dy * dy
+                        if ti.static(sw.dim == 3):
+                            dz = ti.cast(v[2], ti.f64) - vmz
+                            d2 += dz * dz
+                        d2max = ti.max(d2max, d2)
+                        vdev2 += d2
+                        yd = ti.abs(wrap(ti.cast(sw.psi[i], ti.f64) - mean_yaw))
+                        ydev = ti.max(ydev, yd)
+                        q = hist_bin(yd * 57.29577951308232, mp.uav_hist.shape[1])
+                        mp.uav_hist[g, q] = mp.uav_hist[g, q] + 1    # row g is this thread's
+                mp.uav[b, VDEV] = ti.sqrt(d2max)     # the largest |v - mean v| (sqrt is monotone)
+                mp.uav[b, YDEV] = ydev
+                mp.uav[b, VDEV2] = vdev2
 
 
 @ti.kernel
@@ -117,27 +121,36 @@ def layer_metrics(sw: ti.template(), gr: ti.template(), mp: ti.template(), first
     and the histogram of |D - r| into mp.node_hist[b]. Children are UAVs at
     level 1 (positions x) and nodes above (centroids X of the last force pass).
     """
-    for b in range(first, n_blocks):
-        lev = mp.blk_level[b]
-        acc = ti.Vector([0.0, 0.0, 0.0], ti.f64)      # max |D - r|, sum |D - r|, energy
-        nbins = mp.node_hist.shape[1]
-        for q in range(nbins):
-            mp.node_hist[b, q] = 0
-        for k in range(mp.blk_lo[b], mp.blk_hi[b]):
-            clo, chi = gr.clo[k], gr.chi[k]
-            r = gr.r[k]
-            if lev == 1:
-                for a in range(clo, chi):
-                    for c in range(a + 1, chi):
-                        acc = pair_metrics(mp, b, sw.x[a], sw.x[c], a, c, 1.0, r, zeta, dmin, acc)
-            else:
-                for a in range(clo, chi):
-                    for c in range(a + 1, chi):
-                        acc = pair_metrics(mp, b, gr.X[a], gr.X[c], a, c,
-                                           0.5 * (gr.size[a] + gr.size[c]), r, zeta, dmin, acc)
-        mp.node[b, EMAX] = acc[0]
-        mp.node[b, ESUM] = acc[1]
-        mp.node[b, ENERGY] = acc[2]
+    nb = n_blocks - first
+    for t in range(spread_count(nb)):        # the blocks evenly over the CPU's loop pieces
+        if spread_item(t, nb) < nb:
+            layer_block(sw, gr, mp, first + spread_item(t, nb), zeta, dmin)
+
+
+@ti.func
+def layer_block(sw: ti.template(), gr: ti.template(), mp: ti.template(), b: ti.i32, zeta,
+                dmin):
+    """:func:`layer_metrics` of node block b, serially."""
+    lev = mp.blk_level[b]
+    acc = ti.Vector([0.0, 0.0, 0.0], ti.f64)      # max |D - r|, sum |D - r|, energy
+    nbins = mp.node_hist.shape[1]
+    for q in range(nbins):
+        mp.node_hist[b, q] = 0
+    for k in range(mp.blk_lo[b], mp.blk_hi[b]):
+        clo, chi = gr.clo[k], gr.chi[k]
+        r = gr.r[k]
+        if lev == 1:
+            for a in range(clo, chi):
+                for c in range(a + 1, chi):
+                    acc = pair_metrics(mp, b, sw.x[a], sw.x[c], a, c, 1.0, r, zeta, dmin, acc)
+        else:
+            for a in range(clo, chi):
+                for c in range(a + 1, chi):
+                    acc = pair_metrics(mp, b, gr.X[a], gr.X[c], a, c,
+                                       0.5 * (gr.size[a] + gr.size[c]), r, zeta, dmin, acc)
+    mp.node[b, EMAX] = acc[0]
+    mp.node[b, ESUM] = acc[1]
+    mp.node[b, ENERGY] = acc[2]
 
 
 @ti.func

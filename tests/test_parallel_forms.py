@@ -1,6 +1,8 @@
 """The parallel forms of the CPU's serial or fused kernel parts (level sweeps, the grid's
 box, count and scan, the level-1 layer metrics gathered by the formation kernel), which
-the GPU backends compile: forced on the CPU, they give the same bytes (metrics included)."""
+the GPU backends compile: forced on the CPU, they give the same bytes (metrics included);
+and the spread loops that share short loops of heavy items evenly among the CPU's
+loop pieces (kernels/pieces.py)."""
 
 import subprocess
 import sys
@@ -59,3 +61,33 @@ def test_parallel_forms_give_the_same_bytes(tmp_path):
         parallel = run_steps(tmp_path, "parallel", True, *args)
         assert serial.pop("forms") != parallel.pop("forms")      # the two forms ran
         assert serial == parallel, args
+
+
+def test_a_spread_loop_does_every_item_once_and_gives_each_cpu_piece_an_even_share(backend):
+    """kernels/pieces.py: iteration t of a spread loop over n items does item
+    spread_item(t, n) (none if >= n); every item exactly once, and the CPU_PIECE
+    iterations of each piece hold n / pieces consecutive items in order, give or take
+    one."""
+    import taichi as ti
+
+    from taichi_swarm.kernels.pieces import CPU_PIECE, MIN_PIECES, spread_count, spread_item
+
+    item = ti.field(ti.i32, 64 * CPU_PIECE)
+
+    @ti.kernel
+    def spread(n: ti.i32) -> ti.i32:
+        for t in range(spread_count(n)):
+            item[t] = spread_item(t, n)
+        return spread_count(n)
+
+    for n in (0, 1, 137, 650, 1302, 4096, 4097, 20000):
+        count = spread(n)
+        pieces = max(MIN_PIECES, -(-n // CPU_PIECE))
+        assert count == pieces * CPU_PIECE
+        got = item.to_numpy()[:count].reshape(pieces, CPU_PIECE)
+        done = got[got < n]
+        assert np.array_equal(np.sort(done), np.arange(n))              # each item once
+        per_piece = (got < n).sum(axis=1)
+        assert per_piece.max() - per_piece.min() <= 1, (n, per_piece)    # an even share
+        runs = [row[row < n] for row in got]                             # in order, each a run
+        assert all(np.array_equal(r, np.arange(r[0], r[0] + r.size)) for r in runs if r.size)
