@@ -264,9 +264,10 @@ def metric_block(cap: int) -> int:
     """Entries per metric block: 256 on a GPU; on the CPU about cap / 4096 (64..4096).
 
     Taichi's CPU backend hands a parallel loop to its threads in pieces of 512
-    iterations, so a plain loop over fewer than ~1024 blocks runs on one thread (the
-    heavy block passes spread their blocks over the pieces, kernels/pieces.py); a few
-    thousand blocks keep the serial work of each small.
+    iterations, so a plain loop over at most 512 blocks runs on one thread, and one
+    over 512-1023 blocks as two uneven pieces (the heavy block passes spread their
+    blocks over the pieces, kernels/pieces.py); a few thousand blocks keep the serial
+    work of each small.
     """
     if not _on_cpu():
         return 256

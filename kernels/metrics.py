@@ -123,8 +123,9 @@ def layer_metrics(sw: ti.template(), gr: ti.template(), mp: ti.template(), first
     """
     nb = n_blocks - first
     for t in range(spread_count(nb)):        # the blocks evenly over the CPU's loop pieces
-        if spread_item(t, nb) < nb:
-            layer_block(sw, gr, mp, first + spread_item(t, nb), zeta, dmin)
+        b = spread_item(t, nb)
+        if b < nb:
+            layer_block(sw, gr, mp, first + b, zeta, dmin)
 
 
 @ti.func

@@ -5,7 +5,7 @@ to its threads in pieces of ``CPU_PIECE`` consecutive iterations (its adaptive p
 size also overrides a loop's own ``ti.loop_config(block_dim=...)``). A loop over a few
 hundred to a few thousand heavy items, such as metric blocks, then splits badly: 650
 items make a piece of 512 and one of 138, so one of two threads does four fifths of
-the work. A spread loop runs over at least ``MIN_PIECES`` whole pieces (P) and gives
+the work. A spread loop runs over at least :func:`min_pieces` whole pieces (P) and gives
 each a run of n / P consecutive items, give or take one: every piece gets an even
 share, whatever the item count, and its items in order (an interleaved share, items
 p, p + P, ..., made the streaming passes twice as slow). Each item is still done whole
@@ -21,13 +21,21 @@ Use::
 
 import taichi as ti
 
-CPU_PIECE = 512      # iterations per piece of a run-time-sized parallel loop (Taichi 1.7)
-MIN_PIECES = 8       # enough pieces for an even share on a few threads
+CPU_PIECE = 512           # iterations per piece of a run-time-sized parallel loop (Taichi 1.7)
+PIECES_PER_THREAD = 4     # pieces a spread loop has at least, per CPU thread (and >= 8)
+
+
+def min_pieces() -> int:
+    """The fewest pieces of a spread loop: PIECES_PER_THREAD per CPU thread of this
+    backend, at least 8 (8 on two threads). Read when a kernel compiles."""
+    return max(8, PIECES_PER_THREAD * int(ti.lang.impl.current_cfg().cpu_max_num_threads))
 
 
 @ti.func
 def spread_pieces(n: ti.i32) -> ti.i32:
-    return ti.max(MIN_PIECES, (n + CPU_PIECE - 1) // CPU_PIECE)
+    """The pieces P of a spread loop over n items: enough for n (<= CPU_PIECE items
+    each), and at least :func:`min_pieces`."""
+    return ti.max(ti.static(min_pieces()), (n + CPU_PIECE - 1) // CPU_PIECE)
 
 
 @ti.func

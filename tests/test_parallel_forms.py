@@ -70,9 +70,9 @@ def test_a_spread_loop_does_every_item_once_and_gives_each_cpu_piece_an_even_sha
     one."""
     import taichi as ti
 
-    from taichi_swarm.kernels.pieces import CPU_PIECE, MIN_PIECES, spread_count, spread_item
+    from taichi_swarm.kernels.pieces import CPU_PIECE, min_pieces, spread_count, spread_item
 
-    item = ti.field(ti.i32, 64 * CPU_PIECE)
+    item = ti.field(ti.i32, (64 + min_pieces()) * CPU_PIECE)
 
     @ti.kernel
     def spread(n: ti.i32) -> ti.i32:
@@ -80,13 +80,14 @@ def test_a_spread_loop_does_every_item_once_and_gives_each_cpu_piece_an_even_sha
             item[t] = spread_item(t, n)
         return spread_count(n)
 
-    for n in (0, 1, 137, 650, 1302, 4096, 4097, 20000):
+    for n in (0, 1, 137, 650, 1302, 4095, 4096, 4097, 20000):
         count = spread(n)
-        pieces = max(MIN_PIECES, -(-n // CPU_PIECE))
+        pieces = max(min_pieces(), -(-n // CPU_PIECE))
         assert count == pieces * CPU_PIECE
         got = item.to_numpy()[:count].reshape(pieces, CPU_PIECE)
+        assert np.all(got[got >= n] == n)                                # idle: n
         done = got[got < n]
-        assert np.array_equal(np.sort(done), np.arange(n))              # each item once
+        assert np.array_equal(done, np.arange(n))      # each item once, piece after piece
         per_piece = (got < n).sum(axis=1)
         assert per_piece.max() - per_piece.min() <= 1, (n, per_piece)    # an even share
         runs = [row[row < n] for row in got]                             # in order, each a run
