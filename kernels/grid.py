@@ -314,11 +314,12 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
     nbu = gd.meta[7]                          # the passes below cover the blocks in use
     for c in range(nbu * B):
         gd.count[c] = 0
-    for i in range(n):
-        gm, inv = grid_view(gd)
-        key = bucket_of(gm, cell_of(sw.x[i], inv))
-        gd.key[i] = key
-        gd.slot[i] = ti.atomic_add(gd.count[key], 1)
+    for b in range(nbn):                      # in blocks: the grid's parameters read once
+        gm, inv = grid_view(gd)               # per block, not per UAV
+        for i in range(b * B, ti.min(n, (b + 1) * B)):
+            key = bucket_of(gm, cell_of(sw.x[i], inv))
+            gd.key[i] = key
+            gd.slot[i] = ti.atomic_add(gd.count[key], 1)
     for b in range(nbu):
         s = 0
         s2 = ti.cast(0, ti.i64)
