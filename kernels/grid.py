@@ -23,6 +23,7 @@ import taichi as ti
 
 from .levels import parallel_forms
 from .limits import SCAN_CHUNK
+from .pieces import spread_count, spread_item
 
 CELL_CLAMP = 1.0e9
 MAX_COARSEN = 8.0
@@ -314,12 +315,14 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
     nbu = gd.meta[7]                          # the passes below cover the blocks in use
     for c in range(nbu * B):
         gd.count[c] = 0
-    for b in range(nbn):                      # in blocks: the grid's parameters read once
-        gm, inv = grid_view(gd)               # per block, not per UAV
-        for i in range(b * B, ti.min(n, (b + 1) * B)):
-            key = bucket_of(gm, cell_of(sw.x[i], inv))
-            gd.key[i] = key
-            gd.slot[i] = ti.atomic_add(gd.count[key], 1)
+    for t in range(spread_count(nbn)):        # in blocks: the grid's parameters read once
+        b = spread_item(t, nbn)               # per block, not per UAV (the blocks spread
+        if b < nbn:                           # evenly over the CPU's loop pieces)
+            gm, inv = grid_view(gd)
+            for i in range(b * B, ti.min(n, (b + 1) * B)):
+                key = bucket_of(gm, cell_of(sw.x[i], inv))
+                gd.key[i] = key
+                gd.slot[i] = ti.atomic_add(gd.count[key], 1)
     for b in range(nbu):
         s = 0
         s2 = ti.cast(0, ti.i64)

@@ -5,8 +5,9 @@ forces and targets downwards) must finish level m before level m +- 1 starts.
 One kernel per level would cost a launch per level (about 50 us each on the
 CPU, most of a step at n = 10^4). A sweep runs the large levels as
 consecutive parallel loops of one kernel (unrolled for up to ``PAR_LEVELS``
-levels) and all small ones in one serial loop: Taichi's CPU backend runs a
-loop of fewer than ~1024 iterations on one thread anyway. How many levels get a
+levels) and all small ones in one serial loop: Taichi's CPU backend hands a
+loop out in pieces of 512 iterations, so a level of fewer than ~1024 nodes gains
+little from a loop of its own. How many levels get a
 parallel loop is a compile-time argument, so a kernel holds exactly the loops it
 runs: every parallel loop costs its dispatch to the thread pool (20-60 us on the
 CPU) even when its range is empty. Each count compiles a variant of its own; the
