@@ -7,15 +7,14 @@ CPU, most of a step at n = 10^4). A sweep runs the large levels as
 consecutive parallel loops of one kernel (unrolled for up to ``PAR_LEVELS``
 levels) and all small ones in one serial loop: Taichi's CPU backend hands a
 loop out in pieces of 512 iterations, so a level of fewer than ~1024 nodes gains
-little from a loop of its own. How many levels get a
-parallel loop is a compile-time argument, so a kernel holds exactly the loops it
-runs: every parallel loop costs its dispatch to the thread pool (20-60 us on the
-CPU) even when its range is empty. Each count compiles a variant of its own; the
-consensus stages, whose level ranges differ, may each add one (on the CPU at most
-PAR_LEVELS + 1 per operation and graph). On a GPU, where a
-serial loop runs on one thread, every level gets its parallel loop
-(:func:`parallel_forms`); a node's operation is the same in both, so are the
-results.
+little from a loop of its own. How many levels get a parallel loop is a
+compile-time argument, so a kernel holds exactly the loops it runs: every parallel
+loop costs its dispatch to the thread pool (20-60 us on the CPU) even when its range
+is empty. Each count compiles a variant of its own; the consensus stages, whose
+level ranges differ, may each add one (on the CPU at most PAR_LEVELS + 1 per
+operation and graph). On a GPU, where a serial loop runs on one thread, every level
+gets its parallel loop (:func:`parallel_forms`); a node's operation is the same in
+both, so are the results.
 """
 
 import taichi as ti

@@ -8,8 +8,8 @@ items make a piece of 512 and one of 138, so one of two threads does four fifths
 the work. A spread loop runs over at least :func:`min_pieces` whole pieces (P) and gives
 each a run of n / P consecutive items, give or take one: every piece gets an even
 share, whatever the item count, and its items in order (an interleaved share, items
-p, p + P, ..., made the streaming passes twice as slow). Each item is still done whole
-by one thread, so no result changes. On a GPU the spread only leaves some threads idle.
+p, p + P, ..., made the first per-UAV metric pass twice as slow). Each item is still
+done whole by one thread, so no result changes. On a GPU the spread only leaves some threads idle.
 
 Use::
 
