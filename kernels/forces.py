@@ -148,23 +148,48 @@ assert COMPACT_EXTENT < FLAT_ROWS     # so their walk is gather_within's (kernel
 FAR = 1.0e18          # where a compact path's unused member slots sit (never within r0)
 
 
-@ti.func
-def group_pair(ctx, acc, j, xj, with_metrics: ti.template()):
-    """:func:`kernels.grid.gather` work for the UAVs ``ctx.lo .. ctx.hi - 1`` (2 to 5) of a
-    compact subgroup at once; unused member slots sit at FAR (siblings skipped: their
-    pairs are counted separately)."""
-    lo, hi = ctx.lo, ctx.hi
-    d0, d1, d2, d3, d4 = xj - ctx.x0, xj - ctx.x1, xj - ctx.x2, xj - ctx.x3, xj - ctx.x4
-    s0, s1, s2, s3, s4 = (d0.norm_sqr(), d1.norm_sqr(), d2.norm_sqr(), d3.norm_sqr(),
-                          d4.norm_sqr())
-    nearest = ti.min(ti.min(s0, s1), ti.min(s2, ti.min(s3, s4)))
-    if nearest_outside(j, lo, hi - lo, nearest, ctx.c.r0sq) < ctx.c.r0sq:
-        acc.a0 = avoid_term(ctx.c, acc.a0, lo, j, d0, s0, lo, hi, with_metrics)
-        acc.a1 = avoid_term(ctx.c, acc.a1, lo + 1, j, d1, s1, lo, hi, with_metrics)
-        acc.a2 = avoid_term(ctx.c, acc.a2, lo + 2, j, d2, s2, lo, hi, with_metrics)
-        acc.a3 = avoid_term(ctx.c, acc.a3, lo + 3, j, d3, s3, lo, hi, with_metrics)
-        acc.a4 = avoid_term(ctx.c, acc.a4, lo + 4, j, d4, s4, lo, hi, with_metrics)
-    return acc
+def group_pair_of(slots: int):
+    """The :func:`kernels.grid.gather` work of a compact path with ``slots`` (2 to
+    COMPACT_MAX) member slots: for the UAVs ``ctx.lo .. ctx.hi - 1`` of a compact
+    subgroup at once; unused member slots sit at FAR (siblings skipped: their pairs are
+    counted separately). Fewer slots keep the accumulators of a metric step in registers."""
+
+    @ti.func
+    def group_pair(ctx, acc, j, xj, with_metrics: ti.template()):
+        lo, hi = ctx.lo, ctx.hi
+        d0, d1 = xj - ctx.x0, xj - ctx.x1
+        d2, d3, d4 = d0, d0, d0
+        s0, s1 = d0.norm_sqr(), d1.norm_sqr()
+        s2, s3, s4 = s0, s0, s0
+        nearest = ti.min(s0, s1)
+        if ti.static(slots >= 3):
+            d2 = xj - ctx.x2
+            s2 = d2.norm_sqr()
+            nearest = ti.min(nearest, s2)
+        if ti.static(slots >= 4):
+            d3 = xj - ctx.x3
+            s3 = d3.norm_sqr()
+        if ti.static(slots >= 5):
+            d4 = xj - ctx.x4
+            s4 = d4.norm_sqr()
+            nearest = ti.min(ti.min(s0, s1), ti.min(s2, ti.min(s3, s4)))
+        elif ti.static(slots == 4):
+            nearest = ti.min(ti.min(s0, s1), ti.min(s2, s3))
+        if nearest_outside(j, lo, hi - lo, nearest, ctx.c.r0sq) < ctx.c.r0sq:
+            acc.a0 = avoid_term(ctx.c, acc.a0, lo, j, d0, s0, lo, hi, with_metrics)
+            acc.a1 = avoid_term(ctx.c, acc.a1, lo + 1, j, d1, s1, lo, hi, with_metrics)
+            if ti.static(slots >= 3):
+                acc.a2 = avoid_term(ctx.c, acc.a2, lo + 2, j, d2, s2, lo, hi, with_metrics)
+            if ti.static(slots >= 4):
+                acc.a3 = avoid_term(ctx.c, acc.a3, lo + 3, j, d3, s3, lo, hi, with_metrics)
+            if ti.static(slots >= 5):
+                acc.a4 = avoid_term(ctx.c, acc.a4, lo + 4, j, d4, s4, lo, hi, with_metrics)
+        return acc
+
+    return group_pair
+
+
+GROUP_PAIR = {s: group_pair_of(s) for s in range(2, COMPACT_MAX + 1)}
 
 
 @ti.func
@@ -179,15 +204,17 @@ def member(sw: ti.template(), lo: ti.i32, hi: ti.i32, q: ti.template()):
 @ti.func
 def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, inv, lo: ti.i32,
                   hi: ti.i32, r: float, zeta: float, fup, c, with_metrics: ti.template(),
-                  mp: ti.template(), blk: ti.i32, lacc, fused: ti.template()):
-    """The forces of a group of 2..COMPACT_MAX UAVs whose members lie within a few cells:
-    layer-1 forces among them in registers (each pair once), one cell walk for all of
-    them. Returns (0, lacc) (and does nothing) when the group is not compact, else (1,
-    lacc with the group's pairs, see :func:`pair_sink`)."""
-    xm = [member(sw, lo, hi, q) for q in ti.static(range(COMPACT_MAX))]
+                  mp: ti.template(), blk: ti.i32, lacc, fused: ti.template(),
+                  slots: ti.template()):
+    """The forces of a group of 2..``slots`` UAVs (slots <= COMPACT_MAX) whose members
+    lie within a few cells: layer-1 forces among them in registers (each pair once), one
+    cell walk for all of them. Returns (0, lacc) (and does nothing) when the group is not
+    compact, else (1, lacc with the group's pairs, see :func:`pair_sink`)."""
+    xm = [member(sw, lo, hi, q) for q in ti.static(range(slots))]
+    xs = xm + [xm[0] for _ in ti.static(range(COMPACT_MAX - slots))]   # unread by the walk
     bl = sw.x[lo]
     bh = sw.x[lo]
-    for q in ti.static(range(1, COMPACT_MAX)):
+    for q in ti.static(range(1, slots)):
         if lo + q < hi:
             bl = ti.min(bl, xm[q])
             bh = ti.max(bh, xm[q])
@@ -195,30 +222,30 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
     done = 0
     if within_cells(c0, c1, COMPACT_EXTENT) == 1:
         done = 1
-        fl = [ti.Vector.zero(float, sw.dim) for _ in ti.static(range(COMPACT_MAX))]
-        for a in ti.static(range(COMPACT_MAX)):      # in the order of the per-member path,
+        fl = [ti.Vector.zero(float, sw.dim) for _ in ti.static(range(slots))]
+        for a in ti.static(range(slots)):            # in the order of the per-member path,
             fa = ti.Vector.zero(float, sw.dim)       # so both give the same bits
-            for b in ti.static(range(a + 1, COMPACT_MAX)):
+            for b in ti.static(range(a + 1, slots)):
                 if lo + b < hi:
                     f, err, pot = layer_pair(xm[a], xm[b], lo + a, lo + b, r, zeta, c.dmin)
                     lacc = pair_sink(mp, blk, err, pot, lacc, fused)
                     fa += f
                     fl[b] -= f
             fl[a] += fa
-        acc = gather_within(gd, sw.x, gm, inv, c0, c1, group_pair,
-                     ti.Struct(c=c, lo=lo, hi=hi, x0=xm[0], x1=xm[1], x2=xm[2], x3=xm[3],
-                               x4=xm[4]),
+        acc = gather_within(gd, sw.x, gm, inv, c0, c1, GROUP_PAIR[slots],
+                     ti.Struct(c=c, lo=lo, hi=hi, x0=xs[0], x1=xs[1], x2=xs[2], x3=xs[3],
+                               x4=xs[4]),
                      ti.Struct(a0=avoid_acc(c, sw.dim), a1=avoid_acc(c, sw.dim),
                                a2=avoid_acc(c, sw.dim), a3=avoid_acc(c, sw.dim),
                                a4=avoid_acc(c, sw.dim)), with_metrics)
         accs = [acc.a0, acc.a1, acc.a2, acc.a3, acc.a4]
         if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
-            for a in ti.static(range(COMPACT_MAX)):
-                for b in ti.static(range(a + 1, COMPACT_MAX)):
+            for a in ti.static(range(slots)):
+                for b in ti.static(range(a + 1, slots)):
                     if lo + b < hi:
                         accs[a].dmn, accs[b].dmn, accs[a].near = sibling_metrics(
                             xm[a], xm[b], c, accs[a].dmn, accs[b].dmn, accs[a].near)
-        for q in ti.static(range(COMPACT_MAX)):
+        for q in ti.static(range(slots)):
             if lo + q < hi:
                 finish_uav(sw, od, lo + q, fl[q] + fup, accs[q], c, with_metrics)
     return done, lacc
@@ -229,17 +256,22 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                      od: ti.template(), mp: ti.template(), n_sub: ti.i32, n_layers: ti.i32,
                      zeta: float, n_active: ti.i32, n_discs: ti.i32, eta: float,
                      eta_lin: float, r0: float, dmin: float, safety: float, fx: float, wx: float,
-                     with_metrics: ti.template(), compact: ti.template(), fused: ti.template()):
+                     with_metrics: ti.template(), compact: ti.template(),
+                     triangles: ti.template(), fused: ti.template()):
     """Formation force per UAV (no damping) into ``sw.f``; call with keyword arguments.
 
     Per subgroup (:func:`subgroup_forces`): the layer-1 forces among its UAVs, the layer
     forces of the levels above (``gr.Facc`` of the subgroup, already pushed
     down), the static discs, and the collision avoidance of every non-sibling
-    UAV closer than r0, gathered through the grid. A subgroup of three whose
-    members lie within a few cells walks the cells around all of them once; with
-    ``compact`` (a graph with many groups of other sizes: N0 = 1, 3, 4) so do
-    subgroups of 2..COMPACT_MAX; others walk each member's cells (the same sums
-    in the same order). UAVs in no subgroup (frozen ones, slots n_active..n-1,
+    UAV closer than r0, gathered through the grid. Two compile-time choices (the
+    controller's, from the sizes of the graph's groups) give a group whose members lie
+    within a few cells one walk of the cells around all of them: ``triangles`` (groups
+    of three are common, N0 = 2) compiles the path of a triangle, ``compact`` >= 2
+    (2..COMPACT_MAX; 0 for none) the path of the groups of 2..``compact`` UAVs (other
+    than triangles where they have their own), with ``compact`` member slots (N0 = 1,
+    3, 4: 2, 4, 5). Other groups walk each member's cells (the same sums in the same
+    order; the compiler may fuse a multiply-add in one path and not in another, so
+    the last bits can differ between paths). UAVs in no subgroup (frozen ones, slots n_active..n-1,
     or every UAV when there is no layer) are left to :func:`loose_uav_forces`.
     With metrics: per-UAV kinetic energy, obstacle energy (each pair once),
     minimum distance to any UAV within r0 (r0 if none) and near-miss count
@@ -261,15 +293,16 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                 for k in range(mp.blk_lo[blk], mp.blk_hi[blk]):
                     lacc = subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active,
                                            n_discs, eta, eta_lin, r0, dmin, safety, fx, wx,
-                                           with_metrics, compact, mp, blk, lacc, True)
+                                           with_metrics, compact, triangles, mp, blk, lacc,
+                                           True)
                 mp.node[blk, EMAX] = lacc[0]
                 mp.node[blk, ESUM] = lacc[1]
                 mp.node[blk, ENERGY] = lacc[2]
     else:
         for k in range(n_sub):
             subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active, n_discs, eta,
-                            eta_lin, r0, dmin, safety, fx, wx, with_metrics, compact, mp, 0,
-                            ti.Vector([0.0, 0.0, 0.0], ti.f64), False)
+                            eta_lin, r0, dmin, safety, fx, wx, with_metrics, compact,
+                            triangles, mp, 0, ti.Vector([0.0, 0.0, 0.0], ti.f64), False)
 
 
 @ti.func
@@ -277,8 +310,8 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
                     k: ti.i32, n_layers: ti.i32, zeta: float, n_active: ti.i32,
                     n_discs: ti.i32, eta: float, eta_lin: float, r0: float, dmin: float,
                     safety: float, fx: float, wx: float, with_metrics: ti.template(),
-                    compact: ti.template(), mp: ti.template(), blk: ti.i32, lacc,
-                    fused: ti.template()):
+                    compact: ti.template(), triangles: ti.template(), mp: ti.template(),
+                    blk: ti.i32, lacc, fused: ti.template()):
     """:func:`formation_forces` of subgroup k; returns lacc with its level-1 pairs
     (:func:`pair_sink`)."""
     gm, inv = grid_view(gd)      # per subgroup: locals the inner loops keep in registers
@@ -289,37 +322,42 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
     if n_layers >= 2:
         fup = gr.Facc[k]
     done = 0
-    if hi - lo == 3:
-        x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
-        c0, c1 = reach_box(gm, inv, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)),
-                           r0)
-        if within_cells(c0, c1, COMPACT_EXTENT) == 1:        # a compact triangle
-            done = 1
-            f01, e01, p01 = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
-            f02, e02, p02 = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
-            f12, e12, p12 = layer_pair(x1, x2, lo + 1, lo + 2, r, zeta, dmin)
-            lacc = pair_sink(mp, blk, e01, p01, lacc, fused)
-            lacc = pair_sink(mp, blk, e02, p02, lacc, fused)
-            lacc = pair_sink(mp, blk, e12, p12, lacc, fused)
-            acc = gather_within(gd, sw.x, gm, inv, c0, c1, triangle_pair,
-                         ti.Struct(c=c, lo=lo, x0=x0, x1=x1, x2=x2),
-                         ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
-                                   d=avoid_acc(c, sw.dim)),
-                         with_metrics)
-            if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
-                acc.a.dmn, acc.b.dmn, acc.a.near = sibling_metrics(
-                    x0, x1, c, acc.a.dmn, acc.b.dmn, acc.a.near)
-                acc.a.dmn, acc.d.dmn, acc.a.near = sibling_metrics(
-                    x0, x2, c, acc.a.dmn, acc.d.dmn, acc.a.near)
-                acc.b.dmn, acc.d.dmn, acc.b.near = sibling_metrics(
-                    x1, x2, c, acc.b.dmn, acc.d.dmn, acc.b.near)
-            finish_uav(sw, od, lo, (f01 + f02) + fup, acc.a, c, with_metrics)
-            finish_uav(sw, od, lo + 1, (f12 - f01) + fup, acc.b, c, with_metrics)
-            finish_uav(sw, od, lo + 2, (-f02 - f12) + fup, acc.d, c, with_metrics)
-    elif ti.static(compact):       # pairs, groups of four and five (compiled only for
-        if 2 <= hi - lo and hi - lo <= COMPACT_MAX:    # graphs that have many of them)
+    if ti.static(triangles):
+        if hi - lo == 3:
+            x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
+            c0, c1 = reach_box(gm, inv, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)),
+                               r0)
+            if within_cells(c0, c1, COMPACT_EXTENT) == 1:        # a compact triangle
+                done = 1
+                f01, e01, p01 = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
+                f02, e02, p02 = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
+                f12, e12, p12 = layer_pair(x1, x2, lo + 1, lo + 2, r, zeta, dmin)
+                lacc = pair_sink(mp, blk, e01, p01, lacc, fused)
+                lacc = pair_sink(mp, blk, e02, p02, lacc, fused)
+                lacc = pair_sink(mp, blk, e12, p12, lacc, fused)
+                acc = gather_within(gd, sw.x, gm, inv, c0, c1, triangle_pair,
+                             ti.Struct(c=c, lo=lo, x0=x0, x1=x1, x2=x2),
+                             ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
+                                       d=avoid_acc(c, sw.dim)),
+                             with_metrics)
+                if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
+                    acc.a.dmn, acc.b.dmn, acc.a.near = sibling_metrics(
+                        x0, x1, c, acc.a.dmn, acc.b.dmn, acc.a.near)
+                    acc.a.dmn, acc.d.dmn, acc.a.near = sibling_metrics(
+                        x0, x2, c, acc.a.dmn, acc.d.dmn, acc.a.near)
+                    acc.b.dmn, acc.d.dmn, acc.b.near = sibling_metrics(
+                        x1, x2, c, acc.b.dmn, acc.d.dmn, acc.b.near)
+                finish_uav(sw, od, lo, (f01 + f02) + fup, acc.a, c, with_metrics)
+                finish_uav(sw, od, lo + 1, (f12 - f01) + fup, acc.b, c, with_metrics)
+                finish_uav(sw, od, lo + 2, (-f02 - f12) + fup, acc.d, c, with_metrics)
+    if ti.static(compact >= 2):    # pairs, groups of four and five (compiled only for
+        size = hi - lo                 # graphs that have many of them)
+        fits = 2 <= size and size <= compact
+        if ti.static(triangles):       # triangles have their own path
+            fits = fits and size != 3
+        if fits:
             done, lacc = compact_group(sw, od, gd, gm, inv, lo, hi, r, zeta, fup, c,
-                                       with_metrics, mp, blk, lacc, fused)
+                                       with_metrics, mp, blk, lacc, fused, compact)
     if done == 0:
         for i in range(lo, hi):          # layer-1 forces, each pair once, into sw.f
             sw.f[i] = ti.Vector.zero(float, sw.dim)

@@ -48,6 +48,39 @@ def test_total_force_matches_reference_at_both_precisions(precise_backend, n, N0
         sim.release()
 
 
+@pytest.mark.parametrize("sizes,paths", [
+    ([3] * 9, (0, True)),                       # the paper case: triangles only
+    ([2] * 130 + [3], (2, False)),              # N0 = 1 (its odd UAV in a triangle)
+    ([4] * 299 + [3] * 3, (4, False)),          # N0 = 3: its triangles take the 4-slot path
+    ([5] * 239 + [4] * 3, (5, False)),          # N0 = 4
+    ([6] * 300 + [5] * 2, (0, False)),          # N0 = 5: no group size has a path
+    ([4] * 50, (0, False)),                     # too few groups to repay a compile
+    ([3] * 66 + [2], (0, True)),                # a few pairs among triangles
+    ([2] * 100 + [5] * 100 + [3] * 3, (5, True)),
+    ([], (0, False)),
+])
+def test_formation_paths_follow_the_common_group_sizes(sizes, paths):
+    from taichi_swarm.controllers.multilayer import formation_paths
+
+    assert formation_paths(np.asarray(sizes, np.int64)) == paths
+
+
+@pytest.mark.parametrize("N0,n,paths", [(1, 263, (2, False)), (3, 1205, (4, False)),
+                                        (4, 1207, (5, False))])
+def test_compact_paths_match_reference(backend, N0, n, paths):
+    # graphs large enough for the one-walk paths of groups other than triangles, with
+    # groups of other sizes: a triangle walking each member's cells (N0 = 1) or taking
+    # the 4-slot path (N0 = 3), groups of four in the 5-slot path (N0 = 4)
+    x = scatter(n, 25.0 * np.sqrt(n / 27), seed=100 + n)
+    sim = make_sim(x, N0)
+    try:
+        ctl = sim.controller
+        assert (ctl.compact_groups, ctl.triangle_groups) == paths
+        check_forces(sim)
+    finally:
+        sim.release()
+
+
 def test_numpy_stepper_agrees_with_kernels(backend):
     n = 243
     x = scatter(n, 25.0 * np.sqrt(n / 27), 12)
@@ -95,7 +128,7 @@ def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
         K.formation_forces(sim.fields.swarm, sim.fields.graph, gd, sim.fields.obstacles,
                            sim.fields.metrics, n_sub=ctl.n_sub, n_layers=sim.L, zeta=m.zeta,
                            with_metrics=True, compact=ctl.compact_groups,
-                           fused=ctl.fused_metrics, **c)
+                           triangles=ctl.triangle_groups, fused=ctl.fused_metrics, **c)
         np.testing.assert_array_equal(sim.fields.swarm.f.to_numpy(), f_a)
         np.testing.assert_array_equal(sim.fields.swarm.w_obs.to_numpy(), w_a)
     finally:

@@ -22,6 +22,33 @@ from ..metrics import LAYER_STATS, hist_percentile, layer_column, pair_distances
 from ..topology import Topology, build_topology
 
 
+COMMON_SHARE = 0.01    # a group size is common in a graph when more than this share of the
+COMMON_MIN = 64        # layer-1 groups have it and, for the paths other than triangles, at
+                       # least this many (a smaller graph would not repay their compile)
+
+
+def formation_paths(sizes: np.ndarray) -> tuple[int, bool]:
+    """The formation kernel's compile-time choice of one-walk paths (kernels/forces.py,
+    ``formation_forces``' ``compact`` and ``triangles``) from the (n_subgroups,) int sizes
+    of the layer-1 groups.
+
+    Returns (slots, triangles): ``slots`` is the largest size of 2..COMPACT_MAX other than
+    3 that is common (N0 = 1, 3, 4 give 2, 4, 5), 0 where none is (N0 = 2, 5, small
+    graphs); ``triangles`` whether groups of three are common (N0 = 2). Each path makes
+    the kernel larger to compile, and each member slot costs registers in the work of
+    every candidate, so a graph compiles only the paths its common groups take; the
+    other groups walk each member's cells (the same sums in the same order)."""
+    from taichi_swarm.kernels.forces import COMPACT_MAX
+
+    if sizes.size == 0:
+        return 0, False
+    count = {s: int(np.count_nonzero(sizes == s)) for s in range(2, COMPACT_MAX + 1)}
+    share = COMMON_SHARE * sizes.size
+    slots = max((s for s, c in count.items() if s != 3 and c > share and c >= COMMON_MIN),
+                default=0)
+    return slots, count[3] > share
+
+
 @dataclass(frozen=True)
 class CollisionParams:
     """The collision block of the force kernels (:func:`kernels.collision.params`)."""
@@ -88,10 +115,8 @@ class MultiLayerController:
                                 for cp in topology.child_ptr]
         self._upload_graph()
         self._pair_lists: list[np.ndarray] | None = None
-        # the one-walk path for groups other than triangles is compiled only where they are
-        # common (N0 = 1, 3, 4): it makes the kernel much larger to compile
-        sizes1 = np.diff(topology.child_ptr[0]) if L else np.zeros(0)
-        self.compact_groups = bool(sizes1.size and np.mean(sizes1 != 3) > 0.01)
+        sizes1 = np.diff(topology.child_ptr[0]) if L else np.zeros(0, np.int64)
+        self.compact_groups, self.triangle_groups = formation_paths(sizes1)
         from taichi_swarm.kernels.forces import fused_layer_metrics
 
         self.fused_metrics = fused_layer_metrics()   # decided once: compiled into the kernel
@@ -166,7 +191,8 @@ class MultiLayerController:
         c = CollisionParams.of(self.cfg, n_active, self.n_discs).kwargs()
         K.formation_forces(sw, gr, gd, od, f.metrics, n_sub=self.n_sub, n_layers=L,
                            zeta=m.zeta, with_metrics=with_metrics,
-                           compact=self.compact_groups, fused=self.fused_metrics, **c)
+                           compact=self.compact_groups, triangles=self.triangle_groups,
+                           fused=self.fused_metrics, **c)
         first = n_active if self.n_sub > 0 else 0
         if first < n:
             K.loose_uav_forces(sw, gd, od, first=first, n=n, with_metrics=with_metrics, **c)
