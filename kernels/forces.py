@@ -58,10 +58,10 @@ def pair_sink(mp: ti.template(), b: ti.i32, err, pot, lacc, fused: ti.template()
 
 
 def fused_layer_metrics() -> bool:
-    """Whether the formation kernel's metric pass also gathers the level-1 layer metrics
-    (one thread per block of subgroups, in the order of :func:`kernels.metrics.layer_metrics`):
-    on the CPU. The parallel forms (a GPU) keep a thread per subgroup and leave level 1
-    to layer_metrics."""
+    """Whether the force kernels' metric passes gather the layer metrics (one thread per
+    node block, in the order of :func:`kernels.metrics.layer_metrics`): the formation
+    kernel level 1's, :func:`upper_layer_forces` those of the levels above; on the CPU.
+    The parallel forms (a GPU) keep a thread per node and leave them to layer_metrics."""
     return not parallel_forms()
 
 
@@ -76,42 +76,87 @@ def centroids_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
 
 
 @ti.kernel
-def upper_layer_forces(gr: ti.template(), lo: ti.i32, hi: ti.i32, zeta: float, dmin: float):
-    """Layer-m force (m >= 2) on every child of the groups ``lo:hi``, into ``gr.F``."""
-    for k in range(lo, hi):
-        clo, chi = gr.clo[k], gr.chi[k]
-        r = gr.r[k]
-        if chi - clo == 3:                   # the common case, all in registers
-            a, b, c = clo, clo + 1, clo + 2
-            xa, xb, xc = gr.X[a], gr.X[b], gr.X[c]
-            fab, _, _ = layer_pair(xa, xb, a, b, r, zeta, dmin)
-            fac, _, _ = layer_pair(xa, xc, a, c, r, zeta, dmin)
-            fbc, _, _ = layer_pair(xb, xc, b, c, r, zeta, dmin)
-            gr.F[a] = fab + fac
-            gr.F[b] = fbc - fab
-            gr.F[c] = -fac - fbc
-        elif chi - clo == 4:                 # groups of four (N0 = 3): the loop below,
-            for q in ti.static(range(4)):    # unrolled (the same sums in the same order)
-                gr.F[clo + q] = ti.Vector.zero(float, gr.dim)
-            for a in ti.static(range(4)):
-                xa = gr.X[clo + a]
-                fa = ti.Vector.zero(float, gr.dim)
-                for b in ti.static(range(a + 1, 4)):
-                    f, _, _ = layer_pair(xa, gr.X[clo + b], clo + a, clo + b, r, zeta, dmin)
-                    fa += f
-                    gr.F[clo + b] -= f
-                gr.F[clo + a] += fa
-        else:
-            for q in range(clo, chi):
-                gr.F[q] = ti.Vector.zero(float, gr.dim)
-            for a in range(clo, chi):
-                xa = gr.X[a]
-                fa = ti.Vector.zero(float, gr.dim)
-                for b in range(a + 1, chi):
-                    f, _, _ = layer_pair(xa, gr.X[b], a, b, r, zeta, dmin)
-                    fa += f
-                    gr.F[b] -= f
-                gr.F[a] += fa
+def upper_layer_forces(gr: ti.template(), mp: ti.template(), lo: ti.i32, hi: ti.i32,
+                       zeta: float, dmin: float, first: ti.i32, n_blocks: ti.i32,
+                       with_metrics: ti.template()):
+    """Layer-m force (m >= 2) on every child of the groups ``lo:hi``, into ``gr.F``.
+
+    ``with_metrics`` (on the CPU, :func:`fused_layer_metrics`): the layer metrics of
+    these levels too, from the same :func:`layer_pair` values, one thread per node
+    block ``first:n_blocks`` (the blocks of levels 2..L, which cover ``lo:hi``) in the
+    order of :func:`kernels.metrics.layer_metrics`, so both give the same bytes."""
+    if ti.static(with_metrics):
+        nb = n_blocks - first
+        for t in range(spread_count(nb)):    # the blocks evenly over the CPU's loop pieces
+            blk = first + spread_item(t, nb)
+            if blk < n_blocks:
+                for q in range(mp.node_hist.shape[1]):
+                    mp.node_hist[blk, q] = 0
+                acc = ti.Vector([0.0, 0.0, 0.0], ti.f64)  # max |D - r|, sum |D - r|, energy
+                for k in range(mp.blk_lo[blk], mp.blk_hi[blk]):
+                    acc = parent_forces(gr, mp, k, zeta, dmin, blk, acc, True)
+                mp.node[blk, EMAX] = acc[0]
+                mp.node[blk, ESUM] = acc[1]
+                mp.node[blk, ENERGY] = acc[2]
+    else:
+        for k in range(lo, hi):
+            parent_forces(gr, mp, k, zeta, dmin, 0, ti.Vector([0.0, 0.0, 0.0], ti.f64), False)
+
+
+@ti.func
+def upper_pair(gr: ti.template(), mp: ti.template(), xa, xb, a: ti.i32, b: ti.i32, r: float,
+               zeta: float, dmin: float, blk: ti.i32, acc, with_metrics: ti.template()):
+    """:func:`layer_pair` of the children a, b of a node above level 1; with metrics,
+    also into block ``blk``'s layer metrics (the energy weighted by the mean size of the
+    two, as :func:`kernels.metrics.layer_block` weighs it). Returns (force on a, acc)."""
+    f, err, pot = layer_pair(xa, xb, a, b, r, zeta, dmin)
+    if ti.static(with_metrics):
+        acc = layer_pair_terms(mp, blk, err, pot, 0.5 * (gr.size[a] + gr.size[b]), acc)
+    return f, acc
+
+
+@ti.func
+def parent_forces(gr: ti.template(), mp: ti.template(), k: ti.i32, zeta: float, dmin: float,
+                  blk: ti.i32, acc, with_metrics: ti.template()):
+    """:func:`upper_layer_forces` of node k's children; returns acc (see
+    :func:`upper_pair`)."""
+    clo, chi = gr.clo[k], gr.chi[k]
+    r = gr.r[k]
+    if chi - clo == 3:                   # the common case, all in registers
+        a, b, c = clo, clo + 1, clo + 2
+        xa, xb, xc = gr.X[a], gr.X[b], gr.X[c]
+        fab, acc = upper_pair(gr, mp, xa, xb, a, b, r, zeta, dmin, blk, acc, with_metrics)
+        fac, acc = upper_pair(gr, mp, xa, xc, a, c, r, zeta, dmin, blk, acc, with_metrics)
+        fbc, acc = upper_pair(gr, mp, xb, xc, b, c, r, zeta, dmin, blk, acc, with_metrics)
+        gr.F[a] = fab + fac
+        gr.F[b] = fbc - fab
+        gr.F[c] = -fac - fbc
+    elif chi - clo == 4:                 # groups of four (N0 = 3), all in registers
+        a, b, c, d = clo, clo + 1, clo + 2, clo + 3
+        xa, xb, xc, xd = gr.X[a], gr.X[b], gr.X[c], gr.X[d]
+        fab, acc = upper_pair(gr, mp, xa, xb, a, b, r, zeta, dmin, blk, acc, with_metrics)
+        fac, acc = upper_pair(gr, mp, xa, xc, a, c, r, zeta, dmin, blk, acc, with_metrics)
+        fad, acc = upper_pair(gr, mp, xa, xd, a, d, r, zeta, dmin, blk, acc, with_metrics)
+        fbc, acc = upper_pair(gr, mp, xb, xc, b, c, r, zeta, dmin, blk, acc, with_metrics)
+        fbd, acc = upper_pair(gr, mp, xb, xd, b, d, r, zeta, dmin, blk, acc, with_metrics)
+        fcd, acc = upper_pair(gr, mp, xc, xd, c, d, r, zeta, dmin, blk, acc, with_metrics)
+        gr.F[a] = fab + fac + fad
+        gr.F[b] = fbc + fbd - fab
+        gr.F[c] = fcd - fac - fbc
+        gr.F[d] = -fad - fbd - fcd
+    else:
+        for q in range(clo, chi):
+            gr.F[q] = ti.Vector.zero(float, gr.dim)
+        for a in range(clo, chi):
+            xa = gr.X[a]
+            fa = ti.Vector.zero(float, gr.dim)
+            for b in range(a + 1, chi):
+                f, acc = upper_pair(gr, mp, xa, gr.X[b], a, b, r, zeta, dmin, blk, acc,
+                                    with_metrics)
+                fa += f
+                gr.F[b] -= f
+            gr.F[a] += fa
+    return acc
 
 
 @ti.func

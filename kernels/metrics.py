@@ -114,12 +114,13 @@ def yaw_hist_reduce(mp: ti.template(), rows: ti.i32):
 @ti.kernel
 def layer_metrics(sw: ti.template(), gr: ti.template(), mp: ti.template(), first: ti.i32,
                   n_blocks: ti.i32, zeta: float, dmin: float):
-    """Per block ``first:n_blocks`` of nodes (``mp.blk_lo:blk_hi`` of level ``blk_level``;
-    level 1's blocks, ``0:first``, are the formation kernel's where it fuses them), over the
-    sibling pairs of each node's children: max and sum of |D - r|, the pair
-    energy weighted by the mean size of the two (1 for UAVs), into mp.node[b],
-    and the histogram of |D - r| into mp.node_hist[b]. Children are UAVs at
-    level 1 (positions x) and nodes above (centroids X of the last force pass).
+    """Per block ``first:n_blocks`` of nodes (``mp.blk_lo:blk_hi`` of level
+    ``blk_level``), over the sibling pairs of each node's children: max and sum of
+    |D - r|, the pair energy weighted by the mean size of the two (1 for UAVs), into
+    mp.node[b], and the histogram of |D - r| into mp.node_hist[b]. Children are UAVs at
+    level 1 (positions x) and nodes above (centroids X of the last force pass). Where
+    the force kernels gather these blocks (:func:`kernels.forces.fused_layer_metrics`),
+    this kernel is not called.
     """
     nb = n_blocks - first
     for t in range(spread_count(nb)):        # the blocks evenly over the CPU's loop pieces

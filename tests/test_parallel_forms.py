@@ -1,6 +1,6 @@
 """The parallel forms of the CPU's serial or fused kernel parts (level sweeps, the grid's
-box, count and scan, the level-1 layer metrics gathered by the formation kernel), which
-the GPU backends compile: forced on the CPU, they give the same bytes (metrics included);
+box, count and scan, the layer metrics gathered by the force kernels), which the GPU
+backends compile: forced on the CPU, they give the same bytes (metrics included);
 and the spread loops that share short loops of heavy items evenly among the CPU's
 loop pieces (kernels/pieces.py)."""
 

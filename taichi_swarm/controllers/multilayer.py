@@ -186,7 +186,9 @@ class MultiLayerController:
                     S.sweep_up(gr, S.CENTROID, 2, L, self.n_parallel(2, L), 0, 0)
                 if conditions is not None:       # [realism]: relayed centroids are older
                     conditions.delay_centroids(gr, off[1], off[L])
-                K.upper_layer_forces(gr, off[2], off[L + 1], m.zeta, m.d_clamp)
+                K.upper_layer_forces(gr, f.metrics, off[2], off[L + 1], m.zeta, m.d_clamp,
+                                     first=self.level_blocks[2], n_blocks=self.n_node_blocks,
+                                     with_metrics=with_metrics and self.fused_metrics)
                 S.sweep_down(gr, S.PUSH, 1, L, self.n_parallel(1, L), L - 1, 0)
         c = CollisionParams.of(self.cfg, n_active, self.n_discs).kwargs()
         K.formation_forces(sw, gr, gd, od, f.metrics, n_sub=self.n_sub, n_layers=L,
@@ -199,10 +201,9 @@ class MultiLayerController:
         if with_metrics and L >= 1:
             from taichi_swarm.kernels import metrics as KM
 
-            # level 1's blocks are formation_forces' where it gathers them
-            first_blk = self.level_blocks[2] if self.fused_metrics else 0
-            KM.layer_metrics(sw, gr, f.metrics, first_blk, self.n_node_blocks, m.zeta,
-                             m.d_clamp)
+            # fused: formation_forces gathered level 1's blocks, upper_layer_forces the rest
+            if not self.fused_metrics:
+                KM.layer_metrics(sw, gr, f.metrics, 0, self.n_node_blocks, m.zeta, m.d_clamp)
             KM.err_hist_reduce(f.metrics, L)
 
     def metric_columns(self) -> list[str]:
