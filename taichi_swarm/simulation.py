@@ -112,10 +112,11 @@ class Engine:
     def _upload_slots(self) -> None:
         """Each slot's group (-1 for a frozen UAV, which integrate leaves in place) and
         the static obstacles (kernels.fields.ObstacleFields)."""
+        from taichi_swarm.kernels.upload import slots_and_obstacles
+
         sub = np.zeros(self.fields.cap, np.int32)
         sub[: self.n_active] = self.controller.group_of_slots()
         sub[self.n_active: self.n] = -1
-        self.fields.swarm.sub.from_numpy(sub)
         od = self.fields.obstacles
         ob = self.cfg.obstacles
         d = np.asarray(ob.discs, np.float64).reshape(-1, 3)
@@ -128,8 +129,8 @@ class Engine:
             rows[: d.shape[0], 4] = 1.0
             sp = np.asarray(ob.spheres, np.float64).reshape(-1, 4)
             rows[d.shape[0]: d.shape[0] + sp.shape[0], :4] = sp
-        od.disc.from_numpy(rows.astype(self._np_float))
-        od.floor.from_numpy(np.array([1.0 if ob.floor else 0.0, ob.floor_z], self._np_float))
+        slots_and_obstacles(self.fields.swarm, od, sub, rows.astype(self._np_float),
+                            np.array([1.0 if ob.floor else 0.0, ob.floor_z], self._np_float))
 
     def set_state(self, x: np.ndarray, v: np.ndarray, psi: np.ndarray) -> None:
         """Upload a state given by row (ascending UAV id); yaws outside (-pi, pi] are
@@ -140,13 +141,15 @@ class Engine:
         outside = (psi > np.pi) | (psi <= -np.pi)
         if np.any(outside):
             psi = np.where(outside, wrap_angle(psi), psi)
+        from taichi_swarm.kernels.upload import swarm_state
+
         dim = self.cfg.dim
-        for fld, arr, shape in ((self.fields.swarm.x, x, (cap, dim)),
-                                (self.fields.swarm.v, v, (cap, dim)),
-                                (self.fields.swarm.psi, psi, (cap,))):
+        bufs = []
+        for arr, shape in ((x, (cap, dim)), (v, (cap, dim)), (psi, (cap,))):
             buf = np.zeros(shape, ft)
             buf[:n] = np.asarray(arr, np.float64)[order]
-            fld.from_numpy(buf)
+            bufs.append(buf)
+        swarm_state(self.fields.swarm, *bufs)
         self.headings.invalidate()
         if self.conditions is not None:
             self.conditions.refill()

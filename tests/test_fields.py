@@ -136,3 +136,52 @@ def test_graph_classes_below_the_fine_classes(backend, monkeypatch):
     fs.size_graph(2049)                        # just over half: 2560 rows, not 4096
     assert fs.graph.cap == 2560 and fs.cap == 4096
     assert F.quarter_octave_for(524294) == 655360 and F.quarter_octave_for(700) == 1024
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_uploads_copy_every_array_bit_for_bit(precise_backend, dim):
+    # kernels/upload.py fills the containers with one kernel each: every value arrives
+    # exactly, in both precisions and dimensions
+    from conftest import make_sim, scatter
+
+    n = 300
+    x = scatter(n, 30.0, 3)
+    if dim == 3:
+        x = np.column_stack([x, np.linspace(0.0, 5.0, n)])
+    discs = [[10.0, 20.0, 3.0], [-5.0, 7.5, 1.25]]
+    sim = make_sim(x, 2, precision=precise_backend.precision,
+                   obstacles={"discs": discs, **({"floor": True, "floor_z": -2.5}
+                                                 if dim == 3 else {})})
+    try:
+        ft = np.float32 if sim.cfg.precision == "f32" else np.float64
+        rng = np.random.default_rng(0)
+        xs, vs = (rng.normal(0.0, s, (n, dim)).astype(ft).astype(np.float64) for s in (50, 3))
+        ps = rng.uniform(-3.0, 3.0, n).astype(ft).astype(np.float64)
+        sim.set_state(xs, vs, ps)
+        st = sim.state()
+        assert np.array_equal(st.x, xs) and np.array_equal(st.v, vs)
+        assert np.array_equal(st.psi, ps)
+        ctl, topo = sim.controller, sim.topology
+        g, mp = sim.fields.graph, sim.fields.metrics
+        off = ctl.level_off
+        for m in range(1, sim.L + 1):
+            base = off[m - 1] if m >= 2 else 0
+            sl = slice(off[m], off[m + 1])
+            assert np.array_equal(g.clo.to_numpy()[sl], base + topo.child_ptr[m - 1][:-1])
+            assert np.array_equal(g.chi.to_numpy()[sl], base + topo.child_ptr[m - 1][1:])
+            assert np.all(g.level.to_numpy()[sl] == m)
+            assert np.all(g.r.to_numpy()[sl] == ft(sim.r_layer[m - 1]))
+            assert np.array_equal(g.size.to_numpy()[sl], np.diff(topo.uav_ptr(m)).astype(ft))
+        assert list(g.level_off.to_numpy()[: sim.L + 2]) == list(off)
+        B, first = mp.BLOCK, ctl.level_blocks
+        assert list(mp.level_blk.to_numpy()[: len(first)]) == list(first)
+        lo = mp.blk_lo.to_numpy()
+        assert np.array_equal(lo[first[1]: first[2]], np.arange(0, off[2], B))
+        assert np.array_equal(sim.fields.swarm.sub.to_numpy()[:n], ctl.group_of_slots())
+        rows = sim.fields.obstacles.disc.to_numpy()
+        cols = [0, 1, 2] if dim == 2 else [0, 1, 3]
+        assert np.array_equal(rows[:2][:, cols], np.asarray(discs, ft))
+        if dim == 3:
+            assert list(sim.fields.obstacles.floor.to_numpy()) == [1.0, -2.5]
+    finally:
+        sim.release()

@@ -277,17 +277,13 @@ class MultiLayerController:
             size[sl] = np.diff(topo.uav_ptr(m))
             if m < L:
                 parent[sl] = off[m + 1] + topo.parent(m + 1)
+        from taichi_swarm.kernels.upload import graph_rows
+
         g = self.fields.graph
         lo = np.zeros(g.level_off.shape[0], np.int32)
         lo[: L + 2] = off
         lo[L + 2:] = off[-1]
-        g.level_off.from_numpy(lo)
-        g.clo.from_numpy(clo)
-        g.chi.from_numpy(chi)
-        g.parent.from_numpy(parent)
-        g.level.from_numpy(level)
-        g.size.from_numpy(size.astype(ft))
-        g.r.from_numpy(r.astype(ft))
+        graph_rows(g, lo, clo, chi, parent, level, size.astype(ft), r.astype(ft))
         self._upload_metric_blocks()
 
     def _upload_metric_blocks(self) -> None:
@@ -301,15 +297,18 @@ class MultiLayerController:
             hi.append(np.minimum(starts + B, off[m + 1]))
             lev.append(np.full(starts.size, m))
             first.append(first[-1] + starts.size)
+        from taichi_swarm.kernels.upload import metric_blocks
+
         self.n_node_blocks = first[-1]
         nbn = mp.max_node_blocks
-        for fld, parts in ((mp.blk_lo, lo), (mp.blk_hi, hi), (mp.blk_level, lev)):
+        bufs = []
+        for parts in (lo, hi, lev):
             buf = np.zeros(nbn, np.int32)
             if parts:
                 buf[: self.n_node_blocks] = np.concatenate(parts)
-            fld.from_numpy(buf)
+            bufs.append(buf)
         lb = np.zeros(mp.level_blk.shape[0], np.int32)
         lb[: len(first)] = first
         lb[len(first):] = first[-1]
-        mp.level_blk.from_numpy(lb)
+        metric_blocks(mp, *bufs, lb)
         self.level_blocks = first            # level m: blocks first[m]:first[m+1]
