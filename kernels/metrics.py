@@ -102,6 +102,37 @@ def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: t
 
 
 @ti.kernel
+def read_uav_partials(mp: ti.template(), part: ti.types.ndarray(), yaw_hist: ti.types.ndarray(),
+                      nb: ti.i32, with_hist: ti.i32):
+    """Copy the first ``nb`` rows of mp.uav into ``part`` ((>= nb, N_UAV_COLS) float64)
+    and, when ``with_hist`` is 1, mp.yaw_hist into ``yaw_hist`` ((HIST_BINS,) int32): one
+    kernel where a field's ``to_numpy`` is one per field, each with its own array."""
+    ti.loop_config(serialize=True)        # a few thousand values: serial loops, no
+    for b in range(nb):                   # dispatch to the thread pool (that cost 5 times
+        for c in ti.static(range(N_UAV_COLS)):       # the copy)
+            part[b, c] = mp.uav[b, c]
+    ti.loop_config(serialize=True)
+    for q in range(yaw_hist.shape[0] * with_hist):
+        yaw_hist[q] = mp.yaw_hist[q]
+
+
+@ti.kernel
+def read_layer_partials(mp: ti.template(), node: ti.types.ndarray(),
+                        err_hist: ti.types.ndarray(), n_blocks: ti.i32, n_levels: ti.i32):
+    """Copy the first ``n_blocks`` rows of mp.node into ``node`` ((>= n_blocks, 3)
+    float64) and rows 0..n_levels of mp.err_hist into ``err_hist`` ((MAX_LEVELS,
+    HIST_BINS) int32)."""
+    ti.loop_config(serialize=True)        # serial, as in read_uav_partials
+    for b in range(n_blocks):
+        for c in ti.static(range(3)):
+            node[b, c] = mp.node[b, c]
+    ti.loop_config(serialize=True)
+    for m in range(n_levels + 1):
+        for q in range(err_hist.shape[1]):
+            err_hist[m, q] = mp.err_hist[m, q]
+
+
+@ti.kernel
 def yaw_hist_reduce(mp: ti.template(), rows: ti.i32):
     """yaw_hist = the sum of the first ``rows`` rows of uav_hist."""
     for q in range(mp.yaw_hist.shape[0]):

@@ -121,6 +121,15 @@ class MetricsRecorder:
 
     def __init__(self, engine: "Engine"):
         self.engine = engine
+        self._host: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _host_partials(self, mp: Any) -> tuple[np.ndarray, np.ndarray]:
+        """The host arrays the per-UAV partials (float64, one row per UAV block) and the
+        yaw histogram (int32) are read into, allocated once."""
+        if self._host is None or self._host[0].shape[0] != mp.uav.shape[0]:
+            self._host = (np.zeros(mp.uav.shape, np.float64),
+                          np.zeros(mp.yaw_hist.shape, np.int32))
+        return self._host
 
     def columns(self) -> list[str]:
         return (RUN_COLUMNS + self.engine.controller.metric_columns() + SWARM_COLUMNS
@@ -141,7 +150,9 @@ class MetricsRecorder:
         B = mp.BLOCK
         nb = (n + B - 1) // B
         KM.uav_partials(sw, mp, n, B)
-        part = mp.uav.to_numpy()[:nb]
+        part, yh = self._host_partials(mp)
+        KM.read_uav_partials(mp, part, yh, nb, 0)
+        part = part[:nb]
         act = part[:, KM.ACTIVE].sum()
         vm = part[:, [KM.VX, KM.VY, KM.VZ]].sum(0) / max(act, 1.0)
         mean_yaw = float(np.arctan2(part[:, KM.SIN].sum(), part[:, KM.COS].sum()))
@@ -149,7 +160,9 @@ class MetricsRecorder:
         KM.uav_deviation_partials(sw, mp, n, B, G, float(vm[0]), float(vm[1]), float(vm[2]),
                                   mean_yaw)
         KM.yaw_hist_reduce(mp, (nb + G - 1) // G)
-        part = mp.uav.to_numpy()[:nb]
+        part, yh = self._host_partials(mp)
+        KM.read_uav_partials(mp, part, yh, nb, 1)
+        part = part[:nb]
         row: dict[str, Any] = eng.controller.metric_values()
         kin = float(part[:, KM.KE].sum())
         pot = row.pop("potential") + float(part[:, KM.W].sum())
@@ -161,7 +174,6 @@ class MetricsRecorder:
         row["max_speed"] = float(np.sqrt(2.0 * part[:, KM.KEMAX].max()))
         row["vel_disagreement"] = float(part[:, KM.VDEV].max()) if act else 0.0
         row["yaw_spread_deg"] = float(np.degrees(part[:, KM.YDEV].max())) if act else 0.0
-        yh = mp.yaw_hist.to_numpy()
         row["yaw_dev_p50_deg"] = hist_percentile(yh, 0.5)
         row["yaw_dev_p95_deg"] = hist_percentile(yh, 0.95)
         row["polarization"] = (float(np.hypot(part[:, KM.SIN].sum(), part[:, KM.COS].sum()) / act)

@@ -120,6 +120,7 @@ class MultiLayerController:
         from taichi_swarm.kernels.forces import fused_layer_metrics
 
         self.fused_metrics = fused_layer_metrics()   # decided once: compiled into the kernel
+        self._host_partials: tuple[np.ndarray, np.ndarray] | None = None
 
     # -- the interface ----------------------------------------------------------
     def slot_order(self) -> np.ndarray:
@@ -216,8 +217,12 @@ class MultiLayerController:
         row: dict[str, Any] = {"potential": 0.0}
         if not L:
             return row
-        node = mp.node.to_numpy()[: self.n_node_blocks]     # left by forces(with_metrics)
-        hist = mp.err_hist.to_numpy()
+        if self._host_partials is None or self._host_partials[0].shape != mp.node.shape:
+            self._host_partials = (np.zeros(mp.node.shape, np.float64),   # read into
+                                   np.zeros(mp.err_hist.shape, np.int32))
+        node, hist = self._host_partials                    # left by forces(with_metrics)
+        KM.read_layer_partials(mp, node, hist, self.n_node_blocks, L)
+        node = node[: self.n_node_blocks]
         first = self.level_blocks
         pot = 0.0
         for m in range(1, L + 1):
