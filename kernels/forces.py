@@ -131,7 +131,7 @@ def parent_forces(gr: ti.template(), mp: ti.template(), k: ti.i32, zeta: float, 
         gr.F[a] = fab + fac
         gr.F[b] = fbc - fab
         gr.F[c] = -fac - fbc
-    elif chi - clo == 4:                 # groups of four (N0 = 3), all in registers
+    elif chi - clo == 4:                 # groups of four (N0 = 3), all in registers:
         a, b, c, d = clo, clo + 1, clo + 2, clo + 3
         xa, xb, xc, xd = gr.X[a], gr.X[b], gr.X[c], gr.X[d]
         fab, acc = upper_pair(gr, mp, xa, xb, a, b, r, zeta, dmin, blk, acc, with_metrics)
@@ -140,9 +140,9 @@ def parent_forces(gr: ti.template(), mp: ti.template(), k: ti.i32, zeta: float, 
         fbc, acc = upper_pair(gr, mp, xb, xc, b, c, r, zeta, dmin, blk, acc, with_metrics)
         fbd, acc = upper_pair(gr, mp, xb, xd, b, d, r, zeta, dmin, blk, acc, with_metrics)
         fcd, acc = upper_pair(gr, mp, xc, xd, c, d, r, zeta, dmin, blk, acc, with_metrics)
-        gr.F[a] = fab + fac + fad
-        gr.F[b] = fbc + fbd - fab
-        gr.F[c] = fcd - fac - fbc
+        gr.F[a] = fab + fac + fad        # the sums of the loop below, in its order
+        gr.F[b] = -fab + (fbc + fbd)
+        gr.F[c] = (-fac - fbc) + fcd
         gr.F[d] = -fad - fbd - fcd
     else:
         for q in range(clo, chi):
@@ -395,9 +395,9 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
                 finish_uav(sw, od, lo, (f01 + f02) + fup, acc.a, c, with_metrics)
                 finish_uav(sw, od, lo + 1, (f12 - f01) + fup, acc.b, c, with_metrics)
                 finish_uav(sw, od, lo + 2, (-f02 - f12) + fup, acc.d, c, with_metrics)
-    if ti.static(compact >= 2):    # pairs, groups of four and five (compiled only for
-        size = hi - lo                 # graphs that have many of them)
-        fits = 2 <= size and size <= compact
+    if ti.static(compact >= 2):    # groups of 2..compact (compiled only for graphs with
+        size = hi - lo                 # many of them: N0 = 1, 3, 4; triangles too where
+        fits = 2 <= size and size <= compact           # they have no path of their own)
         if ti.static(triangles):       # triangles have their own path
             fits = fits and size != 3
         if fits:

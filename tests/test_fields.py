@@ -172,16 +172,31 @@ def test_uploads_copy_every_array_bit_for_bit(precise_backend, dim):
             assert np.all(g.level.to_numpy()[sl] == m)
             assert np.all(g.r.to_numpy()[sl] == ft(sim.r_layer[m - 1]))
             assert np.array_equal(g.size.to_numpy()[sl], np.diff(topo.uav_ptr(m)).astype(ft))
+            parent = g.parent.to_numpy()[sl]
+            if m < sim.L:
+                assert np.array_equal(parent, off[m + 1] + topo.parent(m + 1))
+            else:
+                assert np.all(parent == -1)
         assert list(g.level_off.to_numpy()[: sim.L + 2]) == list(off)
         B, first = mp.BLOCK, ctl.level_blocks
         assert list(mp.level_blk.to_numpy()[: len(first)]) == list(first)
-        lo = mp.blk_lo.to_numpy()
-        assert np.array_equal(lo[first[1]: first[2]], np.arange(0, off[2], B))
+        lo, hi, lev = (f.to_numpy() for f in (mp.blk_lo, mp.blk_hi, mp.blk_level))
+        for m in range(1, sim.L + 1):
+            blocks = slice(first[m], first[m + 1])
+            starts = np.arange(off[m], off[m + 1], B)
+            assert np.array_equal(lo[blocks], starts)
+            assert np.array_equal(hi[blocks], np.minimum(starts + B, off[m + 1]))
+            assert np.all(lev[blocks] == m)
         assert np.array_equal(sim.fields.swarm.sub.to_numpy()[:n], ctl.group_of_slots())
         rows = sim.fields.obstacles.disc.to_numpy()
         cols = [0, 1, 2] if dim == 2 else [0, 1, 3]
         assert np.array_equal(rows[:2][:, cols], np.asarray(discs, ft))
-        if dim == 3:
-            assert list(sim.fields.obstacles.floor.to_numpy()) == [1.0, -2.5]
+        floor = list(sim.fields.obstacles.floor.to_numpy())
+        assert floor == ([1.0, -2.5] if dim == 3 else [0.0, 0.0])
+        from taichi_swarm.kernels.upload import swarm_state
+
+        with pytest.raises(ValueError, match="shape"):      # as from_numpy, never silent
+            swarm_state(sim.fields.swarm, np.zeros((n, dim), ft), np.zeros((n, dim), ft),
+                        np.zeros(n, ft))
     finally:
         sim.release()

@@ -6,7 +6,7 @@ import pytest
 
 from taichi_swarm import reference as ref
 
-from conftest import TOL, make_sim, scatter, slots
+from conftest import TOL, brute_neighbours, make_sim, scatter, slots
 
 
 def check_forces(sim, discs=None):
@@ -77,6 +77,87 @@ def test_compact_paths_match_reference(backend, N0, n, paths):
         ctl = sim.controller
         assert (ctl.compact_groups, ctl.triangle_groups) == paths
         check_forces(sim)
+    finally:
+        sim.release()
+
+
+def compact_reach_groups(sim) -> int:
+    """Level-1 groups whose reach (their bounding box grown by r0) spans at most
+    COMPACT_EXTENT + 1 cells per axis of the grid the last force pass used: the groups
+    a one-walk path takes (clipping to a dense grid only shrinks a reach)."""
+    from taichi_swarm.kernels.forces import COMPACT_EXTENT
+
+    x = sim.fields.swarm.x.to_numpy()[: sim.n_active].astype(np.float64)
+    inv, r0 = float(sim.fields.grid.fmeta[0]), sim.cfg.model.r0
+    cp = sim.topology.child_ptr[0]
+    lo = np.minimum.reduceat(x, cp[:-1], axis=0)
+    hi = np.maximum.reduceat(x, cp[:-1], axis=0)
+    span = np.floor((hi + r0) * inv) - np.floor((lo - r0) * inv)
+    return int(np.count_nonzero(np.all(span <= COMPACT_EXTENT, axis=1)))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("N0,choices", [
+    (1, [(0, False), (2, False), (2, True)]),
+    (3, [(0, False), (4, False), (4, True), (5, False)]),
+    (4, [(0, False), (5, False), (5, True)]),
+])
+def test_every_path_choice_gives_the_reference_forces_and_metrics(backend, N0, choices, dim):
+    # whatever one-walk paths the kernel is compiled with (formation_paths picks one pair),
+    # every group gets the reference forces, nearest-UAV distances and near misses: the
+    # paths with fewer member slots than a group (it walks each member's cells), with
+    # more (unused slots), and triangles through a 4- or 5-slot path
+    n = 403                             # not a multiple of a group's size: other sizes
+    x = scatter(n, 15.0, 60 + N0)       # dense: most groups lie within a few cells
+    if dim == 3:
+        x = np.column_stack([x, np.random.default_rng(N0).uniform(0.0, 1.0, n)])
+    sim = make_sim(x, N0)
+    try:
+        ctl = sim.controller
+        sizes = set(np.diff(sim.topology.child_ptr[0]).tolist())
+        assert len(sizes) >= 2, sizes                    # groups of two sizes at least
+        r0, tol = sim.cfg.model.r0, TOL[sim.cfg.precision]["distances"]
+        for compact, triangles in choices:
+            ctl.compact_groups, ctl.triangle_groups = compact, triangles
+            xs = check_forces(sim)
+            assert compact_reach_groups(sim) > n // (N0 + 1) // 2   # most take the path
+            _, _, d = brute_neighbours(xs, r0)
+            np.testing.assert_allclose(slots(sim, sim.fields.swarm.dmin),
+                                       np.minimum(d.min(1), r0), rtol=tol, atol=tol)
+            assert int(sim.fields.swarm.near.to_numpy()[: n].sum()) == int(
+                np.triu(d < sim.cfg.safety).sum())
+    finally:
+        sim.release()
+
+
+def test_the_four_slot_path_matches_reference_at_both_precisions(precise_backend):
+    n = 403
+    sim = make_sim(scatter(n, 15.0, 63), 3, precision=precise_backend.precision)
+    try:
+        assert (sim.controller.compact_groups, sim.controller.triangle_groups) == (4, False)
+        check_forces(sim)
+        assert compact_reach_groups(sim) > n // 8
+    finally:
+        sim.release()
+
+
+@pytest.mark.parametrize("N0,dim", [(1, 2), (2, 2), (3, 2), (3, 3), (4, 2)])
+def test_a_logged_step_moves_the_swarm_as_a_plain_step(backend, N0, dim):
+    # the force kernels' metric variants are compiled apart from the plain ones (and
+    # gather the layer metrics): their forces must be the same bits, or a run would
+    # depend on output.log_every
+    n = 3000
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 7)
+    if dim == 3:
+        x = np.column_stack([x, np.random.default_rng(1).uniform(0.0, 10.0, n)])
+    sim = make_sim(x, N0, v=np.random.default_rng(2).normal(0.0, 1.0, (n, dim)))
+    try:
+        assert sim.L >= 3
+        sim.compute_forces(with_metrics=True)
+        logged = (sim.fields.swarm.f.to_numpy(), sim.fields.graph.F.to_numpy())
+        sim.compute_forces(with_metrics=False)
+        np.testing.assert_array_equal(sim.fields.swarm.f.to_numpy(), logged[0])
+        np.testing.assert_array_equal(sim.fields.graph.F.to_numpy(), logged[1])
     finally:
         sim.release()
 
