@@ -78,8 +78,14 @@ def centroids_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
 @ti.kernel
 def upper_layer_forces(gr: ti.template(), mp: ti.template(), lo: ti.i32, hi: ti.i32,
                        zeta: float, dmin: float, first: ti.i32, n_blocks: ti.i32,
-                       with_metrics: ti.template()):
+                       with_metrics: ti.template(), triangles: ti.template(),
+                       fours: ti.template()):
     """Layer-m force (m >= 2) on every child of the groups ``lo:hi``, into ``gr.F``.
+
+    Groups of three (``triangles``) and four (``fours``) have paths in registers, each
+    compiled only where the controller finds such groups common
+    (``controllers/multilayer.formation_paths``); others, and these where their path is
+    not compiled, take the general loop (the same sums in the same order).
 
     ``with_metrics`` (on the CPU, :func:`fused_layer_metrics`): the layer metrics of
     these levels too, from the same :func:`layer_pair` values, one thread per node
@@ -94,13 +100,15 @@ def upper_layer_forces(gr: ti.template(), mp: ti.template(), lo: ti.i32, hi: ti.
                     mp.node_hist[blk, q] = 0
                 acc = ti.Vector([0.0, 0.0, 0.0], ti.f64)  # max |D - r|, sum |D - r|, energy
                 for k in range(mp.blk_lo[blk], mp.blk_hi[blk]):
-                    acc = parent_forces(gr, mp, k, zeta, dmin, blk, acc, True)
+                    acc = parent_forces(gr, mp, k, zeta, dmin, blk, acc, True, triangles,
+                                        fours)
                 mp.node[blk, EMAX] = acc[0]
                 mp.node[blk, ESUM] = acc[1]
                 mp.node[blk, ENERGY] = acc[2]
     else:
         for k in range(lo, hi):
-            parent_forces(gr, mp, k, zeta, dmin, 0, ti.Vector([0.0, 0.0, 0.0], ti.f64), False)
+            parent_forces(gr, mp, k, zeta, dmin, 0, ti.Vector([0.0, 0.0, 0.0], ti.f64), False,
+                          triangles, fours)
 
 
 @ti.func
@@ -117,34 +125,40 @@ def upper_pair(gr: ti.template(), mp: ti.template(), xa, xb, a: ti.i32, b: ti.i3
 
 @ti.func
 def parent_forces(gr: ti.template(), mp: ti.template(), k: ti.i32, zeta: float, dmin: float,
-                  blk: ti.i32, acc, with_metrics: ti.template()):
+                  blk: ti.i32, acc, with_metrics: ti.template(), triangles: ti.template(),
+                  fours: ti.template()):
     """:func:`upper_layer_forces` of node k's children; returns acc (see
     :func:`upper_pair`)."""
     clo, chi = gr.clo[k], gr.chi[k]
     r = gr.r[k]
-    if chi - clo == 3:                   # the common case, all in registers
-        a, b, c = clo, clo + 1, clo + 2
-        xa, xb, xc = gr.X[a], gr.X[b], gr.X[c]
-        fab, acc = upper_pair(gr, mp, xa, xb, a, b, r, zeta, dmin, blk, acc, with_metrics)
-        fac, acc = upper_pair(gr, mp, xa, xc, a, c, r, zeta, dmin, blk, acc, with_metrics)
-        fbc, acc = upper_pair(gr, mp, xb, xc, b, c, r, zeta, dmin, blk, acc, with_metrics)
-        gr.F[a] = fab + fac
-        gr.F[b] = fbc - fab
-        gr.F[c] = -fac - fbc
-    elif chi - clo == 4:                 # groups of four (N0 = 3), all in registers:
-        a, b, c, d = clo, clo + 1, clo + 2, clo + 3
-        xa, xb, xc, xd = gr.X[a], gr.X[b], gr.X[c], gr.X[d]
-        fab, acc = upper_pair(gr, mp, xa, xb, a, b, r, zeta, dmin, blk, acc, with_metrics)
-        fac, acc = upper_pair(gr, mp, xa, xc, a, c, r, zeta, dmin, blk, acc, with_metrics)
-        fad, acc = upper_pair(gr, mp, xa, xd, a, d, r, zeta, dmin, blk, acc, with_metrics)
-        fbc, acc = upper_pair(gr, mp, xb, xc, b, c, r, zeta, dmin, blk, acc, with_metrics)
-        fbd, acc = upper_pair(gr, mp, xb, xd, b, d, r, zeta, dmin, blk, acc, with_metrics)
-        fcd, acc = upper_pair(gr, mp, xc, xd, c, d, r, zeta, dmin, blk, acc, with_metrics)
-        gr.F[a] = fab + fac + fad        # the sums of the loop below, in its order
-        gr.F[b] = -fab + (fbc + fbd)
-        gr.F[c] = (-fac - fbc) + fcd
-        gr.F[d] = -fad - fbd - fcd
-    else:
+    done = 0
+    if ti.static(triangles):             # (compiled where groups of three are common)
+        if chi - clo == 3:               # all in registers
+            done = 1
+            a, b, c = clo, clo + 1, clo + 2
+            xa, xb, xc = gr.X[a], gr.X[b], gr.X[c]
+            fab, acc = upper_pair(gr, mp, xa, xb, a, b, r, zeta, dmin, blk, acc, with_metrics)
+            fac, acc = upper_pair(gr, mp, xa, xc, a, c, r, zeta, dmin, blk, acc, with_metrics)
+            fbc, acc = upper_pair(gr, mp, xb, xc, b, c, r, zeta, dmin, blk, acc, with_metrics)
+            gr.F[a] = fab + fac
+            gr.F[b] = fbc - fab
+            gr.F[c] = -fac - fbc
+    if ti.static(fours):                 # (compiled where groups of four are common)
+        if chi - clo == 4:               # all in registers, the sums of the loop
+            done = 1                     # below in its order
+            a, b, c, d = clo, clo + 1, clo + 2, clo + 3
+            xa, xb, xc, xd = gr.X[a], gr.X[b], gr.X[c], gr.X[d]
+            fab, acc = upper_pair(gr, mp, xa, xb, a, b, r, zeta, dmin, blk, acc, with_metrics)
+            fac, acc = upper_pair(gr, mp, xa, xc, a, c, r, zeta, dmin, blk, acc, with_metrics)
+            fad, acc = upper_pair(gr, mp, xa, xd, a, d, r, zeta, dmin, blk, acc, with_metrics)
+            fbc, acc = upper_pair(gr, mp, xb, xc, b, c, r, zeta, dmin, blk, acc, with_metrics)
+            fbd, acc = upper_pair(gr, mp, xb, xd, b, d, r, zeta, dmin, blk, acc, with_metrics)
+            fcd, acc = upper_pair(gr, mp, xc, xd, c, d, r, zeta, dmin, blk, acc, with_metrics)
+            gr.F[a] = fab + fac + fad
+            gr.F[b] = -fab + (fbc + fbd)
+            gr.F[c] = (-fac - fbc) + fcd
+            gr.F[d] = -fad - fbd - fcd
+    if done == 0:
         for q in range(clo, chi):
             gr.F[q] = ti.Vector.zero(float, gr.dim)
         for a in range(clo, chi):

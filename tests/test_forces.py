@@ -65,6 +65,46 @@ def test_formation_paths_follow_the_common_group_sizes(sizes, paths):
     assert formation_paths(np.asarray(sizes, np.int64)) == paths
 
 
+@pytest.mark.parametrize("sizes,paths", [
+    ([3] * 300 + [2], (True, False)),           # N0 = 2
+    ([4] * 300 + [3] * 5, (True, True)),        # N0 = 3 with a few triangles (> 1%)
+    ([4] * 300 + [3] * 2, (False, True)),
+    ([6] * 300 + [5] * 2, (False, False)),      # N0 = 5
+    ([], (False, False)),                       # fewer than two levels
+])
+def test_upper_paths_follow_the_common_group_sizes(sizes, paths):
+    from taichi_swarm.controllers.multilayer import upper_paths
+
+    assert upper_paths(np.asarray(sizes, np.int64)) == paths
+
+
+@pytest.mark.parametrize("N0", [2, 3])
+def test_every_upper_path_choice_gives_the_reference_forces(backend, N0):
+    # groups of three and four above level 1 in registers or through the general loop
+    n = 1001
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 90 + N0)
+    sim = make_sim(x, N0)
+    try:
+        ctl = sim.controller
+        assert sim.L >= 3
+        upper = np.concatenate([np.diff(sim.topology.child_ptr[m - 1])
+                                for m in range(2, sim.L + 1)])
+        assert np.count_nonzero(upper == N0 + 1) > upper.size // 2
+        forces = []
+        for tri, fours in ((False, False), (True, False), (False, True), (True, True)):
+            ctl.upper_triangles, ctl.upper_fours = tri, fours
+            if tri == fours:                  # the reference, brute force, twice
+                check_forces(sim)
+            else:
+                sim.compute_forces(with_metrics=True)
+            forces.append(sim.fields.graph.F.to_numpy()[: ctl.level_off[-1]])
+        tol = TOL[sim.cfg.precision]["forces"]
+        for F in forces[1:]:
+            np.testing.assert_allclose(F, forces[0], rtol=tol, atol=tol * np.abs(forces[0]).max())
+    finally:
+        sim.release()
+
+
 @pytest.mark.parametrize("N0,n,paths", [(1, 263, (2, False)), (3, 1205, (4, False)),
                                         (4, 1207, (5, False))])
 def test_compact_paths_match_reference(backend, N0, n, paths):

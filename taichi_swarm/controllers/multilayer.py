@@ -49,6 +49,17 @@ def formation_paths(sizes: np.ndarray) -> tuple[int, bool]:
     return slots, count[3] > share
 
 
+def upper_paths(sizes: np.ndarray) -> tuple[bool, bool]:
+    """The upper-layer force kernel's compile-time paths in registers
+    (kernels/forces.py, ``upper_layer_forces``' ``triangles`` and ``fours``) from the
+    int sizes of the groups of levels 2 and up: whether groups of three, and of four,
+    are common (more than COMMON_SHARE of them). The other groups take the kernel's
+    general loop."""
+    share = COMMON_SHARE * sizes.size
+    return (bool(np.count_nonzero(sizes == 3) > share),
+            bool(np.count_nonzero(sizes == 4) > share))
+
+
 @dataclass(frozen=True)
 class CollisionParams:
     """The collision block of the force kernels (:func:`kernels.collision.params`)."""
@@ -117,6 +128,9 @@ class MultiLayerController:
         self._pair_lists: list[np.ndarray] | None = None
         sizes1 = np.diff(topology.child_ptr[0]) if L else np.zeros(0, np.int64)
         self.compact_groups, self.triangle_groups = formation_paths(sizes1)
+        upper = [np.diff(topology.child_ptr[m - 1]) for m in range(2, L + 1)]
+        self.upper_triangles, self.upper_fours = upper_paths(
+            np.concatenate(upper) if upper else np.zeros(0, np.int64))
         from taichi_swarm.kernels.forces import fused_layer_metrics
 
         self.fused_metrics = fused_layer_metrics()   # decided once: compiled into the kernel
@@ -189,7 +203,8 @@ class MultiLayerController:
                     conditions.delay_centroids(gr, off[1], off[L])
                 K.upper_layer_forces(gr, f.metrics, off[2], off[L + 1], m.zeta, m.d_clamp,
                                      first=self.level_blocks[2], n_blocks=self.n_node_blocks,
-                                     with_metrics=with_metrics and self.fused_metrics)
+                                     with_metrics=with_metrics and self.fused_metrics,
+                                     triangles=self.upper_triangles, fours=self.upper_fours)
                 S.sweep_down(gr, S.PUSH, 1, L, self.n_parallel(1, L), L - 1, 0)
         c = CollisionParams.of(self.cfg, n_active, self.n_discs).kwargs()
         K.formation_forces(sw, gr, gd, od, f.metrics, n_sub=self.n_sub, n_layers=L,
