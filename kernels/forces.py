@@ -11,7 +11,7 @@ order, so results are bitwise repeatable for any thread count.
 import taichi as ti
 
 from .collision import (avoid_acc, avoid_pair, avoid_term, finish_uav, pair_dir, params,
-                        sibling_metrics)
+                        sibling_metrics, sibling_terms)
 from .grid import FLAT_ROWS, gather, gather_within, grid_view, reach, reach_box, within_cells
 from .histogram import hist_bin
 from .levels import parallel_forms
@@ -310,13 +310,112 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
     return done, lacc
 
 
+CHUNK = 3             # members per walk of the chunked path of larger groups
+
+
+@ti.func
+def chunk_pair(ctx, acc, j, xj, with_metrics: ti.template()):
+    """:func:`kernels.grid.gather` work for the members ``ctx.mb .. ctx.mb + 2`` (CHUNK
+    of them; slots past the group sit at FAR) of the group ``ctx.lo:ctx.hi`` at once
+    (the group's members skipped: their pairs are counted separately)."""
+    mb = ctx.mb
+    d0 = xj - ctx.x0
+    d1 = xj - ctx.x1
+    d2 = xj - ctx.x2
+    s0 = d0.norm_sqr()
+    s1 = d1.norm_sqr()
+    s2 = d2.norm_sqr()
+    nearest = ti.min(s0, ti.min(s1, s2))
+    if nearest_outside(j, ctx.lo, ctx.hi - ctx.lo, nearest, ctx.c.r0sq) < ctx.c.r0sq:
+        acc.a = avoid_term(ctx.c, acc.a, mb, j, d0, s0, ctx.lo, ctx.hi, with_metrics)
+        acc.b = avoid_term(ctx.c, acc.b, mb + 1, j, d1, s1, ctx.lo, ctx.hi, with_metrics)
+        acc.d = avoid_term(ctx.c, acc.d, mb + 2, j, d2, s2, ctx.lo, ctx.hi, with_metrics)
+    return acc
+
+
+@ti.func
+def chunk_reach(sw: ti.template(), gm, inv, mb: ti.i32, hi: ti.i32, r0: float):
+    """The members mb.. mb + CHUNK - 1 of a group ending at hi (FAR past it) and the cell
+    range their box grown by r0 touches: (x0, x1, x2, c0, c1)."""
+    x0 = sw.x[mb]
+    x1 = member(sw, mb, hi, 1)
+    x2 = member(sw, mb, hi, 2)
+    bl = x0
+    bh = x0
+    if mb + 1 < hi:
+        bl = ti.min(bl, x1)
+        bh = ti.max(bh, x1)
+    if mb + 2 < hi:
+        bl = ti.min(bl, x2)
+        bh = ti.max(bh, x2)
+    c0, c1 = reach_box(gm, inv, bl, bh, r0)
+    return x0, x1, x2, c0, c1
+
+
+@ti.func
+def chunked_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, inv,
+                  lo: ti.i32, hi: ti.i32, r: float, zeta: float, fup, c,
+                  with_metrics: ti.template(), mp: ti.template(), blk: ti.i32, lacc,
+                  fused: ti.template()):
+    """The forces of a group of more than CHUNK UAVs whose members, CHUNK at a time,
+    lie within a few cells: one cell walk per CHUNK members (a group of six walks
+    twice, not six times); the layer-1 forces as the per-member path sums them.
+    Returns (0, lacc) (and does nothing) when a chunk is not compact, else (1, lacc)."""
+    ok = 1
+    n_chunks = (hi - lo + CHUNK - 1) // CHUNK
+    for t in range(n_chunks):
+        _, _, _, c0, c1 = chunk_reach(sw, gm, inv, lo + t * CHUNK, hi, c.r0)
+        if within_cells(c0, c1, COMPACT_EXTENT) == 0:
+            ok = 0
+    if ok == 1:
+        lacc = layer1_forces(sw, lo, hi, r, zeta, c.dmin, mp, blk, lacc, fused)
+        for t in range(n_chunks):
+            mb = lo + t * CHUNK
+            x0, x1, x2, c0, c1 = chunk_reach(sw, gm, inv, mb, hi, c.r0)
+            acc = gather_within(gd, sw.x, gm, inv, c0, c1, chunk_pair,
+                         ti.Struct(c=c, lo=lo, hi=hi, mb=mb, x0=x0, x1=x1, x2=x2),
+                         ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
+                                   d=avoid_acc(c, sw.dim)), with_metrics)
+            accs = [acc.a, acc.b, acc.d]
+            xs = [x0, x1, x2]
+            for q in ti.static(range(CHUNK)):
+                i = mb + q
+                if i < hi:
+                    if ti.static(with_metrics):  # its siblings count for min_dist, near misses
+                        for b in range(lo, hi):  # (every pair once for the near misses)
+                            if b != i:
+                                accs[q].dmn, accs[q].near = sibling_terms(
+                                    xs[q], sw.x[b], c, accs[q].dmn, accs[q].near, b > i)
+                    finish_uav(sw, od, i, sw.f[i] + fup, accs[q], c, with_metrics)
+    return ok, lacc
+
+
+@ti.func
+def layer1_forces(sw: ti.template(), lo: ti.i32, hi: ti.i32, r: float, zeta: float,
+                  dmin: float, mp: ti.template(), blk: ti.i32, lacc, fused: ti.template()):
+    """Layer-1 forces among the UAVs lo:hi, each pair once, into sw.f; returns lacc with
+    their pairs (:func:`pair_sink`)."""
+    for i in range(lo, hi):
+        sw.f[i] = ti.Vector.zero(float, sw.dim)
+    for a in range(lo, hi):
+        xa = sw.x[a]
+        fa = ti.Vector.zero(float, sw.dim)
+        for b in range(a + 1, hi):
+            f, err, pot = layer_pair(xa, sw.x[b], a, b, r, zeta, dmin)
+            lacc = pair_sink(mp, blk, err, pot, lacc, fused)
+            fa += f
+            sw.f[b] -= f
+        sw.f[a] += fa
+    return lacc
+
+
 @ti.kernel
 def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                      od: ti.template(), mp: ti.template(), n_sub: ti.i32, n_layers: ti.i32,
                      zeta: float, n_active: ti.i32, n_discs: ti.i32, eta: float,
                      eta_lin: float, r0: float, dmin: float, safety: float, fx: float, wx: float,
                      with_metrics: ti.template(), compact: ti.template(),
-                     triangles: ti.template(), fused: ti.template()):
+                     triangles: ti.template(), chunks: ti.template(), fused: ti.template()):
     """Formation force per UAV (no damping) into ``sw.f``; call with keyword arguments.
 
     Per subgroup (:func:`subgroup_forces`): the layer-1 forces among its UAVs, the layer
@@ -352,8 +451,8 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                 for k in range(mp.blk_lo[blk], mp.blk_hi[blk]):
                     lacc = subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active,
                                            n_discs, eta, eta_lin, r0, dmin, safety, fx, wx,
-                                           with_metrics, compact, triangles, mp, blk, lacc,
-                                           True)
+                                           with_metrics, compact, triangles, chunks, mp, blk,
+                                           lacc, True)
                 mp.node[blk, EMAX] = lacc[0]
                 mp.node[blk, ESUM] = lacc[1]
                 mp.node[blk, ENERGY] = lacc[2]
@@ -361,7 +460,7 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
         for k in range(n_sub):
             subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active, n_discs, eta,
                             eta_lin, r0, dmin, safety, fx, wx, with_metrics, compact,
-                            triangles, mp, 0, ti.Vector([0.0, 0.0, 0.0], ti.f64), False)
+                            triangles, chunks, mp, 0, ti.Vector([0.0, 0.0, 0.0], ti.f64), False)
 
 
 @ti.func
@@ -369,8 +468,8 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
                     k: ti.i32, n_layers: ti.i32, zeta: float, n_active: ti.i32,
                     n_discs: ti.i32, eta: float, eta_lin: float, r0: float, dmin: float,
                     safety: float, fx: float, wx: float, with_metrics: ti.template(),
-                    compact: ti.template(), triangles: ti.template(), mp: ti.template(),
-                    blk: ti.i32, lacc, fused: ti.template()):
+                    compact: ti.template(), triangles: ti.template(), chunks: ti.template(),
+                    mp: ti.template(), blk: ti.i32, lacc, fused: ti.template()):
     """:func:`formation_forces` of subgroup k; returns lacc with its level-1 pairs
     (:func:`pair_sink`)."""
     gm, inv = grid_view(gd)      # per subgroup: locals the inner loops keep in registers
@@ -417,18 +516,12 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
         if fits:
             done, lacc = compact_group(sw, od, gd, gm, inv, lo, hi, r, zeta, fup, c,
                                        with_metrics, mp, blk, lacc, fused, compact)
+    if ti.static(chunks):          # larger groups, CHUNK members a walk (compiled for
+        if done == 0 and hi - lo > CHUNK:             # graphs with many of them: N0 >= 5)
+            done, lacc = chunked_group(sw, od, gd, gm, inv, lo, hi, r, zeta, fup, c,
+                                       with_metrics, mp, blk, lacc, fused)
     if done == 0:
-        for i in range(lo, hi):          # layer-1 forces, each pair once, into sw.f
-            sw.f[i] = ti.Vector.zero(float, sw.dim)
-        for a in range(lo, hi):
-            xa = sw.x[a]
-            fa = ti.Vector.zero(float, sw.dim)
-            for b in range(a + 1, hi):
-                f, err, pot = layer_pair(xa, sw.x[b], a, b, r, zeta, dmin)
-                lacc = pair_sink(mp, blk, err, pot, lacc, fused)
-                fa += f
-                sw.f[b] -= f
-            sw.f[a] += fa
+        lacc = layer1_forces(sw, lo, hi, r, zeta, dmin, mp, blk, lacc, fused)
         for i in range(lo, hi):
             xi = sw.x[i]
             c0, c1 = reach(gm, inv, xi, r0)

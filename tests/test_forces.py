@@ -49,15 +49,17 @@ def test_total_force_matches_reference_at_both_precisions(precise_backend, n, N0
 
 
 @pytest.mark.parametrize("sizes,paths", [
-    ([3] * 9, (0, True)),                       # the paper case: triangles only
-    ([2] * 130 + [3], (2, False)),              # N0 = 1 (its odd UAV in a triangle)
-    ([4] * 299 + [3] * 3, (4, False)),          # N0 = 3: its triangles take the 4-slot path
-    ([5] * 239 + [4] * 3, (5, False)),          # N0 = 4
-    ([6] * 300 + [5] * 2, (0, False)),          # N0 = 5: no group size has a path
-    ([4] * 50, (0, False)),                     # too few groups to repay a compile
-    ([3] * 66 + [2], (0, True)),                # a few pairs among triangles
-    ([2] * 100 + [5] * 100 + [3] * 3, (5, True)),
-    ([], (0, False)),
+    ([3] * 9, (0, True, False)),                # the paper case: triangles only
+    ([2] * 130 + [3], (2, False, False)),       # N0 = 1 (its odd UAV in a triangle)
+    ([4] * 299 + [3] * 3, (4, False, False)),   # N0 = 3: its triangles take the 4-slot path
+    ([5] * 239 + [4] * 3, (5, False, False)),   # N0 = 4
+    ([6] * 300 + [5] * 2, (0, False, True)),    # N0 = 5: groups of six walk in chunks
+    ([8] * 100 + [7] * 3, (0, False, True)),    # N0 = 7
+    ([6] * 50, (0, False, False)),              # too few groups to repay a compile
+    ([4] * 50, (0, False, False)),
+    ([3] * 66 + [2], (0, True, False)),         # a few pairs among triangles
+    ([2] * 100 + [5] * 100 + [3] * 3, (5, True, False)),
+    ([], (0, False, False)),
 ])
 def test_formation_paths_follow_the_common_group_sizes(sizes, paths):
     from taichi_swarm.controllers.multilayer import formation_paths
@@ -105,17 +107,20 @@ def test_every_upper_path_choice_gives_the_reference_forces(backend, N0):
         sim.release()
 
 
-@pytest.mark.parametrize("N0,n,paths", [(1, 263, (2, False)), (3, 1205, (4, False)),
-                                        (4, 1207, (5, False))])
+@pytest.mark.parametrize("N0,n,paths", [(1, 263, (2, False, False)),
+                                        (3, 1205, (4, False, False)),
+                                        (4, 1207, (5, False, False)),
+                                        (5, 1207, (0, False, True))])
 def test_compact_paths_match_reference(backend, N0, n, paths):
     # graphs large enough for the one-walk paths of groups other than triangles, with
     # groups of other sizes: a triangle walking each member's cells (N0 = 1) or taking
-    # the 4-slot path (N0 = 3), groups of four in the 5-slot path (N0 = 4)
+    # the 4-slot path (N0 = 3), groups of four in the 5-slot path (N0 = 4), groups of
+    # six in chunks of three and smaller ones walking each member's cells (N0 = 5)
     x = scatter(n, 25.0 * np.sqrt(n / 27), seed=100 + n)
     sim = make_sim(x, N0)
     try:
         ctl = sim.controller
-        assert (ctl.compact_groups, ctl.triangle_groups) == paths
+        assert (ctl.compact_groups, ctl.triangle_groups, ctl.chunked_groups) == paths
         check_forces(sim)
     finally:
         sim.release()
@@ -138,15 +143,18 @@ def compact_reach_groups(sim) -> int:
 
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("N0,choices", [
-    (1, [(0, False), (2, False), (2, True)]),
-    (3, [(0, False), (4, False), (4, True), (5, False)]),
-    (4, [(0, False), (5, False), (5, True)]),
+    (1, [(0, False, False), (2, False, False), (2, True, False), (0, False, True)]),
+    (3, [(0, False, False), (4, False, False), (4, True, False), (5, False, False),
+         (0, False, True), (2, True, True)]),
+    (4, [(0, False, False), (5, False, False), (5, True, False), (0, True, True)]),
+    (5, [(0, False, False), (0, False, True), (5, True, True)]),
 ])
 def test_every_path_choice_gives_the_reference_forces_and_metrics(backend, N0, choices, dim):
-    # whatever one-walk paths the kernel is compiled with (formation_paths picks one pair),
+    # whatever one-walk paths the kernel is compiled with (formation_paths picks them),
     # every group gets the reference forces, nearest-UAV distances and near misses: the
-    # paths with fewer member slots than a group (it walks each member's cells), with
-    # more (unused slots), and triangles through a 4- or 5-slot path
+    # paths with fewer member slots than a group (it walks each member's cells, or its
+    # chunks of three), with more (unused slots), and triangles through a 4- or 5-slot
+    # path
     n = 403                             # not a multiple of a group's size: other sizes
     x = scatter(n, 15.0, 60 + N0)       # dense: most groups lie within a few cells
     if dim == 3:
@@ -157,8 +165,9 @@ def test_every_path_choice_gives_the_reference_forces_and_metrics(backend, N0, c
         sizes = set(np.diff(sim.topology.child_ptr[0]).tolist())
         assert len(sizes) >= 2, sizes                    # groups of two sizes at least
         r0, tol = sim.cfg.model.r0, TOL[sim.cfg.precision]["distances"]
-        for compact, triangles in choices:
-            ctl.compact_groups, ctl.triangle_groups = compact, triangles
+        for compact, triangles, chunks in choices:
+            ctl.compact_groups, ctl.triangle_groups, ctl.chunked_groups = (compact, triangles,
+                                                                            chunks)
             xs = check_forces(sim)
             assert compact_reach_groups(sim) > n // (N0 + 1) // 2   # most take the path
             _, _, d = brute_neighbours(xs, r0)
@@ -174,14 +183,15 @@ def test_the_four_slot_path_matches_reference_at_both_precisions(precise_backend
     n = 403
     sim = make_sim(scatter(n, 15.0, 63), 3, precision=precise_backend.precision)
     try:
-        assert (sim.controller.compact_groups, sim.controller.triangle_groups) == (4, False)
+        ctl = sim.controller
+        assert (ctl.compact_groups, ctl.triangle_groups, ctl.chunked_groups) == (4, False, False)
         check_forces(sim)
         assert compact_reach_groups(sim) > n // 8
     finally:
         sim.release()
 
 
-@pytest.mark.parametrize("N0,dim", [(1, 2), (2, 2), (3, 2), (3, 3), (4, 2)])
+@pytest.mark.parametrize("N0,dim", [(1, 2), (2, 2), (3, 2), (3, 3), (4, 2), (5, 2), (5, 3)])
 def test_a_logged_step_moves_the_swarm_as_a_plain_step(backend, N0, dim):
     # the force kernels' metric variants are compiled apart from the plain ones (and
     # gather the layer metrics): their forces must be the same bits, or a run would
@@ -249,7 +259,8 @@ def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
         K.formation_forces(sim.fields.swarm, sim.fields.graph, gd, sim.fields.obstacles,
                            sim.fields.metrics, n_sub=ctl.n_sub, n_layers=sim.L, zeta=m.zeta,
                            with_metrics=True, compact=ctl.compact_groups,
-                           triangles=ctl.triangle_groups, fused=ctl.fused_metrics, **c)
+                           triangles=ctl.triangle_groups, chunks=ctl.chunked_groups,
+                           fused=ctl.fused_metrics, **c)
         np.testing.assert_array_equal(sim.fields.swarm.f.to_numpy(), f_a)
         np.testing.assert_array_equal(sim.fields.swarm.w_obs.to_numpy(), w_a)
     finally:

@@ -27,26 +27,29 @@ COMMON_MIN = 64        # layer-1 groups have it and, for the paths other than tr
                        # least this many (a smaller graph would not repay their compile)
 
 
-def formation_paths(sizes: np.ndarray) -> tuple[int, bool]:
+def formation_paths(sizes: np.ndarray) -> tuple[int, bool, bool]:
     """The formation kernel's compile-time choice of one-walk paths (kernels/forces.py,
-    ``formation_forces``' ``compact`` and ``triangles``) from the (n_subgroups,) int sizes
-    of the layer-1 groups.
+    ``formation_forces``' ``compact``, ``triangles`` and ``chunks``) from the
+    (n_subgroups,) int sizes of the layer-1 groups.
 
-    Returns (slots, triangles): ``slots`` is the largest size of 2..COMPACT_MAX other than
-    3 that is common (N0 = 1, 3, 4 give 2, 4, 5), 0 where none is (N0 = 2, 5, small
-    graphs); ``triangles`` whether groups of three are common (N0 = 2). Each path makes
-    the kernel larger to compile, and each member slot costs registers in the work of
-    every candidate, so a graph compiles only the paths its common groups take; the
-    other groups walk each member's cells (the same sums in the same order)."""
+    Returns (slots, triangles, chunks): ``slots`` is the largest size of 2..COMPACT_MAX
+    other than 3 that is common (N0 = 1, 3, 4 give 2, 4, 5), 0 where none is (N0 = 2,
+    5, small graphs); ``triangles`` whether groups of three are common (N0 = 2);
+    ``chunks`` whether groups of more than COMPACT_MAX are (N0 >= 5: they walk CHUNK
+    members at a time). Each path makes the kernel larger to compile, and each member
+    slot costs registers in the work of every candidate, so a graph compiles only the
+    paths its common groups take; the other groups walk each member's cells (the same
+    sums in the same order)."""
     from taichi_swarm.kernels.forces import COMPACT_MAX
 
     if sizes.size == 0:
-        return 0, False
+        return 0, False, False
     count = {s: int(np.count_nonzero(sizes == s)) for s in range(2, COMPACT_MAX + 1)}
     share = COMMON_SHARE * sizes.size
     slots = max((s for s, c in count.items() if s != 3 and c > share and c >= COMMON_MIN),
                 default=0)
-    return slots, count[3] > share
+    large = int(np.count_nonzero(sizes > COMPACT_MAX))
+    return slots, count[3] > share, large > share and large >= COMMON_MIN
 
 
 def upper_paths(sizes: np.ndarray) -> tuple[bool, bool]:
@@ -127,7 +130,8 @@ class MultiLayerController:
         self._upload_graph()
         self._pair_lists: list[np.ndarray] | None = None
         sizes1 = np.diff(topology.child_ptr[0]) if L else np.zeros(0, np.int64)
-        self.compact_groups, self.triangle_groups = formation_paths(sizes1)
+        self.compact_groups, self.triangle_groups, self.chunked_groups = formation_paths(
+            sizes1)
         upper = [np.diff(topology.child_ptr[m - 1]) for m in range(2, L + 1)]
         self.upper_triangles, self.upper_fours = upper_paths(
             np.concatenate(upper) if upper else np.zeros(0, np.int64))
@@ -210,7 +214,7 @@ class MultiLayerController:
         K.formation_forces(sw, gr, gd, od, f.metrics, n_sub=self.n_sub, n_layers=L,
                            zeta=m.zeta, with_metrics=with_metrics,
                            compact=self.compact_groups, triangles=self.triangle_groups,
-                           fused=self.fused_metrics, **c)
+                           chunks=self.chunked_groups, fused=self.fused_metrics, **c)
         first = n_active if self.n_sub > 0 else 0
         if first < n:
             K.loose_uav_forces(sw, gd, od, first=first, n=n, with_metrics=with_metrics, **c)
