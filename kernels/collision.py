@@ -207,7 +207,6 @@ def finish_uav(sw: ti.template(), od: ti.template(), i: ti.i32, f_layer, acc, c,
     fd, wd = disc_repulsion(sw.x[i], od, c)
     sw.f[i] = ti.cast(acc.fo, float) * (1.0 / c.fx) + fd + f_layer
     if ti.static(with_metrics):
-        sw.ke[i] = 0.5 * sw.v[i].norm_sqr()
         sw.w_obs[i] = ti.cast(acc.w, float) * (1.0 / c.wx) + wd
         sw.dmin[i] = acc.dmn
         sw.near[i] = acc.near

@@ -34,7 +34,9 @@ class SwarmFields:
     vertical axis [rad];
     f: total formation force of the last evaluation; sub: level-1 node of the
     UAV (-1 for a frozen UAV, which stays in place as an obstacle);
-    ke, w_obs, dmin, near: per-UAV metric terms of the last metrics pass.
+    w_obs, dmin, near: per-UAV metric terms of the last metrics pass (obstacle energy
+    [m^2/s^2 per unit mass], nearest UAV within r0 [m], near misses; the kinetic energy
+    is read off v).
     """
 
     def __init__(self, cap: int, dim: int = 2):
@@ -46,7 +48,6 @@ class SwarmFields:
         self.psi = ti.field(float, cap)
         self.f = ti.field(vec, cap)
         self.sub = ti.field(ti.i32, cap)
-        self.ke = ti.field(float, cap)
         self.w_obs = ti.field(float, cap)
         self.dmin = ti.field(float, cap)
         self.near = ti.field(ti.i32, cap)
@@ -119,13 +120,13 @@ class MetricFields:
     and the yaw histogram has a row per ``HIST_GROUP`` UAV blocks, so no two
     threads ever count into the same bin. ``HIST_GROUP`` is 1 on a GPU (a thread
     per block); on the CPU it keeps the rows near ``CPU_HIST_ROWS``: fewer rows to
-    zero and sum (at 2^20 UAVs 1025 rather than 4097, 3.3 MB less). A plain loop hands
+    zero and sum (at 2^20 UAVs 129 rather than 4097, 4.3 MB less). A plain loop hands
     its threads pieces of 512 iterations (257 rows had run on one thread), so the heavy
     passes over blocks and rows (the formation kernel's level-1 metric pass, the layer
     metrics, the deviation pass) spread them over the pieces (kernels/pieces.py).
     """
 
-    CPU_HIST_ROWS = 1024
+    CPU_HIST_ROWS = 128
 
     def __init__(self, cap: int, block: int):
         from .metrics import N_UAV_COLS

@@ -155,7 +155,7 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
                     with_metrics: ti.template()):
     """u_alpha + u_beta + u_gamma of every slot 0..n-1 into ``sw.f`` (call with keyword
     arguments; see :func:`params`). A frozen UAV (slot >= n_active) is an obstacle to the
-    others: it repels within d and does not attract or enter the velocity consensus. With metrics: ke, w_obs = 0 (the lattice potential
+    others: it repels within d and does not attract or enter the velocity consensus. With metrics: w_obs = 0 (the lattice potential
     has no closed form), the minimum distance to any UAV within r0 (r0 if none) and
     the near misses (pairs once)."""
     for i in range(n):
@@ -176,7 +176,6 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
             f += -c1g * e / ti.sqrt(1.0 + e.norm_sqr()) - c2g * (vi - p.pr)
         sw.f[i] = f
         if ti.static(with_metrics):
-            sw.ke[i] = 0.5 * vi.norm_sqr()
             sw.w_obs[i] = 0.0
             sw.dmin[i] = acc.dmn
             sw.near[i] = acc.near

@@ -431,7 +431,7 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     order; the compiler may fuse a multiply-add in one path and not in another, so
     the last bits can differ between paths). UAVs in no subgroup (frozen ones, slots n_active..n-1,
     or every UAV when there is no layer) are left to :func:`loose_uav_forces`.
-    With metrics: per-UAV kinetic energy, obstacle energy (each pair once),
+    With metrics: per-UAV obstacle energy (each pair once),
     minimum distance to any UAV within r0 (r0 if none) and near-miss count
     (pairs once); with ``fused`` (:func:`fused_layer_metrics`, decided once by the
     caller), also the level-1 layer metrics (``mp``'s node blocks and histogram rows

@@ -6,7 +6,7 @@ thread into a row of partials; the driver combines the few rows in numpy.
 
 import taichi as ti
 
-from .consensus import wrap
+from .consensus import wrap_near
 from .fastmath import sincos_f
 from .forces import EMAX, ENERGY, ESUM, layer_pair, layer_pair_terms
 from .histogram import BIN_OFFSET, BIN_SHIFT, hist_bin  # noqa: F401 (the bins: re-exported)
@@ -20,7 +20,8 @@ N_UAV_COLS = 14
 
 @ti.kernel
 def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
-    """Block sums/extrema of the per-UAV metric terms (first pass)."""
+    """Block sums/extrema of the per-UAV metric terms (first pass): the kinetic energy
+    0.5 |v|^2 of every UAV, and the force kernel's per-UAV terms (w_obs, dmin, near)."""
     for b in range((n + B - 1) // B):    # (spreading this light, streaming pass was slower)
         ke = ti.cast(0.0, ti.f64)
         w = ti.cast(0.0, ti.f64)
@@ -34,14 +35,14 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
         cc = ti.cast(0.0, ti.f64)
         act = ti.cast(0.0, ti.f64)
         for i in range(b * B, ti.min(n, (b + 1) * B)):
-            k = ti.cast(sw.ke[i], ti.f64)
+            v = sw.v[i]
+            k = ti.cast(0.5 * v.norm_sqr(), ti.f64)   # (the step's v: forces leave it)
             ke += k
             kmax = ti.max(kmax, k)
             w += ti.cast(sw.w_obs[i], ti.f64)
             dmn = ti.min(dmn, ti.cast(sw.dmin[i], ti.f64))
             near += ti.cast(sw.near[i], ti.f64)
             if sw.sub[i] >= 0:
-                v = sw.v[i]
                 vx += ti.cast(v[0], ti.f64)
                 vy += ti.cast(v[1], ti.f64)
                 if ti.static(sw.dim == 3):
@@ -92,8 +93,8 @@ def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: t
                             d2 += dz * dz
                         d2max = ti.max(d2max, d2)
                         vdev2 += d2
-                        yd = ti.abs(wrap(ti.cast(sw.psi[i], ti.f64) - mean_yaw))
-                        ydev = ti.max(ydev, yd)
+                        yd = ti.abs(wrap_near(ti.cast(sw.psi[i], ti.f64) - mean_yaw))  # (both
+                        ydev = ti.max(ydev, yd)  # in [-pi, pi]: wrap's bits, without a division)
                         q = hist_bin(yd * 57.29577951308232, mp.uav_hist.shape[1])
                         mp.uav_hist[g, q] = mp.uav_hist[g, q] + 1    # row g is this thread's
                 mp.uav[b, VDEV] = ti.sqrt(d2max)     # the largest |v - mean v| (sqrt is monotone)

@@ -217,3 +217,39 @@ def test_settled_subgroups_keep_sums_equal_to_a_recomputation(backend):
         np.testing.assert_array_equal(kept[1], gr.MMu.to_numpy()[:n_sub])
     finally:
         sim.release()
+
+
+def test_one_comparison_wrap_gives_the_bits_of_the_floor_wrap(backend):
+    # the deviation metrics wrap a float32 yaw minus the float64 mean yaw (both in
+    # [-pi, pi]) with wrap_near, one comparison, where wrap takes a division and a
+    # floor: the same float64 bits for every such difference (random pairs, the edges,
+    # their neighbours, equal pairs)
+    import taichi as ti
+
+    from taichi_swarm.kernels.consensus import wrap, wrap_near
+
+    @ti.kernel
+    def both(psi: ti.types.ndarray(), mean: ti.types.ndarray(), far: ti.types.ndarray(),
+             near: ti.types.ndarray()):
+        for i in range(psi.shape[0]):
+            a = ti.cast(psi[i], ti.f64) - mean[i]
+            far[i] = wrap(a)
+            near[i] = wrap_near(a)
+
+    rng = np.random.default_rng(3)
+    pi32 = np.float32(np.pi)                         # above pi: a float32 yaw can be it
+    e32 = np.array([pi32, np.nextafter(pi32, np.float32(0)), 0, 1e-30], np.float32)
+    e32 = np.concatenate([e32, -e32])
+    e64 = np.array([np.pi, np.nextafter(np.pi, 0), float(pi32), 0.0, 1e-300])
+    e64 = np.concatenate([e64, -e64])
+    m = 200_000
+    psi = np.concatenate([np.repeat(e32, e64.size), rng.uniform(-np.pi, np.pi, m),
+                          rng.uniform(-np.pi, np.pi, m), rng.uniform(3.0, np.pi, m)]
+                         ).astype(np.float32)
+    mean = np.concatenate([np.tile(e64, e32.size), rng.uniform(-np.pi, np.pi, m),
+                           psi[-2 * m: -m].astype(np.float64),        # equal pairs
+                           rng.uniform(-np.pi, -3.0, m)])
+    far, near = np.zeros_like(mean), np.zeros_like(mean)
+    both(psi, mean, far, near)
+    assert np.array_equal(far.view(np.int64), near.view(np.int64))
+    assert np.all(np.abs(far) <= float(pi32))

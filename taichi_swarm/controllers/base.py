@@ -51,7 +51,7 @@ class Controller(Protocol):
     def forces(self, n: int, n_active: int, with_metrics: bool, swarm: Any = None,
                conditions: Any = None) -> None:
         """The force of every slot ``0:n`` (frozen ones ``n_active:n`` too) into
-        ``fields.swarm.f``; with metrics also the per-UAV terms (ke, w_obs, dmin, near).
+        ``fields.swarm.f``; with metrics also the per-UAV terms (w_obs, dmin, near).
         swarm: a view to read positions and velocities from instead of the swarm's
         (``[realism]``: what the UAVs know; never with metrics); conditions: its
         :class:`realism.Conditions`, whose ``delay_centroids(graph, lo, hi)`` ages a
