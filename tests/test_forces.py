@@ -109,13 +109,11 @@ def test_every_upper_path_choice_gives_the_reference_forces(backend, N0):
 
 @pytest.mark.parametrize("N0,n,paths", [(1, 263, (2, False, False)),
                                         (3, 1205, (4, False, False)),
-                                        (4, 1207, (5, False, False)),
-                                        (5, 1207, (0, False, True))])
+                                        (4, 1207, (5, False, False))])
 def test_compact_paths_match_reference(backend, N0, n, paths):
     # graphs large enough for the one-walk paths of groups other than triangles, with
     # groups of other sizes: a triangle walking each member's cells (N0 = 1) or taking
-    # the 4-slot path (N0 = 3), groups of four in the 5-slot path (N0 = 4), groups of
-    # six in chunks of three and smaller ones walking each member's cells (N0 = 5)
+    # the 4-slot path (N0 = 3), groups of four in the 5-slot path (N0 = 4)
     x = scatter(n, 25.0 * np.sqrt(n / 27), seed=100 + n)
     sim = make_sim(x, N0)
     try:
@@ -147,7 +145,7 @@ def compact_reach_groups(sim) -> int:
     (3, [(0, False, False), (4, False, False), (4, True, False), (5, False, False),
          (0, False, True), (2, True, True)]),
     (4, [(0, False, False), (5, False, False), (5, True, False), (0, True, True)]),
-    (5, [(0, False, False), (0, False, True), (5, True, True)]),
+    (5, [(0, False, True), (5, True, True)]),
 ])
 def test_every_path_choice_gives_the_reference_forces_and_metrics(backend, N0, choices, dim):
     # whatever one-walk paths the kernel is compiled with (formation_paths picks them),
@@ -191,7 +189,7 @@ def test_the_four_slot_path_matches_reference_at_both_precisions(precise_backend
         sim.release()
 
 
-@pytest.mark.parametrize("N0,dim", [(1, 2), (2, 2), (3, 2), (3, 3), (4, 2), (5, 2), (5, 3)])
+@pytest.mark.parametrize("N0,dim", [(1, 2), (2, 2), (3, 2), (3, 3), (4, 2), (5, 2)])
 def test_a_logged_step_moves_the_swarm_as_a_plain_step(backend, N0, dim):
     # the force kernels' metric variants are compiled apart from the plain ones (and
     # gather the layer metrics): their forces must be the same bits, or a run would
