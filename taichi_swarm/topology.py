@@ -253,7 +253,8 @@ def _refine_pairs(cols: tuple[np.ndarray, ...], w: np.ndarray, seq: np.ndarray,
             _refine_runs(cols, w, seq, ptr[sel], int(s1), int(s2))
 
 
-REFINE_CHUNK = 8192      # runs per batch of :func:`_refine_runs` (bounds its memory)
+REFINE_CHUNK = 1024      # run pairs per batch of :func:`_refine_runs`: its (R, 2 S) arrays stay in
+                         # the cache (8192 built the graph of groups of five half as fast)
 REFINE_RTOL = 1e-12      # a re-split must lower the cost by more than this fraction
 
 
