@@ -204,7 +204,8 @@ def nearest_outside(j: ti.i32, lo: ti.i32, size, nearest, r0sq):
 COMPACT_MAX = 5       # groups of up to this many UAVs have a compact path (one cell walk)
 COMPACT_EXTENT = 3    # ... when their reach spans at most COMPACT_EXTENT + 1 cells per axis
 assert COMPACT_EXTENT < FLAT_ROWS     # so their walk is gather_within's (kernels/grid.py)
-FAR = 1.0e18          # where a compact path's unused member slots sit (never within r0)
+FAR = 1.0e18          # where the unused member slots of the compact and chunked paths sit
+                      # (never within r0)
 
 
 def group_pair_of(slots: int):
@@ -310,7 +311,8 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
     return done, lacc
 
 
-CHUNK = 3             # members per walk of the chunked path of larger groups
+CHUNK = 3             # members per walk of the chunked path of larger groups (its three
+                      # member slots are written out: x0..x2, a, b, d)
 
 
 @ti.func
@@ -427,7 +429,9 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     of three are common, N0 = 2) compiles the path of a triangle, ``compact`` >= 2
     (2..COMPACT_MAX; 0 for none) the path of the groups of 2..``compact`` UAVs (other
     than triangles where they have their own), with ``compact`` member slots (N0 = 1,
-    3, 4: 2, 4, 5). Other groups walk each member's cells (the same sums in the same
+    3, 4: 2, 4, 5); a third, ``chunks`` (groups of more than COMPACT_MAX are common,
+    N0 >= 5), one walk per CHUNK members for the groups of more than CHUNK that no
+    other path took. Other groups walk each member's cells (the same sums in the same
     order; the compiler may fuse a multiply-add in one path and not in another, so
     the last bits can differ between paths). UAVs in no subgroup (frozen ones, slots n_active..n-1,
     or every UAV when there is no layer) are left to :func:`loose_uav_forces`.

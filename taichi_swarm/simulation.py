@@ -224,7 +224,8 @@ class Engine:
         return self.recorder.columns()
 
     def metrics(self) -> dict[str, Any]:
-        """The metric values of the last ``compute_forces(with_metrics=True)``."""
+        """The metric values of the last ``compute_forces(with_metrics=True)`` (the kinetic
+        energy of the current velocities: call it before ``integrate``)."""
         return self.recorder.values()
 
     def group_by_row(self) -> np.ndarray:

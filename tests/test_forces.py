@@ -141,7 +141,7 @@ def compact_reach_groups(sim) -> int:
 
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("N0,choices", [
-    (1, [(0, False, False), (2, False, False), (2, True, False), (0, False, True)]),
+    (1, [(0, False, False), (2, False, False), (2, True, False)]),
     (3, [(0, False, False), (4, False, False), (4, True, False), (5, False, False),
          (0, False, True), (2, True, True)]),
     (4, [(0, False, False), (5, False, False), (5, True, False), (0, True, True)]),

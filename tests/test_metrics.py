@@ -120,15 +120,18 @@ def test_recorder_row_has_exactly_the_declared_columns(backend):
 def test_yaw_histogram_and_deviation_partials_match_numpy(backend, block):
     """The second metric pass against numpy: each block's largest |v - mean v|, largest
     yaw deviation and sum of |v - mean v|^2, and the yaw-deviation histogram, with several
-    blocks per histogram row (block 1: HIST_GROUP = 4 on the CPU) and with one."""
+    blocks per histogram row (block 1: HIST_GROUP > 1 on the CPU, the last row holding
+    one block) and with one."""
     from taichi_swarm.kernels import metrics as KM
     from taichi_swarm.kernels.fields import MetricFields, SwarmFields
     from taichi_swarm.kernels.histogram import BIN_OFFSET, BIN_SHIFT
     from taichi_swarm.kernels.limits import HIST_BINS
     from taichi_swarm.metrics import wrap_angle
 
-    n, cap = 3001, 4096                 # block 1: 3001 blocks, a last row of one block
+    cap = 4096
     sw, mp = SwarmFields(cap), MetricFields(cap, block)
+    G = mp.HIST_GROUP                   # block 1: a last histogram row of one block
+    n = 3001 if G == 1 else G * (3000 // G) + 1
     mp.uav_hist.from_numpy(np.full(mp.uav_hist.shape, 7, np.int32))   # rows are reset
     rng = np.random.default_rng(5)
     v = rng.normal(size=(cap, 2)).astype(np.float32)
@@ -139,7 +142,7 @@ def test_yaw_histogram_and_deviation_partials_match_numpy(backend, block):
     sw.psi.from_numpy(psi)
     sw.sub.from_numpy(sub)
     vm, mean_yaw = (0.1, -0.2), 0.4
-    G, nb = mp.HIST_GROUP, -(-n // block)
+    nb = -(-n // block)
     KM.uav_deviation_partials(sw, mp, n, block, G, vm[0], vm[1], 0.0, mean_yaw)
     KM.yaw_hist_reduce(mp, -(-nb // G))
 

@@ -39,7 +39,8 @@ def formation_paths(sizes: np.ndarray) -> tuple[int, bool, bool]:
     members at a time). Each path makes the kernel larger to compile, and each member
     slot costs registers in the work of every candidate, so a graph compiles only the
     paths its common groups take; the other groups walk each member's cells (the same
-    sums in the same order)."""
+    sums in the same order; with ``chunks``, those of more than three members walk in
+    chunks of three)."""
     from taichi_swarm.kernels.forces import COMPACT_MAX
 
     if sizes.size == 0:
