@@ -174,24 +174,6 @@ def parent_forces(gr: ti.template(), mp: ti.template(), k: ti.i32, zeta: float, 
 
 
 @ti.func
-def triangle_pair(ctx, acc, j, xj, with_metrics: ti.template()):
-    """:func:`kernels.grid.gather` work for the three UAVs ``ctx.lo .. ctx.lo + 2`` of a
-    compact subgroup at once (siblings skipped: their pairs are counted separately)."""
-    lo = ctx.lo
-    d0 = xj - ctx.x0
-    d1 = xj - ctx.x1
-    d2 = xj - ctx.x2
-    s0 = d0.norm_sqr()
-    s1 = d1.norm_sqr()
-    s2 = d2.norm_sqr()
-    if nearest_outside(j, lo, 3, ti.min(s0, ti.min(s1, s2)), ctx.c.r0sq) < ctx.c.r0sq:
-        acc.a = avoid_term(ctx.c, acc.a, lo, j, d0, s0, lo, lo + 3, with_metrics)
-        acc.b = avoid_term(ctx.c, acc.b, lo + 1, j, d1, s1, lo, lo + 3, with_metrics)
-        acc.d = avoid_term(ctx.c, acc.d, lo + 2, j, d2, s2, lo, lo + 3, with_metrics)
-    return acc
-
-
-@ti.func
 def nearest_outside(j: ti.i32, lo: ti.i32, size, nearest, r0sq):
     """``nearest`` (a squared distance) for a candidate j outside the group lo:lo+size,
     r0sq (never within reach) for a member. A select, not a branch: a third of a compact
@@ -319,7 +301,8 @@ CHUNK = 3             # members per walk of the chunked path of larger groups (i
 def chunk_pair(ctx, acc, j, xj, with_metrics: ti.template()):
     """:func:`kernels.grid.gather` work for the members ``ctx.mb .. ctx.mb + 2`` (CHUNK
     of them; slots past the group sit at FAR) of the group ``ctx.lo:ctx.hi`` at once
-    (the group's members skipped: their pairs are counted separately)."""
+    (the group's members skipped: their pairs are counted separately): a chunk of the
+    chunked path, or a whole compact triangle (mb = lo, hi = lo + 3)."""
     mb = ctx.mb
     d0 = xj - ctx.x0
     d1 = xj - ctx.x1
@@ -497,8 +480,8 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
                 lacc = pair_sink(mp, blk, e01, p01, lacc, fused)
                 lacc = pair_sink(mp, blk, e02, p02, lacc, fused)
                 lacc = pair_sink(mp, blk, e12, p12, lacc, fused)
-                acc = gather_within(gd, sw.x, gm, inv, c0, c1, triangle_pair,
-                             ti.Struct(c=c, lo=lo, x0=x0, x1=x1, x2=x2),
+                acc = gather_within(gd, sw.x, gm, inv, c0, c1, chunk_pair,
+                             ti.Struct(c=c, lo=lo, hi=lo + 3, mb=lo, x0=x0, x1=x1, x2=x2),
                              ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
                                        d=avoid_acc(c, sw.dim)),
                              with_metrics)
