@@ -177,6 +177,56 @@ def test_every_path_choice_gives_the_reference_forces_and_metrics(backend, N0, c
         sim.release()
 
 
+def test_the_chunked_path_takes_most_groups_of_six_and_gives_their_forces(backend):
+    # the chunked path's own acceptance, called from a kernel of the test, and its
+    # forces against the per-member path's: the paths give the same forces, so were the
+    # path never taken (every group falling back to walking each member's cells) no
+    # comparison of the kernel's forces would tell
+    import taichi as ti
+
+    from taichi_swarm.controllers.multilayer import CollisionParams
+    from taichi_swarm.kernels import forces as K
+    from taichi_swarm.kernels.collision import params
+    from taichi_swarm.kernels.grid import grid_view
+
+    @ti.kernel
+    def chunked(sw: ti.template(), gr: ti.template(), gd: ti.template(), od: ti.template(),
+                mp: ti.template(), n_sub: ti.i32, zeta: float, n_active: ti.i32,
+                n_discs: ti.i32, eta: float, eta_lin: float, r0: float, dmin: float,
+                safety: float, fx: float, wx: float, taken: ti.types.ndarray()):
+        for k in range(n_sub):
+            gm, inv = grid_view(gd)
+            c = params(n_active, n_discs, eta, eta_lin, r0, dmin, safety, fx, wx)
+            lo, hi = gr.clo[k], gr.chi[k]
+            ok = 0
+            if hi - lo > K.CHUNK:
+                ok, _ = K.chunked_group(sw, od, gd, gm, inv, lo, hi, gr.r[k], zeta,
+                                        gr.Facc[k], c, False, mp, 0,
+                                        ti.Vector([0.0, 0.0, 0.0], ti.f64), False)
+            taken[k] = ok
+
+    n = 601
+    sim = make_sim(scatter(n, 18.0, 65), 5)        # dense: most groups within a few cells
+    try:
+        ctl, m = sim.controller, sim.cfg.model
+        assert sim.L >= 2 and ctl.chunked_groups
+        ctl.chunked_groups = False                 # every member walking its own cells
+        sim.compute_forces()                       # (and the grid the test's kernel reads)
+        want = sim.fields.swarm.f.to_numpy()[: n]
+        sizes = np.diff(sim.topology.child_ptr[0])
+        taken = np.zeros(ctl.n_sub, np.int32)
+        c = CollisionParams.of(sim.cfg, sim.n_active, ctl.n_discs).kwargs()
+        chunked(sim.fields.swarm, sim.fields.graph, sim.fields.grid, sim.fields.obstacles,
+                sim.fields.metrics, ctl.n_sub, m.zeta, taken=taken, **c)
+        assert np.count_nonzero(taken[sizes == 6]) > np.count_nonzero(sizes == 6) // 2
+        assert not taken[sizes <= K.CHUNK].any()
+        got = sim.fields.swarm.f.to_numpy()[: n]    # rewritten for the groups it took
+        tol = TOL[sim.cfg.precision]["forces"]
+        np.testing.assert_allclose(got, want, rtol=tol, atol=tol * np.abs(want).max())
+    finally:
+        sim.release()
+
+
 def test_the_four_slot_path_matches_reference_at_both_precisions(precise_backend):
     n = 403
     sim = make_sim(scatter(n, 15.0, 63), 3, precision=precise_backend.precision)
