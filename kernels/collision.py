@@ -174,19 +174,6 @@ def avoid_pair(ctx, acc, j, xj, with_metrics: ti.template()):
 
 
 @ti.func
-def sibling_terms(xa, xb, c, ma, qa, count):
-    """Metric terms of a sibling b for a: a's minimum distance, and its near misses where
-    ``count`` (b > a: each pair once)."""
-    d2 = (xb - xa).norm_sqr()
-    if d2 < c.r0sq:
-        dist = ti.sqrt(d2)
-        ma = ti.min(ma, dist)
-        if count and dist < c.safety:
-            qa += 1
-    return ma, qa
-
-
-@ti.func
 def sibling_metrics(xa, xb, c, ma, mb, qa):
     """Metric terms of a sibling pair a < b: both minimum distances, a's near misses."""
     d2 = (xb - xa).norm_sqr()

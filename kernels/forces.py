@@ -11,7 +11,7 @@ order, so results are bitwise repeatable for any thread count.
 import taichi as ti
 
 from .collision import (avoid_acc, avoid_pair, avoid_term, finish_uav, pair_dir, params,
-                        sibling_metrics, sibling_terms)
+                        sibling_metrics)
 from .grid import FLAT_ROWS, gather, gather_within, grid_view, reach, reach_box, within_cells
 from .histogram import hist_bin
 from .levels import parallel_forms
@@ -369,8 +369,11 @@ def chunked_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
                     if ti.static(with_metrics):  # its siblings count for min_dist, near misses
                         for b in range(lo, hi):  # (every pair once for the near misses)
                             if b != i:
-                                accs[q].dmn, accs[q].near = sibling_terms(
-                                    xs[q], sw.x[b], c, accs[q].dmn, accs[q].near, b > i)
+                                dmn, _, near = sibling_metrics(xs[q], sw.x[b], c,
+                                                               accs[q].dmn, c.r0, accs[q].near)
+                                accs[q].dmn = dmn
+                                if b > i:
+                                    accs[q].near = near
                     finish_uav(sw, od, i, sw.f[i] + fup, accs[q], c, with_metrics)
     return ok, lacc
 
