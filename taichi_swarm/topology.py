@@ -245,24 +245,38 @@ def _refine_pairs(cols: tuple[np.ndarray, ...], w: np.ndarray, seq: np.ndarray,
     """
     ptr = np.concatenate([[0], np.cumsum(sizes)])
     runs = np.arange(start, sizes.shape[0] - 1, 2)
+    uniform = bool(w.shape[0] == 0 or np.all(w == w[0]))   # level 1: every weight is 1
     for s1 in np.unique(sizes[runs]) if runs.size else []:
         for s2 in np.unique(sizes[runs + 1]):
             sel = runs[(sizes[runs] == s1) & (sizes[runs + 1] == s2)]
             if sel.size == 0 or s1 + s2 > 10:
                 continue
-            _refine_runs(cols, w, seq, ptr[sel], int(s1), int(s2))
+            _refine_runs(cols, w, seq, ptr[sel], int(s1), int(s2), uniform)
 
 
-REFINE_CHUNK = 1024      # run pairs per batch of :func:`_refine_runs`: its (R, 2 S) arrays stay in
-                         # the cache (8192 built the graph of groups of five half as fast)
+REFINE_CHUNK = 1024      # run pairs per batch of :func:`_refine_runs`: its arrays stay in the cache
 REFINE_RTOL = 1e-12      # a re-split must lower the cost by more than this fraction
 
 
-def _split_masks(s1: int, s2: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every split of s1 + s2 members into s1 and s2 ((S, tot) float 0/1, the identity
-    first) and the member order each split gives ((S, tot) int, first run first). For
-    s1 = s2 only the splits whose first run holds member 0: the others are the same
-    partitions with the runs swapped, which the earlier split of the pair wins."""
+@functools.lru_cache(maxsize=None)
+def _split_forms(s1: int, s2: int) -> tuple[np.ndarray, ...]:
+    """The splits of s1 + s2 members into runs of s1 and s2, and their costs as linear forms
+    in the members' pairwise products (see :func:`_refine_runs`).
+
+    Every split is a 0/1 mask m over the members (the identity first); for s1 = s2 only
+    the splits whose first run holds member 0 (the others are the same partitions with the
+    runs swapped, which the earlier split of the pair wins). With E = tot (tot + 1) / 2 pairs
+    i <= k and c_ik = 1 on the diagonal, 2 off it:
+
+    - ``iu``, ``ku``: (E,) the pairs;
+    - ``uniform``: (E, S), the cost of every split when all weights are equal (to 1):
+      sum_i |p_i|^2 - |P_1|^2 / s1 - |P_2|^2 / s2 with P_r the sum of run r's positions,
+      the coefficient of p_i . p_k;
+    - ``quad``: (E, 2 S), |P_1|^2 for every split, then |P_2|^2, the coefficient of
+      w_i w_k p_i . p_k;
+    - ``both``: (tot, 2 S) float, the masks of the first runs, then of the second ones;
+    - ``perms``: (S, tot) int, the member order each split gives (first run first).
+    """
     tot = s1 + s2
     splits = [c for c in combinations(range(tot), s1)            # splits[0] is the identity
               if s1 != s2 or c[0] == 0]
@@ -270,44 +284,55 @@ def _split_masks(s1: int, s2: int) -> tuple[np.ndarray, np.ndarray]:
     for k, c in enumerate(splits):
         masks[k, list(c)] = 1.0
     perms = np.array([np.concatenate([np.nonzero(m)[0], np.nonzero(m == 0)[0]]) for m in masks])
-    return masks, perms
+    iu, ku = np.triu_indices(tot)
+    diag = iu == ku
+    c_ik = np.where(diag, 1.0, 2.0)
+    in1 = masks[:, iu] * masks[:, ku]                             # (S, E): i and k in run 1
+    in2 = (1.0 - masks[:, iu]) * (1.0 - masks[:, ku])
+    uniform = diag - c_ik * in1 / s1 - c_ik * in2 / s2
+    quad = np.concatenate([c_ik * in1, c_ik * in2])
+    both = np.concatenate([masks, 1.0 - masks]).T
+    forms = (iu, ku, np.ascontiguousarray(uniform.T), np.ascontiguousarray(quad.T),
+             np.ascontiguousarray(both), perms)
+    for a in forms:
+        a.flags.writeable = False                                 # cached: shared by every call
+    return forms
 
 
 def _refine_runs(cols: tuple[np.ndarray, ...], w: np.ndarray, seq: np.ndarray,
-                 first: np.ndarray, s1: int, s2: int) -> None:
+                 first: np.ndarray, s1: int, s2: int, uniform: bool) -> None:
     """Best split of the members of each run pair starting at ``first`` (positions in seq);
-    ``cols``: the nodes' coordinates, one (k,) array per axis.
+    ``cols``: the nodes' coordinates, one (k,) array per axis; ``uniform``: all weights equal.
 
-    A group's cost is sum w |p|^2 - |sum w p|^2 / sum w (the weighted sum of squared
-    distances to its weighted centroid), every split's sums at once as products with
-    the split masks; positions are taken relative to each pair's first member, so the
-    sums stay small. A split replaces the identity only if it is cheaper by more than
-    REFINE_RTOL of the identity's cost (rounding never re-splits a pair)."""
+    A run's cost is sum w |p|^2 - |sum w p|^2 / sum w (the weighted sum of squared
+    distances to its weighted centroid). Both terms are sums over pairs of members of
+    w_i w_k p_i . p_k, so every split's costs come from one matrix product of the
+    pairs' products with the forms of :func:`_split_forms` (with equal weights the cost
+    itself; else |sum w p|^2 of both runs, divided by their weights). Positions are
+    taken relative to each pair's mean, so the products stay small. A split replaces
+    the identity only if it is cheaper by more than REFINE_RTOL of the identity's cost
+    (rounding never re-splits a pair)."""
     tot = s1 + s2
-    masks, perms = _split_masks(s1, s2)
-    S = masks.shape[0]
-    both = np.ascontiguousarray(np.concatenate([masks, 1.0 - masks]).T)   # (tot, 2 S)
+    iu, ku, cost_form, quad, both, perms = _split_forms(s1, s2)
+    S = perms.shape[0]
     for c0 in range(0, first.shape[0], REFINE_CHUNK):
         idx = first[c0:c0 + REFINE_CHUNK, None] + np.arange(tot)[None, :]  # (R, tot) in seq
         members = seq[idx]
-        R, D = idx.shape[0], len(cols)
-        A = np.empty((R, D + 2, tot))                               # W, W p_d, W |p|^2
-        A[:, 0] = w[members]
-        sq = None
-        for d, c in enumerate(cols):
+        wm = None if uniform else w[members]
+        prod, sq = None, None                                    # (R, E), (R,)
+        for c in cols:
             cm = c[members]
-            pd = cm - cm[:, :1]
-            np.multiply(A[:, 0], pd, out=A[:, 1 + d])
-            sq = pd ** 2 if sq is None else sq + pd ** 2
-        np.multiply(A[:, 0], sq, out=A[:, D + 1])
-        A = A.reshape(R * (D + 2), tot)
-
-        sums = np.moveaxis((A @ both).reshape(R, D + 2, 2 * S), 1, 0)   # each (R, 2 S)
-        cen2 = sums[1] * sums[1] + sums[2] * sums[2]                # |sum w p|^2
-        for d in range(3, D + 1):
-            cen2 = cen2 + sums[d] * sums[d]
-        part = sums[D + 1] - cen2 / sums[0]                         # a run's cost, every split
-        costs = part[:, :S] + part[:, S:]                           # (R, S): both runs
+            pd = cm - cm.mean(axis=1, keepdims=True)
+            if wm is not None:
+                sq = (wm * pd * pd).sum(axis=1) if sq is None else sq + (wm * pd * pd).sum(axis=1)
+                pd = wm * pd
+            t = pd[:, iu] * pd[:, ku]
+            prod = t if prod is None else prod + t
+        if uniform:
+            costs = prod @ cost_form                              # (R, S)
+        else:
+            part = (prod @ quad) / (wm @ both)                    # |sum w p|^2 / sum w, each run
+            costs = sq[:, None] - part[:, :S] - part[:, S:]
         best = np.argmin(costs, axis=1)
         gain = costs[:, 0] - costs[np.arange(best.shape[0]), best]
         better = np.nonzero((best != 0) & (gain > REFINE_RTOL * np.abs(costs[:, 0])))[0]

@@ -175,14 +175,19 @@ def refine_by_enumeration(pos, w, seq, sizes, start):
                                                             members[rest(c)]])
 
 
-@pytest.mark.parametrize("n,N0", [(200, 1), (300, 2), (400, 3), (500, 4)])
-def test_refinement_takes_the_cheapest_split(n, N0):
-    """The batched split costs pick the same partitions as costing each split alone."""
+@pytest.mark.parametrize("n,N0,dim", [(201, 1, 2), (301, 2, 2), (402, 3, 2), (503, 4, 2),
+                                       (301, 2, 3), (503, 4, 3)])      # runs of two sizes
+@pytest.mark.parametrize("weights", ["equal", "unequal"])
+def test_refinement_takes_the_cheapest_split(n, N0, dim, weights):
+    """The batched split costs pick the same partitions as costing each split alone, with
+    the weights of level 1 (all equal, its own form of the costs) and of the levels above."""
     from taichi_swarm import topology as T
 
-    x = scatter(n, 25.0 * np.sqrt(n / 27), n + N0)
-    w = np.random.default_rng(n).uniform(1, 4, n)          # weights, as at the upper levels
+    x = scatter(n, 25.0 * np.sqrt(n / 27), n + N0, dim) + 1e4      # far from the origin
+    w = (np.full(n, 1.0) if weights == "equal"
+         else np.random.default_rng(n).uniform(1, 4, n))          # as at the upper levels
     sizes = T._group_sizes(n, N0 + 1)
+    resplit = 0
     for start in (0, 1):
         seq = np.argsort(hilbert_keys(x), kind="stable")
         want = seq.copy()
@@ -192,6 +197,10 @@ def test_refinement_takes_the_cheapest_split(n, N0):
         got_groups = [frozenset(seq[a:b].tolist()) for a, b in zip(ptr[:-1], ptr[1:])]
         want_groups = [frozenset(want[a:b].tolist()) for a, b in zip(ptr[:-1], ptr[1:])]
         assert got_groups == want_groups
+        unsplit = np.argsort(hilbert_keys(x), kind="stable")
+        resplit += sum(g != frozenset(unsplit[a:b].tolist())
+                       for g, a, b in zip(got_groups, ptr[:-1], ptr[1:]))
+    assert resplit > n // (10 * (N0 + 1))          # the re-splits were exercised
 
 
 @pytest.mark.parametrize("ties", [False, True])
