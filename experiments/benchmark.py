@@ -5,6 +5,7 @@
     python experiments/benchmark.py --arch cuda --n 1e6 1e7 --no-reference
     python experiments/benchmark.py --n 262144 --N0 1 2 3 4 --start paper dense far --no-reference
     python experiments/benchmark.py --dim 2 3 --n 1e6 --N0 2 3   # space against the plane
+    python experiments/benchmark.py --topology-only --n 1e6 1e7 --N0 2 3 4 5
 
 Each n runs in its own process (so peak memory is that of the whole process)
 and reports:
@@ -25,6 +26,10 @@ and reports:
 - ``first_step_s``: the first step including kernel compilation, with Taichi's
   offline cache cold (an empty cache folder) and warm;
 - ``peak_rss_mb``: peak resident memory of the process.
+
+``--topology-only`` builds the layer graph alone (no kernels, no reference step):
+``layers``, ``topology_s``, ``tightness`` and ``peak_rss_mb`` (the build's own peak,
+the initial state included) per n, N0 and start.
 
 ``--N0`` takes several values (groups of N0 + 1 UAVs, or of 2 and 3 for N0 = 1), ``--start``
 several starts, each measured at every n: ``paper`` (the paper's density, the
@@ -81,7 +86,7 @@ def start_state(cfg, start: str):
 
 def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: bool,
            N0: int = 2, start: str = "paper", dense_factor: float = 100.0,
-           dense_warmup: int = 10, dim: int = 2) -> dict:
+           dense_warmup: int = 10, dim: int = 2, topology_only: bool = False) -> dict:
     """Measure one n in this process; returns a row of FIELDS."""
     import taichi as ti
 
@@ -91,7 +96,7 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     from taichi_swarm.simulation import Engine
     from taichi_swarm.topology import build_topology, subgroup_tightness
 
-    be = init_backend(arch, threads)
+    be = None if topology_only else init_backend(arch, threads)
     d: dict = {"n": n, "N0": N0, "dim": dim,
                "output": {"proximity": "no"}}   # as before the proximity columns
     if start == "dense":
@@ -102,11 +107,14 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     topo = build_topology(st.x, cfg.N0)
     topo_s = time.perf_counter() - t
     row: dict = {"n": n, "dim": dim, "N0": N0, "start": start, "layers": topo.n_layers, "topology_s": round(topo_s, 3),
-                 "arch": arch, "threads": be.threads}
+                 "arch": "-" if be is None else arch, "threads": "-" if be is None else be.threads}
     row["tightness"] = round(subgroup_tightness(st.x, topo.subgroup_of_ids()), 4)
     if greedy and n <= 100_000:
         row["greedy_tightness"] = round(subgroup_tightness(
             st.x, ref.greedy_nn_grouping(st.x, cfg.N0 + 1)), 4)
+    if topology_only:
+        row["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+        return row
     sim = Engine(cfg, st, topology=topo)
     L = sim.L
 
@@ -197,6 +205,8 @@ def run_worker(n: int, args: argparse.Namespace, cache: str | None, mode: str = 
            str(args.dense_factor), "--dense-warmup", str(args.dense_warmup), "--dim", str(dim)]
     if args.no_greedy:
         cmd.append("--no-greedy")
+    if args.topology_only:
+        cmd.append("--topology-only")
     p = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if p.returncode != 0:
         raise RuntimeError(f"benchmark worker n={n} failed:\n{p.stderr[-2000:]}")
@@ -218,6 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dense-warmup", type=int, default=10)
     ap.add_argument("--dim", nargs="+", type=int, default=[2], choices=[2, 3],
                     help="dimensions: 2 (the plane), 3 (space)")
+    ap.add_argument("--topology-only", action="store_true",
+                    help="time the layer-graph build alone")
     ap.add_argument("--out", default="runs/benchmark")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--mode", default="engine", help=argparse.SUPPRESS)
@@ -228,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             row = worker(args.worker, args.arch, args.threads, args.log_every, args.reps,
                          not args.no_greedy, args.N0[0], args.start[0], args.dense_factor,
-                         args.dense_warmup, args.dim[0])
+                         args.dense_warmup, args.dim[0], args.topology_only)
         print(json.dumps(row))
         return 0
     out = Path(args.out)
@@ -239,6 +251,13 @@ def main(argv: list[str] | None = None) -> int:
         for dim, N0, start in itertools.product(args.dim, args.N0, args.start):
             for nf in args.n:
                 n = int(nf)
+                if args.topology_only:
+                    row = run_worker(n, args, None, N0=N0, start=start, dim=dim)
+                    rows.append(row)
+                    print(f"n={n:>9} dim={dim} N0={N0} {start}: {row['layers']} layers, "
+                          f"topology {row['topology_s']:.2f} s, tightness {row['tightness']} m, "
+                          f"peak RSS {row['peak_rss_mb']:.0f} MB", flush=True)
+                    continue
                 if k == 0:                   # empty cache folder: cold compile
                     cold = run_worker(n, args, cache, N0=N0, start=start, dim=dim)
                 row = run_worker(n, args, cache, N0=N0, start=start, dim=dim)  # warm cache
@@ -255,6 +274,9 @@ def main(argv: list[str] | None = None) -> int:
         w.writeheader()
         for r in rows:
             w.writerow({k: r.get(k, "") for k in FIELDS})
+    if args.topology_only:
+        print(f"machine: {platform.machine()}, {os.cpu_count()} cpus; wrote {out}/benchmark.csv")
+        return 0
     for a, b in zip(rows[:-1], rows[1:]):
         if (a["dim"], a["N0"], a["start"]) == (b["dim"], b["N0"], b["start"]):
             ratio = (b["ms_step"] / b["n"]) / (a["ms_step"] / a["n"])

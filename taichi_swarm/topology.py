@@ -114,30 +114,30 @@ class Topology:
 
 # ---------------------------------------------------------------------------
 
-HILBERT_CHUNK = 4        # curve levels per table lookup in :func:`hilbert_keys`
+HILBERT_CHUNK = 8        # curve levels per table lookup in :func:`hilbert_keys` (a 1 MB table)
 
 
 @functools.lru_cache(maxsize=None)
-def _hilbert_table(k: int) -> tuple[np.ndarray, np.ndarray]:
+def _hilbert_table(k: int) -> np.ndarray:
     """The Hilbert curve k levels at a time: for a state (bit 1: x and y swapped, bit 0:
-    both complemented) and k bits of x and of y, the curve's 2k bits and the next state;
-    index ``(state << 2k) | (x_bits << k) | y_bits``."""
-    size = 4 << (2 * k)
-    dtab, stab = np.zeros(size, np.int64), np.zeros(size, np.int64)
-    for idx in range(size):
-        swap, comp = (idx >> (2 * k + 1)) & 1, (idx >> (2 * k)) & 1
-        xc, yc = (idx >> k) & ((1 << k) - 1), idx & ((1 << k) - 1)
-        d = 0
-        for lev in range(k - 1, -1, -1):
-            bx, by = (xc >> lev) & 1, (yc >> lev) & 1
-            rx, ry = (by ^ comp, bx ^ comp) if swap else (bx ^ comp, by ^ comp)
-            d = (d << 2) | ((3 * rx) ^ ry)
-            if not ry:                       # the quadrant's rotation
-                comp ^= rx
-                swap ^= 1
-        dtab[idx], stab[idx] = d, (swap << 1) | comp
-    dtab.flags.writeable = stab.flags.writeable = False      # cached: shared by every call
-    return dtab, stab
+    both complemented) and k bits of x and of y, the curve's 2k bits d and the next state,
+    as ``(d << 2) | state`` (int32); index ``(state << 2k) | (x_bits << k) | y_bits``.
+    Every entry at once, one curve level after the other."""
+    idx = np.arange(4 << (2 * k), dtype=np.int32)
+    swap, comp = (idx >> (2 * k + 1)) & 1, (idx >> (2 * k)) & 1
+    xc, yc = (idx >> k) & ((1 << k) - 1), idx & ((1 << k) - 1)
+    d = np.zeros_like(idx)
+    for lev in range(k - 1, -1, -1):
+        bx, by = (xc >> lev) & 1, (yc >> lev) & 1
+        rx = np.where(swap == 1, by, bx) ^ comp
+        ry = np.where(swap == 1, bx, by) ^ comp
+        d = (d << 2) | ((3 * rx) ^ ry)
+        turn = ry == 0                       # the quadrant's rotation
+        comp = np.where(turn, comp ^ rx, comp)
+        swap = np.where(turn, swap ^ 1, swap)
+    table = ((d << 2) | (swap << 1) | comp).astype(np.int32)
+    table.flags.writeable = False                                # cached: shared by every call
+    return table
 
 
 HILBERT_BITS_3D = 21     # 3 x 21 bits of the 3-D curve fit in an int64
@@ -200,12 +200,11 @@ def hilbert_keys(p: np.ndarray, bits: int = HILBERT_BITS) -> np.ndarray:
     while shift > 0:
         k = shift % HILBERT_CHUNK or HILBERT_CHUNK        # the top chunk may be shorter
         shift -= k
-        dtab, stab = _hilbert_table(k)
-        stab = stab.astype(it)
         mask = (1 << k) - 1
-        idx = (state << (2 * k)) | (((x >> shift) & mask) << k) | ((y >> shift) & mask)
-        d = (d << (2 * k)) | dtab[idx]
-        state = stab[idx]
+        step = _hilbert_table(k)[(state << (2 * k)) | (((x >> shift) & mask) << k)
+                                 | ((y >> shift) & mask)]
+        d = (d << (2 * k)) | (step >> 2)
+        state = step & 3
     return d
 
 
@@ -246,12 +245,15 @@ def _refine_pairs(cols: tuple[np.ndarray, ...], w: np.ndarray, seq: np.ndarray,
     ptr = np.concatenate([[0], np.cumsum(sizes)])
     runs = np.arange(start, sizes.shape[0] - 1, 2)
     uniform = bool(w.shape[0] == 0 or np.all(w == w[0]))   # level 1: every weight is 1
-    for s1 in np.unique(sizes[runs]) if runs.size else []:
-        for s2 in np.unique(sizes[runs + 1]):
+    if runs.size == 0:
+        return
+    kinds = sorted({int(sizes.min()), int(sizes.max())})       # a level's runs have two sizes
+    for s1 in kinds:
+        for s2 in kinds:
             sel = runs[(sizes[runs] == s1) & (sizes[runs + 1] == s2)]
             if sel.size == 0 or s1 + s2 > 10:
                 continue
-            _refine_runs(cols, w, seq, ptr[sel], int(s1), int(s2), uniform)
+            _refine_runs(cols, w, seq, ptr[sel], s1, s2, uniform)
 
 
 REFINE_CHUNK = 1024      # run pairs per batch of :func:`_refine_runs`: its arrays stay in the cache
@@ -322,7 +324,7 @@ def _refine_runs(cols: tuple[np.ndarray, ...], w: np.ndarray, seq: np.ndarray,
         prod, sq = None, None                                    # (R, E), (R,)
         for c in cols:
             cm = c[members]
-            pd = cm - cm.mean(axis=1, keepdims=True)
+            pd = cm - cm.sum(axis=1, keepdims=True) / tot
             if wm is not None:
                 sq = (wm * pd * pd).sum(axis=1) if sq is None else sq + (wm * pd * pd).sum(axis=1)
                 pd = wm * pd
@@ -387,6 +389,28 @@ def _group_keeping(x: np.ndarray, keep: np.ndarray, g: int,
     return parent.astype(np.int64), rank
 
 
+def _by_parent_along_curve(parent: np.ndarray, label: np.ndarray, par: np.ndarray,
+                           rank: np.ndarray) -> np.ndarray:
+    """The nodes of a level sorted by their parent's new label ``par`` = label[parent], then
+    along the curve (``rank``, a permutation): (k,) int64.
+
+    Where every group is a run of the curve (the groups of :func:`_group_level`), the
+    result is the runs in the order of their new labels, gathered without a sort; else
+    (a repair's kept subgroups) one sort of a unique key."""
+    k = rank.shape[0]
+    along = np.empty(k, dtype=np.int64)
+    along[rank] = np.arange(k, dtype=np.int64)                    # the nodes along the curve
+    groups = parent[along]
+    if k > 1 and np.any(groups[1:] < groups[:-1]):
+        return np.argsort(par * np.int64(k) + rank)
+    sizes = np.bincount(groups, minlength=label.shape[0])          # by construction label
+    start = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    by_new = np.empty_like(label)
+    by_new[label] = np.arange(label.shape[0], dtype=np.int64)     # construction label of each
+    new_start = np.concatenate([[0], np.cumsum(sizes[by_new])[:-1]])
+    return along[np.repeat(start[by_new] - new_start, sizes[by_new]) + np.arange(k)]
+
+
 def build_topology(x: np.ndarray, N0: int, refine: bool = True,
                    keep_subgroups: np.ndarray | None = None) -> Topology:
     """Group UAVs at positions ``x`` (n, 2) or (n, 3) [m] into the multi-layer graph.
@@ -424,9 +448,7 @@ def build_topology(x: np.ndarray, N0: int, refine: bool = True,
     child_ptr: list[np.ndarray] = []
     for m in range(L, 0, -1):
         par = label[parents[m - 1]]              # new label of each level-(m-1) node's parent
-        # by parent, then along the curve: one sort of a unique int64 key (rank < k, par < k)
-        k_prev = np.int64(ranks[m - 1].shape[0])
-        seq = np.argsort(par * k_prev + ranks[m - 1])
+        seq = _by_parent_along_curve(parents[m - 1], label, par, ranks[m - 1])
         new_label = np.empty_like(seq)
         new_label[seq] = np.arange(seq.shape[0], dtype=np.int64)
         counts = np.bincount(par, minlength=label.shape[0])

@@ -162,6 +162,18 @@ def test_experiment_runs_small_and_writes_its_outputs(tmp_path, name):
     SMOKE[name](tmp_path)
 
 
+def test_benchmark_topology_only_times_the_layer_graph_alone(tmp_path):
+    # a layer graph per n and N0, and no step: nothing compiled, no step columns
+    out = tmp_path / "topo"
+    script("benchmark.py", "--topology-only", "--n", 81, 100, "--N0", 2, 4, "--out", out,
+           cwd=tmp_path)
+    got = rows(out / "benchmark.csv")
+    assert [(r["n"], r["N0"], r["layers"]) for r in got] == [
+        ("81", "2", "4"), ("100", "2", "5"), ("81", "4", "3"), ("100", "4", "3")]
+    assert all(float(r["topology_s"]) > 0 and float(r["tightness"]) > 0 and not r["ms_step"]
+               for r in got)
+
+
 def test_benchmark_reference_step_runs(tmp_path):
     # the numpy + cKDTree step that the default benchmark compares against (one worker)
     p = subprocess.run([sys.executable, str(EXPERIMENTS / "benchmark.py"), "--worker", "81",

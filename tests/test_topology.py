@@ -140,7 +140,7 @@ def hilbert_per_level(p, bits):
     return np.asarray(out, np.int64)
 
 
-@pytest.mark.parametrize("bits", [1, 3, 4, 5, 9, 31])
+@pytest.mark.parametrize("bits", [1, 3, 4, 5, 8, 9, 16, 17, 31])
 def test_hilbert_keys_equal_the_per_level_walk(bits):
     rng = np.random.default_rng(bits)
     p = np.concatenate([rng.random((3000, 2)) * 40.0,
