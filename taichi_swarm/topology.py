@@ -122,20 +122,27 @@ def _hilbert_table(k: int) -> np.ndarray:
     """The Hilbert curve k levels at a time: for a state (bit 1: x and y swapped, bit 0:
     both complemented) and k bits of x and of y, the curve's 2k bits d and the next state,
     as ``(d << 2) | state`` (int32); index ``(state << 2k) | (x_bits << k) | y_bits``.
-    Every entry at once, one curve level after the other."""
+    Up to 4 levels every entry walks its levels (all entries at once); more levels are
+    the table of the top k - 4 levels followed by that of 4 levels."""
     idx = np.arange(4 << (2 * k), dtype=np.int32)
     swap, comp = (idx >> (2 * k + 1)) & 1, (idx >> (2 * k)) & 1
     xc, yc = (idx >> k) & ((1 << k) - 1), idx & ((1 << k) - 1)
-    d = np.zeros_like(idx)
-    for lev in range(k - 1, -1, -1):
-        bx, by = (xc >> lev) & 1, (yc >> lev) & 1
-        rx = np.where(swap == 1, by, bx) ^ comp
-        ry = np.where(swap == 1, bx, by) ^ comp
-        d = (d << 2) | ((3 * rx) ^ ry)
-        turn = ry == 0                       # the quadrant's rotation
-        comp = np.where(turn, comp ^ rx, comp)
-        swap = np.where(turn, swap ^ 1, swap)
-    table = ((d << 2) | (swap << 1) | comp).astype(np.int32)
+    if k > 4:
+        hi = k - 4
+        top = _hilbert_table(hi)[(idx >> (2 * k) << (2 * hi)) | ((xc >> 4) << hi) | (yc >> 4)]
+        low = _hilbert_table(4)[((top & 3) << 8) | ((xc & 15) << 4) | (yc & 15)]
+        table = (((top >> 2) << 10) | low).astype(np.int32)   # d_top << 8, then d_low, state
+    else:
+        d = np.zeros_like(idx)
+        for lev in range(k - 1, -1, -1):
+            bx, by = (xc >> lev) & 1, (yc >> lev) & 1
+            rx = np.where(swap == 1, by, bx) ^ comp
+            ry = np.where(swap == 1, bx, by) ^ comp
+            d = (d << 2) | ((3 * rx) ^ ry)
+            turn = ry == 0                       # the quadrant's rotation
+            comp = np.where(turn, comp ^ rx, comp)
+            swap = np.where(turn, swap ^ 1, swap)
+        table = ((d << 2) | (swap << 1) | comp).astype(np.int32)
     table.flags.writeable = False                                # cached: shared by every call
     return table
 
