@@ -150,40 +150,45 @@ def _hilbert_table(k: int) -> np.ndarray:
 HILBERT_BITS_3D = 21     # 3 x 21 bits of the 3-D curve fit in an int64
 
 
+def _spread3(v: np.ndarray) -> np.ndarray:
+    """(k,) int64 with bit b of v (k,) int32 (below 2^21) moved to bit 3b."""
+    v = v.astype(np.int64)
+    for shift, keep in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
+        v = (v | (v << shift)) & keep
+    return v
+
+
 def hilbert_keys_3d(p: np.ndarray, bits: int = HILBERT_BITS_3D) -> np.ndarray:
     """Hilbert-curve index of points (k, 3) f64 in their bounding cube, (k,) int64.
 
     Skilling's transform (J. Skilling, "Programming the Hilbert curve", AIP Conf. Proc.
     707, 2004): the quantised coordinates are turned into the curve's transposed index
-    one bit level at a time, for all points at once, then their bits are interleaved."""
+    one bit level at a time, for all points at once (branch-free, in place on int32),
+    then their bits are interleaved (bit b of axis i to bit 3b + 2 - i)."""
     lo = p.min(axis=0)
     span = float(np.max(p.max(axis=0) - lo))
     if span <= 0:
         return np.zeros(p.shape[0], dtype=np.int64)
     side = 1 << bits
-    X = list(np.floor((p - lo) / span * (side - 1)).astype(np.int64).T)
-    q = 1 << (bits - 1)
-    while q > 1:                       # undo the excess work of the Gray code
-        mask = q - 1
-        for i in range(3):
-            hit = (X[i] & q) != 0
-            t = np.where(hit, 0, (X[0] ^ X[i]) & mask)
-            X[0] = np.where(hit, X[0] ^ mask, X[0] ^ t)
-            if i:
-                X[i] = X[i] ^ t
-        q >>= 1
-    for i in range(1, 3):              # Gray encode
-        X[i] = X[i] ^ X[i - 1]
+    q3 = np.floor((p - lo) / span * (side - 1)).astype(np.int32)
+    X = [np.ascontiguousarray(q3[:, i]) for i in range(3)]
+    for lev in range(bits - 1, 0, -1):         # undo the excess work of the Gray code
+        mask = np.int32((1 << lev) - 1)        # the bits below this level
+        X[0] ^= ((X[0] >> lev) & 1) * mask     # axis 0's bit set: invert axis 0 below it
+        for i in (1, 2):                       # axis i's bit set: invert axis 0 below it,
+            bit = (X[i] >> lev) & 1            # else exchange the two axes' lower bits
+            t = (X[0] ^ X[i]) & mask
+            t *= 1 - bit
+            X[0] ^= bit * mask
+            X[0] ^= t
+            X[i] ^= t
+    X[1] ^= X[0]                               # Gray encode
+    X[2] ^= X[1]
     t = np.zeros_like(X[0])
-    q = 1 << (bits - 1)
-    while q > 1:
-        t = np.where((X[2] & q) != 0, t ^ (q - 1), t)
-        q >>= 1
-    d = np.zeros(p.shape[0], dtype=np.int64)
-    for b in range(bits - 1, -1, -1):  # interleave: the top bit of every axis first
-        for i in range(3):
-            d = (d << 1) | (((X[i] ^ t) >> b) & 1)
-    return d
+    for lev in range(bits - 1, 0, -1):
+        t ^= ((X[2] >> lev) & 1) * np.int32((1 << lev) - 1)
+    return (_spread3(X[0] ^ t) << 2) | (_spread3(X[1] ^ t) << 1) | _spread3(X[2] ^ t)
 
 
 def hilbert_keys(p: np.ndarray, bits: int = HILBERT_BITS) -> np.ndarray:

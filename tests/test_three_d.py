@@ -194,6 +194,47 @@ def test_layer_rule_uses_the_tetrahedron():
     assert small_config(n=81, dim=3).layer_distances() == small_config(n=81).layer_distances()
 
 
+def skilling_bit_by_bit(p, bits):
+    """Skilling's transform written plainly: one bit of one axis at a time, then the
+    index's bits collected one by one (the reference of the batched, branch-free form)."""
+    lo = p.min(axis=0)
+    span = float(np.max(p.max(axis=0) - lo))
+    out = []
+    for row in np.floor((p - lo) / span * ((1 << bits) - 1)).astype(np.int64):
+        X = [int(v) for v in row]
+        q = 1 << (bits - 1)
+        while q > 1:
+            for i in range(3):
+                if X[i] & q:
+                    X[0] ^= q - 1
+                else:
+                    t = (X[0] ^ X[i]) & (q - 1)
+                    X[0] ^= t
+                    X[i] ^= t
+            q >>= 1
+        X[1] ^= X[0]
+        X[2] ^= X[1]
+        t, q = 0, 1 << (bits - 1)
+        while q > 1:
+            if X[2] & q:
+                t ^= q - 1
+            q >>= 1
+        d = 0
+        for b in range(bits - 1, -1, -1):
+            for i in range(3):
+                d = (d << 1) | (((X[i] ^ t) >> b) & 1)
+        out.append(d)
+    return np.array(out, np.int64)
+
+
+@pytest.mark.parametrize("bits", [1, 2, 3, 7, 21])
+def test_hilbert_3d_keys_equal_skilling_bit_by_bit(bits):
+    rng = np.random.default_rng(bits)
+    p = np.concatenate([rng.uniform(-5.0, 30.0, (1500, 3)),
+                        [[-5, -5, -5], [30, 30, 30], [-5, 30, -5], [30, -5, 30]]])
+    np.testing.assert_array_equal(hilbert_keys_3d(p, bits), skilling_bit_by_bit(p, bits))
+
+
 def test_hilbert_3d_is_a_curve_and_groups_as_tight_as_greedy():
     g = np.stack(np.meshgrid(*[np.arange(8)] * 3), -1).reshape(-1, 3).astype(float)
     k = hilbert_keys_3d(g, bits=3)
