@@ -28,8 +28,9 @@ and reports:
 - ``peak_rss_mb``: peak resident memory of the process.
 
 ``--topology-only`` builds the layer graph alone (no kernels, no reference step):
-``layers``, ``topology_s``, ``tightness`` and ``peak_rss_mb`` (the build's own peak,
-the initial state included) per n, N0 and start.
+``layers``, ``topology_s``, ``tightness`` (and ``greedy_tightness``, as above) and
+``peak_rss_mb`` (the process's peak: imports, the initial state and the build) per n, N0
+and start.
 
 ``--N0`` takes several values (groups of N0 + 1 UAVs, or of 2 and 3 for N0 = 1), ``--start``
 several starts, each measured at every n: ``paper`` (the paper's density, the

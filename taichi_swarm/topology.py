@@ -165,7 +165,9 @@ def hilbert_keys_3d(p: np.ndarray, bits: int = HILBERT_BITS_3D) -> np.ndarray:
     Skilling's transform (J. Skilling, "Programming the Hilbert curve", AIP Conf. Proc.
     707, 2004): the quantised coordinates are turned into the curve's transposed index
     one bit level at a time, for all points at once (branch-free, in place on int32),
-    then their bits are interleaved (bit b of axis i to bit 3b + 2 - i)."""
+    then their bits are interleaved (bit b of axis i to bit 3b + 2 - i). bits: 1..21."""
+    if not 1 <= bits <= HILBERT_BITS_3D:
+        raise ValueError(f"hilbert_keys_3d: bits must be 1..{HILBERT_BITS_3D}, got {bits}")
     lo = p.min(axis=0)
     span = float(np.max(p.max(axis=0) - lo))
     if span <= 0:
@@ -199,15 +201,16 @@ def hilbert_keys(p: np.ndarray, bits: int = HILBERT_BITS) -> np.ndarray:
     HILBERT_CHUNK levels per step through :func:`_hilbert_table`."""
     if p.shape[1] == 3:
         return hilbert_keys_3d(p, min(bits, HILBERT_BITS_3D))
+    if not 1 <= bits <= HILBERT_BITS:            # 2 bits per level in a non-negative int64
+        raise ValueError(f"hilbert_keys: bits must be 1..{HILBERT_BITS}, got {bits}")
     lo = p.min(axis=0)
     span = float(np.max(p.max(axis=0) - lo))
     side = 1 << bits
     if span <= 0:
         return np.zeros(p.shape[0], dtype=np.int64)
-    it = np.int32 if bits <= 31 else np.int64              # the narrowest exact type
-    x, y = (np.floor((p[:, a] - lo[a]) / span * (side - 1)).astype(it) for a in (0, 1))
+    x, y = (np.floor((p[:, a] - lo[a]) / span * (side - 1)).astype(np.int32) for a in (0, 1))
     d = np.zeros(p.shape[0], dtype=np.int64)
-    state = np.zeros(p.shape[0], dtype=it)
+    state = np.zeros(p.shape[0], dtype=np.int32)
     shift = bits
     while shift > 0:
         k = shift % HILBERT_CHUNK or HILBERT_CHUNK        # the top chunk may be shorter
@@ -256,16 +259,18 @@ def _refine_pairs(cols: tuple[np.ndarray, ...], w: np.ndarray, seq: np.ndarray,
     """
     ptr = np.concatenate([[0], np.cumsum(sizes)])
     runs = np.arange(start, sizes.shape[0] - 1, 2)
-    uniform = bool(w.shape[0] == 0 or np.all(w == w[0]))   # level 1: every weight is 1
     if runs.size == 0:
         return
-    kinds = sorted({int(sizes.min()), int(sizes.max())})       # a level's runs have two sizes
+    kinds = sorted({int(sizes.min()), int(sizes.max())})
+    assert np.all((sizes == kinds[0]) | (sizes == kinds[-1])), "runs of more than two sizes"
+    # equal weights: every weight 1 at level 1 (and g^m at level m + 1 where n is a power of g)
+    equal_weights = bool(np.all(w == w[0]))
     for s1 in kinds:
         for s2 in kinds:
             sel = runs[(sizes[runs] == s1) & (sizes[runs + 1] == s2)]
             if sel.size == 0 or s1 + s2 > 10:
                 continue
-            _refine_runs(cols, w, seq, ptr[sel], s1, s2, uniform)
+            _refine_runs(cols, w, seq, ptr[sel], s1, s2, equal_weights)
 
 
 REFINE_CHUNK = 1024      # run pairs per batch of :func:`_refine_runs`: its arrays stay in the cache
@@ -283,9 +288,10 @@ def _split_forms(s1: int, s2: int) -> tuple[np.ndarray, ...]:
     i <= k and c_ik = 1 on the diagonal, 2 off it:
 
     - ``iu``, ``ku``: (E,) the pairs;
-    - ``uniform``: (E, S), the cost of every split when all weights are equal (to 1):
-      sum_i |p_i|^2 - |P_1|^2 / s1 - |P_2|^2 / s2 with P_r the sum of run r's positions,
-      the coefficient of p_i . p_k;
+    - ``equal_form``: (E, S), the cost of every split when all weights are 1, the
+      coefficient of p_i . p_k: sum_i |p_i|^2 - |P_1|^2 / s1 - |P_2|^2 / s2 with P_r the
+      sum of run r's positions (with equal weights w, w times the weighted cost: the same
+      order of splits and the same relative gains);
     - ``quad``: (E, 2 S), |P_1|^2 for every split, then |P_2|^2, the coefficient of
       w_i w_k p_i . p_k;
     - ``both``: (tot, 2 S) float, the masks of the first runs, then of the second ones;
@@ -303,10 +309,10 @@ def _split_forms(s1: int, s2: int) -> tuple[np.ndarray, ...]:
     c_ik = np.where(diag, 1.0, 2.0)
     in1 = masks[:, iu] * masks[:, ku]                             # (S, E): i and k in run 1
     in2 = (1.0 - masks[:, iu]) * (1.0 - masks[:, ku])
-    uniform = diag - c_ik * in1 / s1 - c_ik * in2 / s2
+    equal_form = diag - c_ik * in1 / s1 - c_ik * in2 / s2
     quad = np.concatenate([c_ik * in1, c_ik * in2])
     both = np.concatenate([masks, 1.0 - masks]).T
-    forms = (iu, ku, np.ascontiguousarray(uniform.T), np.ascontiguousarray(quad.T),
+    forms = (iu, ku, np.ascontiguousarray(equal_form.T), np.ascontiguousarray(quad.T),
              np.ascontiguousarray(both), perms)
     for a in forms:
         a.flags.writeable = False                                 # cached: shared by every call
@@ -314,16 +320,18 @@ def _split_forms(s1: int, s2: int) -> tuple[np.ndarray, ...]:
 
 
 def _refine_runs(cols: tuple[np.ndarray, ...], w: np.ndarray, seq: np.ndarray,
-                 first: np.ndarray, s1: int, s2: int, uniform: bool) -> None:
+                 first: np.ndarray, s1: int, s2: int, equal_weights: bool) -> None:
     """Best split of the members of each run pair starting at ``first`` (positions in seq);
-    ``cols``: the nodes' coordinates, one (k,) array per axis; ``uniform``: all weights equal.
+    ``cols``: the nodes' coordinates, one (k,) array per axis; ``equal_weights``: all of
+    ``w`` equal.
 
     A run's cost is sum w |p|^2 - |sum w p|^2 / sum w (the weighted sum of squared
     distances to its weighted centroid). Both terms are sums over pairs of members of
     w_i w_k p_i . p_k, so every split's costs come from one matrix product of the
     pairs' products with the forms of :func:`_split_forms` (with equal weights the cost
     itself; else |sum w p|^2 of both runs, divided by their weights). Positions are
-    taken relative to each pair's mean, so the products stay small. A split replaces
+    taken relative to each pair's first member, so the products stay small (and members
+    at one point give costs of exactly 0, which no split undercuts). A split replaces
     the identity only if it is cheaper by more than REFINE_RTOL of the identity's cost
     (rounding never re-splits a pair)."""
     tot = s1 + s2
@@ -332,17 +340,17 @@ def _refine_runs(cols: tuple[np.ndarray, ...], w: np.ndarray, seq: np.ndarray,
     for c0 in range(0, first.shape[0], REFINE_CHUNK):
         idx = first[c0:c0 + REFINE_CHUNK, None] + np.arange(tot)[None, :]  # (R, tot) in seq
         members = seq[idx]
-        wm = None if uniform else w[members]
+        wm = None if equal_weights else w[members]
         prod, sq = None, None                                    # (R, E), (R,)
         for c in cols:
             cm = c[members]
-            pd = cm - cm.sum(axis=1, keepdims=True) / tot
+            pd = cm - cm[:, :1]
             if wm is not None:
                 sq = (wm * pd * pd).sum(axis=1) if sq is None else sq + (wm * pd * pd).sum(axis=1)
                 pd = wm * pd
             t = pd[:, iu] * pd[:, ku]
             prod = t if prod is None else prod + t
-        if uniform:
+        if equal_weights:
             costs = prod @ cost_form                              # (R, S)
         else:
             part = (prod @ quad) / (wm @ both)                    # |sum w p|^2 / sum w, each run

@@ -140,12 +140,21 @@ def hilbert_per_level(p, bits):
     return np.asarray(out, np.int64)
 
 
-@pytest.mark.parametrize("bits", [1, 3, 4, 5, 8, 9, 16, 17, 31])
+@pytest.mark.parametrize("bits", [1, 3, 4, 5, 6, 8, 9, 14, 16, 17, 30, 31])
 def test_hilbert_keys_equal_the_per_level_walk(bits):
     rng = np.random.default_rng(bits)
     p = np.concatenate([rng.random((3000, 2)) * 40.0,
                         [[0, 0], [40, 40], [0, 40], [40, 0], [20, 20]]])
     np.testing.assert_array_equal(hilbert_keys(p, bits), hilbert_per_level(p, bits))
+
+
+@pytest.mark.parametrize("dim,bits", [(2, 0), (2, 32), (3, 0)])
+def test_hilbert_keys_refuse_bits_they_cannot_hold(dim, bits):
+    from taichi_swarm.topology import hilbert_keys_3d
+
+    p = np.random.default_rng(0).random((10, dim))
+    with pytest.raises(ValueError, match="bits must be 1.."):
+        hilbert_keys(p, bits) if dim == 2 else hilbert_keys_3d(p, bits)
 
 
 def refine_by_enumeration(pos, w, seq, sizes, start):
@@ -177,15 +186,15 @@ def refine_by_enumeration(pos, w, seq, sizes, start):
 
 @pytest.mark.parametrize("n,N0,dim", [(201, 1, 2), (301, 2, 2), (402, 3, 2), (503, 4, 2),
                                        (301, 2, 3), (503, 4, 3)])      # runs of two sizes
-@pytest.mark.parametrize("weights", ["equal", "unequal"])
+@pytest.mark.parametrize("weights", ["equal", "equal_3", "unequal"])
 def test_refinement_takes_the_cheapest_split(n, N0, dim, weights):
     """The batched split costs pick the same partitions as costing each split alone, with
     the weights of level 1 (all equal, its own form of the costs) and of the levels above."""
     from taichi_swarm import topology as T
 
     x = scatter(n, 25.0 * np.sqrt(n / 27), n + N0, dim) + 1e4      # far from the origin
-    w = (np.full(n, 1.0) if weights == "equal"
-         else np.random.default_rng(n).uniform(1, 4, n))          # as at the upper levels
+    w = {"equal": np.full(n, 1.0), "equal_3": np.full(n, 3.0),      # level 1; a level of g^m
+         "unequal": np.random.default_rng(n).uniform(1, 4, n)}[weights]    # the levels above
     sizes = T._group_sizes(n, N0 + 1)
     resplit = 0
     for start in (0, 1):
@@ -201,6 +210,21 @@ def test_refinement_takes_the_cheapest_split(n, N0, dim, weights):
         resplit += sum(g != frozenset(unsplit[a:b].tolist())
                        for g, a, b in zip(got_groups, ptr[:-1], ptr[1:]))
     assert resplit > n // (10 * (N0 + 1))          # the re-splits were exercised
+
+
+@pytest.mark.parametrize("weights", ["equal", "unequal"])
+def test_refinement_leaves_members_at_one_point_as_they_are(weights):
+    # every split of such a pair costs the same (0): rounding must not re-split it
+    from taichi_swarm import topology as T
+
+    n, N0 = 500, 4                                   # runs of five, two at each point
+    x = np.full((n, 2), 0.1) + np.repeat(np.arange(n // 10), 10)[:, None] * 7.3
+    w = np.full(n, 1.0) if weights == "equal" else np.random.default_rng(1).uniform(1, 4, n)
+    sizes = T._group_sizes(n, N0 + 1)
+    for start in (0, 1):
+        seq = np.arange(n)
+        T._refine_pairs(tuple(x[:, d].copy() for d in range(2)), w, seq, sizes, start)
+        np.testing.assert_array_equal(seq, np.arange(n))      # ten UAVs at each point
 
 
 @pytest.mark.parametrize("ties", [False, True])
