@@ -14,10 +14,15 @@ and reports:
   integration, yaw consensus at the top layer) plus the metrics of a logged
   step amortised over ``--log-every`` steps, after warm-up (without the
   proximity-graph columns, ``output.proximity = "no"``);
+- ``grid_builds``: the share of those steps that built the neighbour grid (the
+  others kept the last one, see ``grid_slack`` in the README's configuration);
 - ``ms_plain_step`` and ``ms_metrics``: a step without metrics, and what a
   logged step's metrics add to it: medians over ``--reps`` more steps, each of
-  which computes its forces twice on the same state, alone and with the metrics
-  (a sync after each part, so on a GPU these include the waits ``ms_step`` hides);
+  which computes its forces twice on the same state, alone and with the metrics,
+  each building the grid (a sync after each part, so on a GPU these include the
+  waits ``ms_step`` hides); ``ms_kept_grid_step``: the plain step when the grid is
+  kept (forces a third time on the same state: the check that the grid still
+  serves instead of a build), what a step costs once the swarm moves slowly;
 - ``ref_ms_step``: the same step in vectorised numpy + scipy cKDTree
   (``taichi_swarm.reference.NumpyStepper`` and ``reference.yaw_step``);
 - ``topology_s``: building the multi-layer graph; ``tightness`` and
@@ -63,7 +68,8 @@ from pathlib import Path
 
 import numpy as np
 
-FIELDS = ["n", "dim", "N0", "start", "layers", "ms_step", "ms_plain_step", "ms_metrics",
+FIELDS = ["n", "dim", "N0", "start", "layers", "ms_step", "grid_builds", "ms_plain_step",
+          "ms_metrics", "ms_kept_grid_step",
           "uav_steps_per_s", "ref_ms_step", "speedup", "topology_s",
           "tightness", "greedy_tightness", "first_step_cold_s", "first_step_warm_s",
           "peak_rss_mb", "arch", "threads"]
@@ -133,31 +139,44 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     for _ in range(dense_warmup if start == "dense" else 3):
         step(False)
     ti.sync()
+    builds = sim.grid_builds
     t = time.perf_counter()
     for k in range(reps):
         step(k % log_every == 0)
     ti.sync()
     ms = (time.perf_counter() - t) / reps * 1e3
     row["ms_step"] = round(ms, 3)
+    row["grid_builds"] = round((sim.grid_builds - builds) / reps, 3)
     row["uav_steps_per_s"] = round(n / ms * 1e3)
-    plain, metrics = [], []      # per step, on the same state: the forces alone, then
-    for _ in range(reps):        # again with the metrics (their cost: the difference)
+    plain, metrics, kept = [], [], []   # per step, on the same state: the forces alone,
+    grid = sim.fields.grid              # again with the metrics (their cost: the
+    for _ in range(reps):               # difference), both building the grid, and a
+        grid.kept_for = None            # third time alone with the grid kept
         t0 = time.perf_counter()
         sim.compute_forces(with_metrics=False)
         ti.sync()
         t1 = time.perf_counter()
+        grid.kept_for = None
         sim.compute_forces(with_metrics=True)
         sim.metrics()
         ti.sync()
         t2 = time.perf_counter()
+        built = sim.grid_builds
+        sim.compute_forces(with_metrics=False)
+        ti.sync()
+        t3 = time.perf_counter()
         sim.integrate()
         sim.heading_step(L)
         ti.sync()
-        t3 = time.perf_counter()
-        plain.append((t1 - t0) + (t3 - t2))
+        t4 = time.perf_counter()
+        plain.append((t1 - t0) + (t4 - t3))
         metrics.append((t2 - t1) - (t1 - t0))
+        if sim.grid_builds == built:    # (kept: the grid has room for a slack)
+            kept.append((t3 - t2) + (t4 - t3))
     row["ms_plain_step"] = round(float(np.median(plain)) * 1e3, 3)
     row["ms_metrics"] = round(float(np.median(metrics)) * 1e3, 3)
+    if kept:
+        row["ms_kept_grid_step"] = round(float(np.median(kept)) * 1e3, 3)
     sim.release()
     row["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     return row
@@ -297,7 +316,8 @@ def main(argv: list[str] | None = None) -> int:
 def _fmt_row(r: dict) -> str:
     ref = f"{r['ref_ms_step']:.1f} ms (x{r['speedup']:.1f})" if "ref_ms_step" in r else "-"
     return (f"n={r['n']:>9} dim={r['dim']} N0={r['N0']} {r['start']:<5} L={r['layers']:>2} {r['ms_step']:8.2f} ms/step "
-            f"(plain {r['ms_plain_step']:.2f}, metrics +{r['ms_metrics']:.2f} ms) "
+            f"(plain {r['ms_plain_step']:.2f}, metrics +{r['ms_metrics']:.2f}, kept grid "
+            f"{r.get('ms_kept_grid_step', '-')} ms; builds {r['grid_builds']}) "
             f"{r['uav_steps_per_s'] / 1e6:7.2f} M UAV-steps/s  ref {ref}  topo {r['topology_s']:.2f} s"
             f"  tight {r['tightness']}/{r.get('greedy_tightness', '-')}  rss {r['peak_rss_mb']} MB"
             f"  first step {r.get('first_step_cold_s', '')}/{r.get('first_step_warm_s', '')} s")

@@ -106,8 +106,11 @@ class GridFields:
         self.slot = ti.field(ti.i32, cap)
         self.sorted = ti.field(ti.i32, cap)
         self.meta = ti.field(ti.i32, 8)   # [dense?, cx0, cy0, nx, ny, cz0, nz, blocks used]
-        self.fmeta = ti.field(float, 2)   # [1 / cell side, the next folded side]
+        self.fmeta = ti.field(float, 3)   # [1 / cell side, the next folded side, slack]
         self.box = ti.field(ti.types.vector(2 * dim, float), cap // self.BLOCK + 1)
+        self.moved = ti.field(ti.i32, cap // self.BLOCK + 1)   # grid_outdated's block flags
+        self.kept_for: tuple | None = None   # what the grid was built for, while it may
+                                             # be kept (taichi_swarm.simulation.Engine)
 
 
 class MetricFields:

@@ -1,4 +1,4 @@
-"""Uniform neighbour grid: counting sort of UAV slots by cell, rebuilt every step.
+"""Uniform neighbour grid: counting sort of UAV slots by cell.
 
 Cells are squares (cubes in 3-D) whose side is at least the interaction
 radius. The grid adapts to the swarm: normally it is a dense row-major grid
@@ -17,10 +17,20 @@ gathers over neighbours therefore only use order-free reductions (integer and
 fixed-point sums, min, max), so their results are the same for any thread
 count. (The folded side is part of a checkpoint: it decides which groups walk
 their cells once, see kernels/forces.py.)
+
+A dense grid may be kept for several steps (:func:`grid_outdated`): built with a
+``slack`` s > 0 [m], every query reaches s further than it asks, and the grid stays
+valid while every UAV lies within 3/4 s of the cell it was sorted into (along each
+axis), so a query still visits the cell of every UAV within its radius; the last
+quarter of s is a margin for rounding. The gathers'
+distance tests keep the same neighbours as a fresh grid, and their order-free sums
+give the same bits. A folded grid is rebuilt every step (its queries keep only the
+UAVs whose current cell they want, so a stale bucket would hide a neighbour).
 """
 
 import taichi as ti
 
+from .fastmath import _single
 from .levels import parallel_forms
 from .limits import SCAN_CHUNK
 from .pieces import spread_count, spread_item
@@ -87,19 +97,21 @@ def bucket_of(gm, cc) -> ti.i32:
 def grid_view(gd: ti.template()):
     """The grid's parameters as locals, read once per kernel: (gm, inv) with gm =
     (dense?, cx0, cy0, nx, ny, T) in 2-D and (dense?, cx0, cy0, nx, ny, T, cz0, nz) in
-    3-D, and inv = 1 / cell side. Queries take these instead of reading the grid's
-    fields again in every inner loop."""
+    3-D, and inv = (1 / cell side [1/m], slack [m]): the distance every query reaches
+    beyond its radius (0 but for a dense grid built with a slack, see the module's
+    docstring). Queries take these instead of reading the grid's fields again in every
+    inner loop."""
     keys = ti.static([0, 1, 2, 3, 4, -1] + ([5, 6] if gd.dim == 3 else []))
     gm = ti.Vector([gd.meta[k] if k >= 0 else gd.T for k in ti.static(keys)])
-    return gm, gd.fmeta[0]
+    return gm, ti.Vector([gd.fmeta[0], gd.fmeta[2]])
 
 
 @ti.func
 def reach_box(gm, inv, lo, hi, radius: float):
-    """Cell ranges c0..c1 (per axis) that the box ``lo..hi`` grown by ``radius`` touches,
-    clipped to a dense grid."""
-    c0 = cell_of(lo - radius, inv)
-    c1 = cell_of(hi + radius, inv)
+    """Cell ranges c0..c1 (per axis) that the box ``lo..hi`` grown by ``radius`` and the
+    grid's slack touches, clipped to a dense grid."""
+    c0 = cell_of(lo - (radius + inv[1]), inv[0])
+    c1 = cell_of(hi + (radius + inv[1]), inv[0])
     if gm[0] == 1:                            # clip to the dense grid
         if ti.static(gm.n == 8):
             c0 = ti.max(c0, ti.Vector([gm[1], gm[2], gm[6]]))
@@ -112,8 +124,9 @@ def reach_box(gm, inv, lo, hi, radius: float):
 
 @ti.func
 def reach(gm, inv, p, radius: float):
-    """Cell ranges that a disc (a ball in 3-D) of ``radius`` (<= cell side) around ``p``
-    touches: at most 3 cells per axis, 2 when the side is >= 2 radius."""
+    """Cell ranges that a disc (a ball in 3-D) of ``radius`` around ``p`` touches (grown
+    by the grid's slack): at most 3 cells per axis while radius + slack <= the cell side,
+    2 when the side is >= 2 (radius + slack)."""
     return reach_box(gm, inv, p, p, radius)
 
 
@@ -153,7 +166,7 @@ def folded_segment(gd: ti.template(), gm, c0, c1, cy: ti.i32, cz: ti.i32, q: ti.
 def in_folded_row(inv, p, c0, c1, cy: ti.i32, cz: ti.i32) -> ti.i32:
     """Whether ``p``, found in a bucket of row (``cy``[, ``cz``]) of the reach ``c0..c1``
     of a folded grid, really lies in that row's cells (other cells share the buckets)."""
-    cp = cell_of(p, inv)
+    cp = cell_of(p, inv[0])
     ok = cp[1] == cy and cp[0] >= c0[0] and cp[0] <= c1[0]
     if ti.static(p.n == 3):
         ok = ok and cp[2] == cz
@@ -224,7 +237,8 @@ def box_part(bx, lo: ti.template()):
 
 
 @ti.kernel
-def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float):
+def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float,
+               slack: float):
     """Sort UAV slots 0..n-1 into cells; afterwards bucket b holds
     ``sorted[start[b]:start[b+1]]`` (in no particular order).
 
@@ -233,7 +247,13 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
     passes then cover only the bucket blocks its cells use (``meta[7]``); if that would
     exceed ``MAX_COARSEN * min_cell`` (a very sparse swarm or a far outlier) the grid is
     folded, with the side :func:`folded_side` chose at the previous build (``fmeta[1]``;
-    ``min_cell`` at the first). ``fmeta[0]`` is 1 / side.
+    ``min_cell`` at the first). ``fmeta[0]`` is 1 / side. ``slack`` [m] >= 0: the most
+    a dense grid's queries reach beyond their radius, taken as far as its cells have
+    room (side - min_cell, so a query of radius min_cell still spans at most 3 cells per
+    axis); the grid can then be kept while the UAVs move (:func:`grid_outdated`).
+    ``fmeta[2]`` is the slack in force (0 for a folded grid, and for cells of side
+    min_cell: then the grid is built every step). The cells and the mode do not depend
+    on the slack.
     """
     D = ti.static(gd.dim)
     T = gd.T
@@ -282,8 +302,10 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
         gd.meta[0] = FOLDED
         gd.meta[7] = nb                  # bucket blocks in use: all of a folded grid's
         inv = 1.0 / min_cell
+        gd.fmeta[2] = 0.0
         if side <= MAX_COARSEN * min_cell:
             inv = 1.0 / side
+            sl = ti.min(slack, ti.max(side - min_cell, 0.0))
             c0 = cell_of(blo, inv)
             c1 = cell_of(bhi, inv)
             cells = ti.cast(1, ti.i64)
@@ -291,6 +313,7 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
                 cells *= ti.cast(c1[d], ti.i64) - c0[d] + 1
             if cells <= T:
                 gd.meta[0] = DENSE
+                gd.fmeta[2] = sl
                 gd.meta[7] = ti.cast((cells + B - 1) // B, ti.i32)   # a dense grid's cells
                 gd.meta[1] = c0[0]
                 gd.meta[2] = c0[1]
@@ -320,9 +343,19 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
         if b < nbn:                           # evenly over the CPU's loop pieces)
             gm, inv = grid_view(gd)
             for i in range(b * B, ti.min(n, (b + 1) * B)):
-                key = bucket_of(gm, cell_of(sw.x[i], inv))
+                key = bucket_of(gm, cell_of(sw.x[i], inv[0]))
                 gd.key[i] = key
                 gd.slot[i] = ti.atomic_add(gd.count[key], 1)
+    sort_by_key(gd, n, min_cell)
+
+
+@ti.func
+def sort_by_key(gd: ti.template(), n: ti.i32, min_cell: float):
+    """The rest of a build, from the bucket counts, ``key`` and ``slot`` of the slots
+    0..n-1: the per-block sums, their scan, ``start`` and ``sorted`` (called at a kernel's
+    top level: its loops are the kernel's)."""
+    B = gd.BLOCK
+    nbu = gd.meta[7]
     for b in range(nbu):
         s = 0
         s2 = ti.cast(0, ti.i64)
@@ -362,6 +395,68 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float)
             acc += gd.count[b * B + j]
     for i in range(n):
         gd.sorted[gd.start[gd.key[i]] + gd.slot[i]] = i
+
+
+@ti.kernel
+def grid_from_keys(gd: ti.template(), n: ti.i32, min_cell: float):
+    """Rebuild the buckets of the slots 0..n-1 from ``key`` and the grid's parameters
+    (``meta``, ``fmeta``) as a checkpoint holds them: the grid a run had kept, not one
+    from the current positions (the next folded side, ``fmeta[1]``, is recomputed: set
+    it afterwards)."""
+    for c in range(gd.meta[7] * gd.BLOCK):
+        gd.count[c] = 0
+    for i in range(n):
+        gd.slot[i] = ti.atomic_add(gd.count[gd.key[i]], 1)
+    sort_by_key(gd, n, min_cell)
+
+
+@ti.kernel
+def grid_outdated(sw: ti.template(), gd: ti.template(), n: ti.i32) -> ti.i32:
+    """0 if the grid can serve the positions of slots 0..n-1 as they are now: a dense grid
+    built with a slack s > 0, every UAV within 3/4 s of the cell it was sorted into along
+    each axis (that cell among the cells 3/4 s around it, clipped to the grid's as a
+    query's reach is: a UAV that left the grid's box by less is still found), and within
+    2^(mantissa bits - 3) s of the origin (so the remaining s / 4 covers the rounding of
+    the positions' and the queries' sums); else 1. Integer flags per block of UAVs, so
+    the answer is the same for any thread count."""
+    B = gd.BLOCK
+    nbn = (n + B - 1) // B
+    for t in range(spread_count(nbn)):        # the blocks evenly over the CPU's loop pieces
+        b = spread_item(t, nbn)
+        if b < nbn:
+            gm, inv = grid_view(gd)
+            bad = 0
+            if gm[0] != DENSE or inv[1] <= 0.0:
+                bad = 1
+            else:       # (branch-free: 3/4 s < the side / 2, so 1 or 2 cells per axis)
+                s = 0.75 * inv[1]
+                far = inv[1] * ti.static(2.0 ** (20 if _single() else 49))
+                lo_cell = ti.static([1, 2, 6] if gd.dim == 3 else [1, 2])  # the grid's first
+                count = ti.static([3, 4, 7] if gd.dim == 3 else [3, 4])    # cells, how many
+                bot = ti.Vector([gm[k] for k in ti.static(lo_cell)])
+                top = ti.Vector([gm[lo_cell[d]] + gm[count[d]] - 1
+                                 for d in ti.static(range(gd.dim))])
+                for i in range(b * B, ti.min(n, (b + 1) * B)):
+                    p = sw.x[i]
+                    c0 = ti.max(cell_of(p - s, inv[0]), bot)    # clipped as reach_box
+                    c1 = ti.min(cell_of(p + s, inv[0]), top)    # clips
+                    ok = ti.cast(ti.abs(p).max() < far, ti.i32)
+                    for d in ti.static(range(gd.dim)):      # (beyond the grid: empty)
+                        ok &= ti.cast(c0[d] <= c1[d], ti.i32)
+                    k = gd.key[i]
+                    width = ti.cast(c1[0] - c0[0], ti.u32)
+                    found = 0
+                    for cy in ti.static([c0[1], c1[1]]):    # (c0 = c1 along an axis: twice)
+                        for cz in ti.static([c0[2], c1[2]] if gd.dim == 3 else [0]):
+                            off = k - (dense_row(gm, cy, cz) + c0[0])   # in this row?
+                            found |= ti.cast(ti.cast(off, ti.u32) <= width, ti.i32)
+                    bad |= 1 - (ok & found)
+            gd.moved[b] = bad
+    total = 0
+    ti.loop_config(serialize=True)
+    for b in range(nbn):
+        total += gd.moved[b]
+    return ti.min(total, 1)
 
 
 @ti.func

@@ -74,6 +74,7 @@ def write_checkpoint(path: Path, engine: Any, ls: LoopState, config_sha: str,
     # the folded grid's cell side follows the last build: the next build's side (speed, and
     # which groups take the one-walk path)
     arrays["grid_folded_side"] = np.float64(engine.fields.grid.fmeta[1])
+    arrays.update(engine.grid_state())          # a kept grid: resumed, it is kept alike
     if engine.conditions is not None:           # [realism]: noise, rings, gusts
         arrays.update(engine.conditions.state_arrays())
     save_npz(path, **arrays)

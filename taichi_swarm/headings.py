@@ -113,7 +113,8 @@ class VicsekHeadings:
         part = pf.part.to_numpy()[: (self.n_active + B - 1) // B]
         spread = KF.yaw_max_deviation(f.swarm, self.n_active,
                                       float(np.arctan2(part[:, 0].sum(), part[:, 1].sum())))
-        G.grid_build(f.swarm, f.grid, self.n_active, max(self.radius, self.ctl.grid_cell()))
+        G.grid_build(f.swarm, f.grid, self.n_active, max(self.radius, self.ctl.grid_cell()), 0.0)
+        f.grid.kept_for = None                # (the swarm's grid is rebuilt after this one)
         max_turn = math.radians(c.omega_max_deg) * self.cfg.model.dt
         KF.vicsek_step(f.swarm, f.grid, self.buf.psi_next, self.n_active, self.radius, c.kappa,
                        max_turn)

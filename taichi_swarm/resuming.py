@@ -118,6 +118,7 @@ def restore(r: Reopened) -> Restored:
         eng.controller.load_state_dict(json.loads(str(ck["controller_state"])))
     if "grid_folded_side" in ck:
         eng.fields.grid.fmeta[1] = float(ck["grid_folded_side"])
+    eng.load_grid_state(ck)
     if eng.conditions is not None:
         if "realism_ring_x" not in ck:
             raise ValueError(f"resume: {run_dir / CHECKPOINT} holds no [realism] state")

@@ -75,6 +75,7 @@ class Engine:
         self.recorder = MetricsRecorder(self)
         self._upload_slots()
         self.fields.grid.fmeta[1] = 0.0   # a folded grid's first side: r_1 (none measured yet)
+        self.grid_builds = 0              # neighbour grids built (:meth:`neighbour_grid`)
         self.conditions: Any = None       # [realism]: set after the state is uploaded
         self.set_state(state.x, state.v, state.psi)
         self.step_count = state.step
@@ -150,6 +151,7 @@ class Engine:
             buf[:n] = np.asarray(arr, np.float64)[order]
             bufs.append(buf)
         swarm_state(self.fields.swarm, *bufs)
+        self.fields.grid.kept_for = None          # positions moved: no grid to keep
         self.headings.invalidate()
         if self.conditions is not None:
             self.conditions.refill()
@@ -166,20 +168,82 @@ class Engine:
 
         cond, ctl, sw = self.conditions, self.controller, self.fields.swarm
         if cond is not None and cond.informs:     # the controller acts on the broadcast view
-            cond.broadcast()
-            G.grid_build(cond.view, self.fields.grid, self.n, ctl.grid_cell())
+            cond.broadcast()                      # (a grid of other positions each time:
+            gd = self.fields.grid                 # built every step)
+            G.grid_build(cond.view, gd, self.n, ctl.grid_cell(), 0.0)
+            gd.kept_for = None
+            self.grid_builds += 1
             ctl.forces(self.n, self.n_active, False, swarm=cond.view, conditions=cond)
             cond.damp_estimate()
             if with_metrics:                       # the metrics are the true state's
                 cond.keep_forces(restore=False)
-                G.grid_build(sw, self.fields.grid, self.n, ctl.grid_cell())
+                G.grid_build(sw, gd, self.n, ctl.grid_cell(), 0.0)
+                self.grid_builds += 1
                 ctl.forces(self.n, self.n_active, True)
                 cond.keep_forces(restore=True)
         else:
-            G.grid_build(sw, self.fields.grid, self.n, ctl.grid_cell())
+            self.neighbour_grid()
             ctl.forces(self.n, self.n_active, with_metrics)
         if cond is not None and cond.windy:
             cond.wind()
+
+    def _grid_purpose(self) -> tuple[int, float, float]:
+        """What the swarm's own grid is built for: (slots, smallest cell side [m], slack
+        [m]); a kept grid serves only the same."""
+        cell = self.controller.grid_cell()
+        return self.n, cell, self.cfg.grid_slack * cell
+
+    def neighbour_grid(self) -> None:
+        """Sort the slots 0..n-1 into the neighbour grid, or keep the grid of an earlier
+        step while it still serves the current positions (``cfg.grid_slack`` > 0: every
+        UAV within 3/4 of the slack of the cell it was sorted into, see
+        kernels/grid.py); ``grid_builds`` counts the builds."""
+        from taichi_swarm.kernels import grid as G
+
+        gd, sw = self.fields.grid, self.fields.swarm
+        purpose = self._grid_purpose()
+        n, cell, slack = purpose
+        if slack > 0 and gd.kept_for == purpose and not G.grid_outdated(sw, gd, n):
+            return
+        G.grid_build(sw, gd, n, cell, slack)
+        gd.kept_for = purpose if slack > 0 else None
+        self.grid_builds += 1
+
+    def grid_state(self) -> dict[str, np.ndarray]:
+        """The kept neighbour grid as a checkpoint holds it (empty if none is kept): its
+        parameters and every slot's bucket, from which :meth:`load_grid_state` rebuilds
+        the same grid, so a resumed run keeps and rebuilds it at the same steps."""
+        gd = self.fields.grid
+        if gd.kept_for is None:
+            return {}
+        return {"grid_meta": gd.meta.to_numpy(), "grid_fmeta": gd.fmeta.to_numpy().astype(np.float64),
+                "grid_key": gd.key.to_numpy()[: self.n]}
+
+    def load_grid_state(self, arrays: Any) -> None:
+        """Restore the grid :meth:`grid_state` saved (nothing if it saved none)."""
+        from taichi_swarm.kernels import grid as G
+
+        if "grid_key" not in arrays:
+            return
+        gd = self.fields.grid
+        saved = np.asarray(arrays["grid_key"])
+        meta = np.asarray(arrays.get("grid_meta", ()))
+        fm = np.asarray(arrays.get("grid_fmeta", ()), np.float64)
+        if (saved.shape != (self.n,) or meta.shape != gd.meta.shape or fm.shape != gd.fmeta.shape
+                or not np.issubdtype(saved.dtype, np.integer) or meta[0] != 1
+                or not 0 < meta[7] * gd.BLOCK <= gd.T or not np.all(np.isfinite(fm))
+                or saved.size and not 0 <= saved.min() <= saved.max() < meta[7] * gd.BLOCK):
+            raise ValueError("checkpoint: grid_key, grid_meta, grid_fmeta: not a grid of "
+                             f"{self.n} UAVs this build can restore")
+        key = np.zeros(gd.key.shape, np.int32)
+        key[: self.n] = saved
+        gd.key.from_numpy(key)
+        gd.meta.from_numpy(meta.astype(np.int32))
+        gd.fmeta.from_numpy(fm.astype(self._np_float))
+        purpose = self._grid_purpose()
+        G.grid_from_keys(gd, self.n, purpose[1])
+        gd.fmeta[1] = float(fm[1])                # what the build that made it set
+        gd.kept_for = purpose
 
     def integrate(self, v_cruise: float = 0.0) -> None:
         """Advance x, v by one step using the last computed forces."""

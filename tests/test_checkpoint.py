@@ -353,3 +353,23 @@ def test_a_state_file_of_a_non_finite_state_is_not_written(backend, tmp_path):
         assert sorted(p.name for p in tmp_path.iterdir()) == ["good.npz"]
     finally:
         sim.release()
+
+
+def test_resume_with_a_kept_grid_is_exact(backend, tmp_path):
+    """A grid kept over steps (grid_slack: cells with room, slow UAVs) is in the
+    checkpoint, buckets and all, so the resumed run keeps and builds it at the same
+    steps and continues bit for bit."""
+    cfg = small_config(n=10000, seed=2, model__dt=0.002, formation__min_steps=250,
+                       formation__max_steps=250, consensus__enabled=False,
+                       migration__enabled=False, output__checkpoint_every=100,
+                       output__log_every=10)
+    out = tmp_path / "run"
+    assert ts.run(cfg, out).status == "completed"
+    with np.load(out / FILE_NAME) as ck:
+        assert int(ck["step"]) == 200 and "grid_key" in ck  # kept at the last checkpoint
+    ref_csv = (out / "metrics.csv").read_bytes()
+    ref = final_arrays(out)
+    res = resume_as_if_interrupted(out)                    # from that checkpoint
+    assert res.status == "completed"
+    assert (out / "metrics.csv").read_bytes() == ref_csv
+    assert final_arrays(out) == ref

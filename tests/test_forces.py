@@ -375,7 +375,7 @@ def test_forces_do_not_depend_on_the_folded_cell_side(backend, N0):
         got = []
         for side in (2.0, 3.0, 5.0, 8.0, 16.0):
             sim.fields.grid.fmeta[1] = side
-            G.grid_build(sim.fields.swarm, sim.fields.grid, sim.n, ctl.grid_cell())
+            G.grid_build(sim.fields.swarm, sim.fields.grid, sim.n, ctl.grid_cell(), 0.0)
             assert int(sim.fields.grid.meta[0]) == 2
             assert 1.0 / float(sim.fields.grid.fmeta[0]) == pytest.approx(side)
             ctl.forces(sim.n, sim.n_active, True)

@@ -156,3 +156,172 @@ def test_metrics_pass_of_every_group_size_equals_brute_force(backend, N0):
         assert near == int(np.triu(d < sim.cfg.safety).sum()) > 0
     finally:
         sim.release()
+
+
+# -- a grid kept while the UAVs move (grid_slack) ------------------------------------
+
+def roomy_swarm(dim):
+    """9999 UAVs in 3 x 3 (x 1) patches of spacing 1.2 m: many pairs within r0, over a box
+    whose cells (3.5-4 m: sized by the box, a dense grid) leave room for the slack."""
+    rng = np.random.default_rng(17 + dim)
+    patch = np.stack(np.meshgrid(np.arange(3), np.arange(3)), -1).reshape(-1, 2) * 1.2
+    if dim == 3:
+        patch = np.concatenate([patch, np.zeros((9, 1))], 1)
+    spread = 450.0 if dim == 2 else 100.0
+    return (rng.uniform(0, spread, (1111, 1, dim)) + patch[None]).reshape(-1, dim)
+
+
+def tree_neighbours(x, radius):
+    """:func:`conftest.brute_neighbours`'s count and fingerprint, from a k-d tree (the
+    pairs it finds within ``radius``, kept where the float64 distance is below it)."""
+    from scipy.spatial import cKDTree
+
+    pr = cKDTree(x).query_pairs(radius * (1 + 1e-9), output_type="ndarray")
+    pr = pr[np.linalg.norm(x[pr[:, 0]] - x[pr[:, 1]], axis=1) < radius]
+    cnt = np.bincount(pr.ravel(), minlength=x.shape[0])
+    ids = np.zeros(x.shape[0], np.int64)
+    np.add.at(ids, pr[:, 0], (pr[:, 1] + 1) ** 2)
+    np.add.at(ids, pr[:, 1], (pr[:, 0] + 1) ** 2)
+    return cnt, ids
+
+
+def neighbours_equal_brute_force(sim):
+    from taichi_swarm.kernels import grid as G
+
+    xs = slots(sim, sim.fields.swarm.x)
+    for radius in (sim.cfg.model.r0, 0.7 * sim.cfg.model.r0):
+        cnt = np.zeros(sim.n, np.int32)
+        ids = np.zeros(sim.n, np.int64)
+        G.grid_neighbours(sim.fields.swarm, sim.fields.grid, sim.n, radius, cnt, ids)
+        want_cnt, want_ids = tree_neighbours(xs, radius)
+        assert want_cnt.sum() > sim.n                  # (pairs enough to miss some)
+        np.testing.assert_array_equal(cnt, want_cnt)
+        np.testing.assert_array_equal(ids, want_ids)
+
+
+def move_slots(sim, delta):
+    """Move the UAVs by ``delta`` (n, dim) in slot order behind the engine's back (as its
+    integration does: the engine is not told)."""
+    x = sim.fields.swarm.x.to_numpy()
+    x[: sim.n] += delta.astype(x.dtype)
+    sim.fields.swarm.x.from_numpy(x)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_kept_grid_finds_every_neighbour_while_the_uavs_move(backend, dim):
+    """Built with a slack s, the grid serves moved UAVs while each lies within 3/4 s of
+    the cell it was sorted into (its queries reach s further): the same neighbours as
+    brute force after every UAV moved up to 0.7 s (the extreme ones out of the swarm's
+    box too), and a build as soon as one is 0.8 s past its cell."""
+    from taichi_swarm.kernels import grid as G
+
+    sim = make_sim(roomy_swarm(dim))
+    gd, sw = sim.fields.grid, sim.fields.swarm
+    try:
+        s = sim.cfg.grid_slack * sim.cfg.model.r0
+        sim.neighbour_grid()
+        assert int(gd.meta[0]) == 1 and float(gd.fmeta[2]) == pytest.approx(s)
+        side = 1.0 / float(gd.fmeta[0])
+        assert side > sim.cfg.model.r0 + s
+        assert sim.grid_builds == 1
+        rng = np.random.default_rng(3)
+        for _ in range(3):                               # moves from the build's positions
+            delta = rng.uniform(-0.7 * s, 0.7 * s, (sim.n, dim))
+            xs = slots(sim, sw.x)
+            for d in range(dim):                         # the extremes leave the box
+                delta[np.argmin(xs[:, d]), d] = -0.7 * s
+                delta[np.argmax(xs[:, d]), d] = 0.7 * s
+            move_slots(sim, delta)
+            assert G.grid_outdated(sw, gd, sim.n) == 0
+            sim.neighbour_grid()
+            assert sim.grid_builds == 1                  # kept
+            neighbours_equal_brute_force(sim)
+            move_slots(sim, -delta)
+        xs = slots(sim, sw.x)                            # one UAV past its cell's border
+        inv = float(gd.fmeta[0])
+        border = (np.floor(xs[0, 0] * inv) + 1) / inv
+        for past, outdated in ((0.7, 0), (0.8, 1)):
+            delta = np.zeros((sim.n, dim))
+            delta[0, 0] = border + past * s - xs[0, 0]
+            move_slots(sim, delta)
+            assert G.grid_outdated(sw, gd, sim.n) == outdated
+            move_slots(sim, -delta)
+        move_slots(sim, np.full((sim.n, dim), 0.8 * s))   # all of them: built again
+        sim.neighbour_grid()
+        assert sim.grid_builds == 2
+        neighbours_equal_brute_force(sim)
+    finally:
+        sim.release()
+
+
+def test_grid_is_built_again_when_it_cannot_be_kept(backend):
+    """Kept only for the same purpose: a new state, another build on the grid (the
+    heading schedule's), or grid_slack = 0 build it again; so does a grid of cells
+    without room for the slack (side r0: a dense start)."""
+    from taichi_swarm.kernels import grid as G
+
+    x = roomy_swarm(2)
+    for slack, want in ((0.25, [1, 1, 2, 3, 3]), (0.0, [1, 2, 3, 4, 5])):
+        sim = make_sim(x, grid_slack=slack)
+        try:
+            got = []
+            sim.neighbour_grid()
+            got.append(sim.grid_builds)
+            sim.neighbour_grid()                         # nothing moved
+            got.append(sim.grid_builds)
+            st = sim.state()
+            sim.set_state(st.x, st.v, st.psi)            # a new state (the same positions)
+            sim.neighbour_grid()
+            got.append(sim.grid_builds)
+            G.grid_build(sim.fields.swarm, sim.fields.grid, sim.n_active, 3.0, 0.0)
+            sim.fields.grid.kept_for = None              # (what the heading schedule does)
+            sim.neighbour_grid()
+            got.append(sim.grid_builds)
+            sim.neighbour_grid()
+            got.append(sim.grid_builds)
+            assert got == want, slack
+        finally:
+            sim.release()
+    sim = make_sim(scatter(400, 30.0, 21))               # cells of side r0: no room
+    try:
+        for _ in range(3):
+            sim.neighbour_grid()
+        assert float(sim.fields.grid.fmeta[2]) == 0.0 and sim.grid_builds == 3
+    finally:
+        sim.release()
+
+
+def test_a_kept_grid_round_trips_through_its_state(backend):
+    """Engine.grid_state / load_grid_state (a checkpoint's grid): the restored grid is
+    kept and finds the same neighbours; a damaged one is refused in one line."""
+    from taichi_swarm.kernels import grid as G
+
+    sim = make_sim(roomy_swarm(2))
+    try:
+        sim.neighbour_grid()
+        saved = sim.grid_state()
+        assert set(saved) == {"grid_meta", "grid_fmeta", "grid_key"}
+        G.grid_build(sim.fields.swarm, sim.fields.grid, sim.n, 7.0, 0.0)   # another grid
+        sim.fields.grid.kept_for = None
+        sim.load_grid_state(saved)
+        np.testing.assert_array_equal(sim.fields.grid.meta.to_numpy(), saved["grid_meta"])
+        sim.neighbour_grid()
+        assert sim.grid_builds == 1                      # the restored grid is kept
+        neighbours_equal_brute_force(sim)
+
+        def beyond(d):
+            d["grid_key"][0] = 10 ** 8
+
+        def short(d):
+            d["grid_key"] = d["grid_key"][:-1]
+
+        def folded(d):
+            d["grid_meta"][0] = 2
+
+        for damage in (beyond, short, folded):
+            bad = {k: v.copy() for k, v in saved.items()}
+            damage(bad)
+            with pytest.raises(ValueError, match="grid_key, grid_meta, grid_fmeta: not a grid"):
+                sim.load_grid_state(bad)
+    finally:
+        sim.release()

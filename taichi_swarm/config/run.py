@@ -54,6 +54,13 @@ class Config:
     controller: str = "multilayer"
     """the force law: 'multilayer' (the paper's) or 'olfati_saber' (flat flocking,
     section [flocking])"""
+    grid_slack: float = 0.25
+    """how far a UAV may move before the neighbour grid is built again, as a fraction of
+    the grid's smallest cell side (r0 for the paper's controller): the grid's queries
+    reach that much further, and a grid is kept while every UAV lies within 3/4 of it of
+    its cell. 0 builds it every step. The same neighbours either way; it decides the
+    speed, and which subgroups walk their cells once (the same sums: at most the last
+    bits of a force change)"""
     model: ModelConfig = field(default_factory=ModelConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
     consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
@@ -98,6 +105,10 @@ class Config:
                 _coerce(f"{name}.{f.name}", hints[f.name], getattr(sec, f.name))
         _check(1 <= self.n <= 100_000_000, "n", "an integer in [1, 1e8]", self.n)
         _check(1 <= self.N0 <= MAX_N0, "N0", f"an integer in [1, {MAX_N0}]", self.N0)
+        _check(isinstance(self.grid_slack, (int, float)) and not isinstance(self.grid_slack, bool)
+               and 0.0 <= self.grid_slack <= 1.0, "grid_slack",
+               "a number in [0, 1] (a fraction of the grid's cell side; 0 = build it every step)",
+               self.grid_slack)
         _check(0 <= self.seed < 2**63, "seed", "an integer in [0, 2^63)", self.seed)
         _check(self.dim in (2, 3), "dim", "2 or 3", self.dim)
         _check(0 <= self.height <= MAX_COORD, "height", f"in [0, {MAX_COORD:g}] m (0 = a cube)",
