@@ -14,15 +14,16 @@ and reports:
   integration, yaw consensus at the top layer) plus the metrics of a logged
   step amortised over ``--log-every`` steps, after warm-up (without the
   proximity-graph columns, ``output.proximity = "no"``);
-- ``grid_builds``: the share of those steps that built the neighbour grid (the
-  others kept the last one, see ``grid_slack`` in the README's configuration);
+- ``grid_builds``: the share of those steps that built the neighbour grid (with
+  ``--grid-slack`` > 0 the others kept the last one: the config's ``grid_slack``);
 - ``ms_plain_step`` and ``ms_metrics``: a step without metrics, and what a
   logged step's metrics add to it: medians over ``--reps`` more steps, each of
   which computes its forces twice on the same state, alone and with the metrics,
   each building the grid (a sync after each part, so on a GPU these include the
-  waits ``ms_step`` hides); ``ms_kept_grid_step``: the plain step when the grid is
-  kept (forces a third time on the same state: the check that the grid still
-  serves instead of a build), what a step costs once the swarm moves slowly;
+  waits ``ms_step`` hides); with ``--grid-slack`` > 0, ``ms_kept_grid_step``: the
+  plain step when the grid is kept (forces a third time on the same state: the
+  check that the grid still serves instead of a build), what a step costs once
+  the swarm moves slowly;
 - ``ref_ms_step``: the same step in vectorised numpy + scipy cKDTree
   (``taichi_swarm.reference.NumpyStepper`` and ``reference.yaw_step``);
 - ``topology_s``: building the multi-layer graph; ``tightness`` and
@@ -93,7 +94,8 @@ def start_state(cfg, start: str):
 
 def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: bool,
            N0: int = 2, start: str = "paper", dense_factor: float = 100.0,
-           dense_warmup: int = 10, dim: int = 2, topology_only: bool = False) -> dict:
+           dense_warmup: int = 10, dim: int = 2, topology_only: bool = False,
+           grid_slack: float = 0.0) -> dict:
     """Measure one n in this process; returns a row of FIELDS."""
     import taichi as ti
 
@@ -104,7 +106,7 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     from taichi_swarm.topology import build_topology, subgroup_tightness
 
     be = None if topology_only else init_backend(arch, threads)
-    d: dict = {"n": n, "N0": N0, "dim": dim,
+    d: dict = {"n": n, "N0": N0, "dim": dim, "grid_slack": grid_slack,
                "output": {"proximity": "no"}}   # as before the proximity columns
     if start == "dense":
         d["density"] = dense_factor * (PAPER_DENSITY if dim == 2 else PAPER_DENSITY ** 1.5)
@@ -222,7 +224,8 @@ def run_worker(n: int, args: argparse.Namespace, cache: str | None, mode: str = 
     cmd = [sys.executable, __file__, "--worker", str(n), "--arch", args.arch, "--threads",
            str(args.threads), "--log-every", str(args.log_every), "--reps", str(args.reps),
            "--mode", mode, "--N0", str(N0), "--start", start, "--dense-factor",
-           str(args.dense_factor), "--dense-warmup", str(args.dense_warmup), "--dim", str(dim)]
+           str(args.dense_factor), "--dense-warmup", str(args.dense_warmup), "--dim", str(dim),
+           "--grid-slack", str(args.grid_slack)]
     if args.no_greedy:
         cmd.append("--no-greedy")
     if args.topology_only:
@@ -248,19 +251,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dense-warmup", type=int, default=10)
     ap.add_argument("--dim", nargs="+", type=int, default=[2], choices=[2, 3],
                     help="dimensions: 2 (the plane), 3 (space)")
+    ap.add_argument("--grid-slack", type=float, default=0.0,
+                    help="the config's grid_slack (0, the default: the grid built every step)")
     ap.add_argument("--topology-only", action="store_true",
                     help="time the layer-graph build alone")
     ap.add_argument("--out", default="runs/benchmark")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--mode", default="engine", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if not 0.0 <= args.grid_slack <= 1.0:
+        ap.error(f"--grid-slack: must be in [0, 1] (the config's grid_slack), got {args.grid_slack:g}")
     if args.worker is not None:
         if args.mode == "reference":
             row = reference_worker(args.worker, args.log_every, args.N0[0], args.dim[0])
         else:
             row = worker(args.worker, args.arch, args.threads, args.log_every, args.reps,
                          not args.no_greedy, args.N0[0], args.start[0], args.dense_factor,
-                         args.dense_warmup, args.dim[0], args.topology_only)
+                         args.dense_warmup, args.dim[0], args.topology_only, args.grid_slack)
         print(json.dumps(row))
         return 0
     out = Path(args.out)

@@ -359,7 +359,8 @@ def test_resume_with_a_kept_grid_is_exact(backend, tmp_path):
     """A grid kept over steps (grid_slack: cells with room, slow UAVs) is in the
     checkpoint, buckets and all, so the resumed run keeps and builds it at the same
     steps and continues bit for bit."""
-    cfg = small_config(n=10000, seed=2, model__dt=0.002, formation__min_steps=250,
+    cfg = small_config(n=10000, seed=2, grid_slack=0.25, model__dt=0.002,
+                       formation__min_steps=250,
                        formation__max_steps=250, consensus__enabled=False,
                        migration__enabled=False, output__checkpoint_every=100,
                        output__log_every=10)

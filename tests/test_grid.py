@@ -215,7 +215,7 @@ def test_kept_grid_finds_every_neighbour_while_the_uavs_move(backend, dim):
     box too), and a build as soon as one is 0.8 s past its cell."""
     from taichi_swarm.kernels import grid as G
 
-    sim = make_sim(roomy_swarm(dim))
+    sim = make_sim(roomy_swarm(dim), grid_slack=0.25)
     gd, sw = sim.fields.grid, sim.fields.swarm
     try:
         s = sim.cfg.grid_slack * sim.cfg.model.r0
@@ -282,7 +282,7 @@ def test_grid_is_built_again_when_it_cannot_be_kept(backend):
             assert got == want, slack
         finally:
             sim.release()
-    sim = make_sim(scatter(400, 30.0, 21))               # cells of side r0: no room
+    sim = make_sim(scatter(400, 30.0, 21), grid_slack=0.25)   # cells of side r0: no room
     try:
         for _ in range(3):
             sim.neighbour_grid()
@@ -296,7 +296,7 @@ def test_a_kept_grid_round_trips_through_its_state(backend):
     kept and finds the same neighbours; a damaged one is refused in one line."""
     from taichi_swarm.kernels import grid as G
 
-    sim = make_sim(roomy_swarm(2))
+    sim = make_sim(roomy_swarm(2), grid_slack=0.25)
     try:
         sim.neighbour_grid()
         saved = sim.grid_state()

@@ -54,13 +54,16 @@ class Config:
     controller: str = "multilayer"
     """the force law: 'multilayer' (the paper's) or 'olfati_saber' (flat flocking,
     section [flocking])"""
-    grid_slack: float = 0.25
+    grid_slack: float = 0.0
     """how far a UAV may move before the neighbour grid is built again, as a fraction of
-    the grid's smallest cell side (r0 for the paper's controller): the grid's queries
-    reach that much further, and a grid is kept while every UAV lies within 3/4 of it of
-    its cell. 0 builds it every step. The same neighbours either way; it decides the
-    speed, and which subgroups walk their cells once (the same sums: at most the last
-    bits of a force change)"""
+    the grid's smallest cell side (r0 for the paper's controller), at most the room its
+    cells have (cells wider than that side: a dense grid sized by the swarm's box); the
+    grid's queries reach that much further, and a grid is kept while every UAV lies
+    within 3/4 of it of its cell. 0 (the default) builds it every step. The same
+    neighbours either way; it changes which subgroups walk their cells once (the same
+    sums, with the last bits of some forces changed), so a run's trajectory is not the
+    same bytes as with 0. For large swarms in slow phases (0.25: a plain step at 10^6
+    with the grid kept 15-21% faster, README "Performance")"""
     model: ModelConfig = field(default_factory=ModelConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
     consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
