@@ -73,7 +73,7 @@ FIELDS = ["n", "dim", "N0", "start", "layers", "ms_step", "grid_builds", "ms_pla
           "ms_metrics", "ms_kept_grid_step",
           "uav_steps_per_s", "ref_ms_step", "speedup", "topology_s",
           "tightness", "greedy_tightness", "first_step_cold_s", "first_step_warm_s",
-          "peak_rss_mb", "arch", "threads"]
+          "peak_rss_mb", "arch", "threads", "grid_slack"]
 
 
 PAPER_DENSITY = 27 / 25.0 ** 2          # UAVs per m^2
@@ -116,7 +116,8 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     topo = build_topology(st.x, cfg.N0)
     topo_s = time.perf_counter() - t
     row: dict = {"n": n, "dim": dim, "N0": N0, "start": start, "layers": topo.n_layers, "topology_s": round(topo_s, 3),
-                 "arch": "-" if be is None else arch, "threads": "-" if be is None else be.threads}
+                 "arch": "-" if be is None else arch, "threads": "-" if be is None else be.threads,
+                 "grid_slack": grid_slack}
     row["tightness"] = round(subgroup_tightness(st.x, topo.subgroup_of_ids()), 4)
     if greedy and n <= 100_000:
         row["greedy_tightness"] = round(subgroup_tightness(

@@ -22,9 +22,10 @@ A dense grid may be kept for several steps (:func:`grid_outdated`): built with a
 ``slack`` s > 0 [m], every query reaches s further than it asks, and the grid stays
 valid while every UAV lies within 3/4 s of the cell it was sorted into (along each
 axis), so a query still visits the cell of every UAV within its radius; the last
-quarter of s is a margin for rounding. The gathers'
-distance tests keep the same neighbours as a fresh grid, and their order-free sums
-give the same bits. A folded grid is rebuilt every step (its queries keep only the
+quarter of s is a margin for rounding. The gathers' distance tests keep the same
+neighbours as a fresh grid would (which subgroups take the one-walk path of
+kernels/forces.py follows the reach in cells, and with it the last bits of their
+forces, see ``grid_slack`` in taichi_swarm/config/run.py). A folded grid is rebuilt every step (its queries keep only the
 UAVs whose current cell they want, so a stale bucket would hide a neighbour).
 """
 
@@ -592,3 +593,37 @@ def grid_candidates(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: flo
     for i in range(n):
         c0, c1 = reach(gm, inv, sw.x[i], radius)
         count[i] = gather(gd, sw.x, gm, inv, c0, c1, visit_pair, None, 0, None)
+
+
+def kept_grid_problem(meta, fmeta, key, n: int, dim: int, cap: int, min_cell: float):
+    """What is wrong with a kept grid's saved state (``Engine.grid_state``: ``meta``
+    (8,) int, ``fmeta`` (3,) float, ``key`` (n,) int) for n UAVs in ``dim`` dimensions
+    of capacity ``cap`` and cell side at least ``min_cell`` [m], or None: a dense grid
+    with a slack, its cells within the buckets in use, every key a cell of it. (Python,
+    not a kernel: run before anything is restored.)"""
+    import numpy as np
+
+    from .fields import GridFields
+    from .limits import power_of_two_for
+
+    meta, fmeta, key = np.asarray(meta), np.asarray(fmeta), np.asarray(key)
+    if (meta.shape != (8,) or fmeta.shape != (3,) or key.shape != (n,)
+            or not np.issubdtype(meta.dtype, np.integer) or not np.issubdtype(key.dtype, np.integer)
+            or not np.issubdtype(fmeta.dtype, np.floating) or not np.all(np.isfinite(fmeta))):
+        return "shapes or types"
+    m = [int(v) for v in meta]
+    T, B = GridFields.BUCKETS_PER_UAV * power_of_two_for(cap), GridFields.BLOCK
+    inv, folded_side, slack = (float(v) for v in fmeta)
+    counts = [m[3], m[4]] + ([m[6]] if dim == 3 else [])
+    cells = 1
+    for c in counts:
+        cells *= c
+    if m[0] != DENSE or min(counts) < 1 or cells > T or m[7] != -(-cells // B):
+        return "not a dense grid of its buckets"
+    if max(abs(m[1]), abs(m[2]), abs(m[5])) > CELL_CLAMP:
+        return "cells beyond the clamp"
+    if not (inv > 0 and 0 < slack <= 1.0 / inv - min_cell * (1 - 1e-6) and folded_side >= 0):
+        return "cell side or slack"
+    if n and not (0 <= int(key.min()) and int(key.max()) < cells):
+        return "a key beyond its cells"
+    return None

@@ -145,6 +145,17 @@ def _read_checkpoint(path: Path, cfg: Config, run_dir: Path | None) -> dict[str,
                 for v in state.values()) or (cfg.controller == "olfati_saber"
                                              and set(state) != {"q_r", "p_r"}):
             raise ValueError(f"resume: {path} holds an invalid controller state")
+    if any(k in d for k in ("grid_key", "grid_meta", "grid_fmeta")):   # a kept grid
+        from taichi_swarm.kernels.grid import kept_grid_problem
+        from taichi_swarm.kernels.limits import capacity_for
+
+        n_now = d["x"].shape[0]
+        missing = [k for k in ("grid_key", "grid_meta", "grid_fmeta") if k not in d]
+        problem = (f"missing {', '.join(missing)}" if missing else kept_grid_problem(
+            d["grid_meta"], d["grid_fmeta"], d["grid_key"], n_now, cfg.dim,
+            capacity_for(n_now), 0.0))
+        if problem is not None:
+            raise ValueError(f"resume: {path} holds an invalid kept grid ({problem})")
     d["child_ptr"] = [d[f"child_ptr_{m}"] for m in range(1, int(d["n_levels"]) + 1)]
     topo = Topology(order=d["order"], child_ptr=tuple(d["child_ptr"]), g=cfg.g)
     try:

@@ -206,13 +206,15 @@ class Engine:
         if slack > 0 and gd.kept_for == purpose and not G.grid_outdated(sw, gd, n):
             return
         G.grid_build(sw, gd, n, cell, slack)
-        gd.kept_for = purpose if slack > 0 else None
-        self.grid_builds += 1
+        self.grid_builds += 1              # kept only if it has room for a slack (dense,
+        keep = slack > 0 and int(gd.meta[0]) == G.DENSE and float(gd.fmeta[2]) > 0  # cells
+        gd.kept_for = purpose if keep else None                                 # > cell)
 
     def grid_state(self) -> dict[str, np.ndarray]:
-        """The kept neighbour grid as a checkpoint holds it (empty if none is kept): its
-        parameters and every slot's bucket, from which :meth:`load_grid_state` rebuilds
-        the same grid, so a resumed run keeps and rebuilds it at the same steps."""
+        """The kept neighbour grid as a checkpoint holds it (empty if none is kept: then
+        the next step builds one, resumed or not): its parameters and every slot's
+        bucket, from which :meth:`load_grid_state` rebuilds the same grid, so a resumed
+        run keeps and builds grids at the same steps."""
         gd = self.fields.grid
         if gd.kept_for is None:
             return {}
@@ -220,27 +222,28 @@ class Engine:
                 "grid_key": gd.key.to_numpy()[: self.n]}
 
     def load_grid_state(self, arrays: Any) -> None:
-        """Restore the grid :meth:`grid_state` saved (nothing if it saved none)."""
+        """Restore the grid :meth:`grid_state` saved (nothing if it saved none); a damaged
+        one raises ValueError (one line) before anything is written
+        (:func:`kernels.grid.kept_grid_problem`, which the checkpoint's reader also runs)."""
         from taichi_swarm.kernels import grid as G
 
         if "grid_key" not in arrays:
             return
         gd = self.fields.grid
-        saved = np.asarray(arrays["grid_key"])
-        meta = np.asarray(arrays.get("grid_meta", ()))
-        fm = np.asarray(arrays.get("grid_fmeta", ()), np.float64)
-        if (saved.shape != (self.n,) or meta.shape != gd.meta.shape or fm.shape != gd.fmeta.shape
-                or not np.issubdtype(saved.dtype, np.integer) or meta[0] != 1
-                or not 0 < meta[7] * gd.BLOCK <= gd.T or not np.all(np.isfinite(fm))
-                or saved.size and not 0 <= saved.min() <= saved.max() < meta[7] * gd.BLOCK):
-            raise ValueError("checkpoint: grid_key, grid_meta, grid_fmeta: not a grid of "
-                             f"{self.n} UAVs this build can restore")
-        key = np.zeros(gd.key.shape, np.int32)
-        key[: self.n] = saved
-        gd.key.from_numpy(key)
-        gd.meta.from_numpy(meta.astype(np.int32))
-        gd.fmeta.from_numpy(fm.astype(self._np_float))
         purpose = self._grid_purpose()
+        missing = [k for k in ("grid_meta", "grid_fmeta") if k not in arrays]
+        problem = (f"missing {', '.join(missing)}" if missing else G.kept_grid_problem(
+            arrays["grid_meta"], arrays["grid_fmeta"], arrays["grid_key"], self.n,
+            self.cfg.dim, self.fields.cap, purpose[1]))
+        if problem is not None:
+            raise ValueError(f"checkpoint: grid_key, grid_meta, grid_fmeta: not a kept grid of "
+                             f"{self.n} UAVs ({problem})")
+        fm = np.asarray(arrays["grid_fmeta"], np.float64)
+        key = np.zeros(gd.key.shape, np.int32)
+        key[: self.n] = arrays["grid_key"]
+        gd.key.from_numpy(key)
+        gd.meta.from_numpy(np.asarray(arrays["grid_meta"]).astype(np.int32))
+        gd.fmeta.from_numpy(fm.astype(self._np_float))
         G.grid_from_keys(gd, self.n, purpose[1])
         gd.fmeta[1] = float(fm[1])                # what the build that made it set
         gd.kept_for = purpose

@@ -301,10 +301,12 @@ def test_sighup_checkpoints_like_sigint(tmp_path):
     assert cli("resume", out, "--quiet").returncode == 0
 
 
-def test_resume_with_groups_of_four_in_a_folded_grid_is_exact(backend, tmp_path):
+@pytest.mark.parametrize("slack", [0.0, 0.25])
+def test_resume_with_groups_of_four_in_a_folded_grid_is_exact(backend, tmp_path, slack):
     """N0 = 3 (groups of 3 and 4) and 1% far outliers: a folded grid, whose cell side
     follows the last build and decides which groups take the one-walk path; it is in the
-    checkpoint, so the resumed run continues bit for bit (without it, this run differs)."""
+    checkpoint, so the resumed run continues bit for bit (without it, this run differs).
+    With a grid_slack the folded grid is not kept, and nothing of it is saved."""
     from taichi_swarm.io import save_state
     from taichi_swarm.state import InitialState
 
@@ -315,12 +317,14 @@ def test_resume_with_groups_of_four_in_a_folded_grid_is_exact(backend, tmp_path)
     x[: n // 100] += 5e4
     init = tmp_path / "start.npz"
     save_state(init, InitialState(x, np.zeros_like(x), np.zeros(n), 0))
-    cfg = small_config(n=n, N0=3, init=str(init), formation__min_steps=260,
+    cfg = small_config(n=n, N0=3, init=str(init), grid_slack=slack, formation__min_steps=260,
                        formation__max_steps=260, consensus__enabled=False,
                        migration__enabled=False, output__checkpoint_every=150,
                        output__log_every=5)
     out = tmp_path / "run"
     assert ts.run(cfg, out).status == "completed"
+    with np.load(out / FILE_NAME) as ck:
+        assert "grid_key" not in ck
     ref_csv = (out / "metrics.csv").read_bytes()
     ref = final_arrays(out)
     assert resume_as_if_interrupted(out).status == "completed"
@@ -366,8 +370,8 @@ def test_resume_with_a_kept_grid_is_exact(backend, tmp_path):
                        output__log_every=10)
     out = tmp_path / "run"
     assert ts.run(cfg, out).status == "completed"
-    with np.load(out / FILE_NAME) as ck:
-        assert int(ck["step"]) == 200 and "grid_key" in ck  # kept at the last checkpoint
+    with np.load(out / FILE_NAME) as ck:       # a grid kept at the last checkpoint
+        assert int(ck["step"]) == 200 and ck["grid_meta"][0] == 1 and ck["grid_fmeta"][2] > 0
     ref_csv = (out / "metrics.csv").read_bytes()
     ref = final_arrays(out)
     res = resume_as_if_interrupted(out)                    # from that checkpoint

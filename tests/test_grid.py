@@ -237,15 +237,21 @@ def test_kept_grid_finds_every_neighbour_while_the_uavs_move(backend, dim):
             assert sim.grid_builds == 1                  # kept
             neighbours_equal_brute_force(sim)
             move_slots(sim, -delta)
-        xs = slots(sim, sw.x)                            # one UAV past its cell's border
-        inv = float(gd.fmeta[0])
-        border = (np.floor(xs[0, 0] * inv) + 1) / inv
-        for past, outdated in ((0.7, 0), (0.8, 1)):
-            delta = np.zeros((sim.n, dim))
-            delta[0, 0] = border + past * s - xs[0, 0]
-            move_slots(sim, delta)
-            assert G.grid_outdated(sw, gd, sim.n) == outdated
-            move_slots(sim, -delta)
+        xs = slots(sim, sw.x)                   # one UAV past a face of its cell, along
+        inv = float(gd.fmeta[0])                # every axis, both ways; and the swarm's
+        ext = [int(np.argmin(xs[:, 0])), int(np.argmax(xs[:, 0]))]   # extremes past the
+        for i in [0] + ext:                                         # grid's outermost cells
+            for d in range(dim):
+                for face in (0, 1):
+                    if i in ext and (d != 0 or face != ext.index(i)):
+                        continue
+                    border = (np.floor(xs[i, d] * inv) + face) / inv
+                    for past, outdated in ((0.7, 0), (0.8, 1)):
+                        delta = np.zeros((sim.n, dim))
+                        delta[i, d] = border + (past if face else -past) * s - xs[i, d]
+                        move_slots(sim, delta)
+                        assert G.grid_outdated(sw, gd, sim.n) == outdated, (i, d, face, past)
+                        move_slots(sim, -delta)
         move_slots(sim, np.full((sim.n, dim), 0.8 * s))   # all of them: built again
         sim.neighbour_grid()
         assert sim.grid_builds == 2
@@ -255,14 +261,12 @@ def test_kept_grid_finds_every_neighbour_while_the_uavs_move(backend, dim):
 
 
 def test_grid_is_built_again_when_it_cannot_be_kept(backend):
-    """Kept only for the same purpose: a new state, another build on the grid (the
-    heading schedule's), or grid_slack = 0 build it again; so does a grid of cells
+    """Kept only for the same purpose: a new state, the Vicsek heading schedule's build
+    on the same fields, or grid_slack = 0 build it again; so does a grid of cells
     without room for the slack (side r0: a dense start)."""
-    from taichi_swarm.kernels import grid as G
-
     x = roomy_swarm(2)
     for slack, want in ((0.25, [1, 1, 2, 3, 3]), (0.0, [1, 2, 3, 4, 5])):
-        sim = make_sim(x, grid_slack=slack)
+        sim = make_sim(x, grid_slack=slack, consensus__schedule="vicsek")
         try:
             got = []
             sim.neighbour_grid()
@@ -273,8 +277,8 @@ def test_grid_is_built_again_when_it_cannot_be_kept(backend):
             sim.set_state(st.x, st.v, st.psi)            # a new state (the same positions)
             sim.neighbour_grid()
             got.append(sim.grid_builds)
-            G.grid_build(sim.fields.swarm, sim.fields.grid, sim.n_active, 3.0, 0.0)
-            sim.fields.grid.kept_for = None              # (what the heading schedule does)
+            sim.heading_step(0)                          # its own grid, on the same fields
+            assert sim.fields.grid.kept_for is None
             sim.neighbour_grid()
             got.append(sim.grid_builds)
             sim.neighbour_grid()
@@ -321,7 +325,71 @@ def test_a_kept_grid_round_trips_through_its_state(backend):
         for damage in (beyond, short, folded):
             bad = {k: v.copy() for k, v in saved.items()}
             damage(bad)
-            with pytest.raises(ValueError, match="grid_key, grid_meta, grid_fmeta: not a grid"):
+            with pytest.raises(ValueError, match="grid_key, grid_meta, grid_fmeta: not a kept"):
                 sim.load_grid_state(bad)
+    finally:
+        sim.release()
+
+
+@pytest.mark.parametrize("N0", [1, 2, 3, 4, 5])
+def test_metrics_pass_on_a_kept_grid_equals_brute_force(backend, N0):
+    """Every group path of the formation kernel (compact groups, triangles, chunks, the
+    per-member walk) on a kept grid after moves of up to 0.7 s: each UAV's nearest
+    distance within r0 and the near misses as brute force finds them."""
+    from scipy.spatial import cKDTree
+
+    sim = make_sim(roomy_swarm(2), N0, grid_slack=0.25)
+    try:
+        s = sim.cfg.grid_slack * sim.cfg.model.r0
+        sim.neighbour_grid()
+        move_slots(sim, np.random.default_rng(N0).uniform(-0.7 * s, 0.7 * s, (sim.n, 2)))
+        sim.compute_forces(with_metrics=True)
+        assert sim.grid_builds == 1                      # kept
+        r0 = sim.cfg.model.r0
+        xs = slots(sim, sim.fields.swarm.x)
+        tree = cKDTree(xs)
+        nearest = tree.query(xs, k=2)[0][:, 1]
+        tol = TOL[sim.cfg.precision]["distances"]
+        np.testing.assert_allclose(slots(sim, sim.fields.swarm.dmin), np.minimum(nearest, r0),
+                                   rtol=tol, atol=tol)
+        assert (nearest < r0).sum() > sim.n // 2
+        pr = tree.query_pairs(sim.cfg.safety * (1 + 1e-9), output_type="ndarray")
+        near = int((np.linalg.norm(xs[pr[:, 0]] - xs[pr[:, 1]], axis=1) < sim.cfg.safety).sum())
+        assert int(sim.fields.swarm.near.to_numpy()[: sim.n].sum()) == near
+    finally:
+        sim.release()
+
+
+def test_a_damaged_kept_grid_is_named(backend):
+    """kernels.grid.kept_grid_problem, which a checkpoint's reader runs before anything
+    is restored: each damage that would index outside the grid's fields is refused."""
+    from taichi_swarm.kernels import grid as G
+
+    sim = make_sim(roomy_swarm(2), grid_slack=0.25)
+    try:
+        sim.neighbour_grid()
+        ok = sim.grid_state()
+        args = (sim.n, 2, sim.fields.cap, sim.cfg.model.r0)
+        assert G.kept_grid_problem(ok["grid_meta"], ok["grid_fmeta"], ok["grid_key"], *args) is None
+
+        def damaged(name, index, value, dtype=None):
+            d = {k: v.copy() for k, v in ok.items()}
+            if dtype is not None:
+                d[name] = d[name].astype(dtype)
+            d[name][index] = value
+            return G.kept_grid_problem(d["grid_meta"], d["grid_fmeta"], d["grid_key"], *args)
+
+        assert damaged("grid_meta", 7, 2 ** 22 + 1) == "not a dense grid of its buckets"
+        assert damaged("grid_meta", 3, 0) == "not a dense grid of its buckets"
+        assert damaged("grid_meta", 4, 10 ** 6) == "not a dense grid of its buckets"
+        assert damaged("grid_meta", 7, 1.5, np.float64) == "shapes or types"
+        assert damaged("grid_meta", 1, 2 * 10 ** 9) == "cells beyond the clamp"
+        assert damaged("grid_fmeta", 0, -1.0) == "cell side or slack"
+        assert damaged("grid_fmeta", 2, 50.0) == "cell side or slack"
+        assert damaged("grid_fmeta", 1, np.nan) == "shapes or types"
+        assert damaged("grid_key", 5, -1) == "a key beyond its cells"
+        assert damaged("grid_key", 5, int(np.prod(ok["grid_meta"][3:5]))) == "a key beyond its cells"
+        assert G.kept_grid_problem(ok["grid_meta"], ok["grid_fmeta"], ok["grid_key"][:-1],
+                                   *args) == "shapes or types"
     finally:
         sim.release()

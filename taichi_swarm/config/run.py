@@ -55,11 +55,11 @@ class Config:
     """the force law: 'multilayer' (the paper's) or 'olfati_saber' (flat flocking,
     section [flocking])"""
     grid_slack: float = 0.0
-    """how far a UAV may move before the neighbour grid is built again, as a fraction of
-    the grid's smallest cell side (r0 for the paper's controller), at most the room its
-    cells have (cells wider than that side: a dense grid sized by the swarm's box); the
-    grid's queries reach that much further, and a grid is kept while every UAV lies
-    within 3/4 of it of its cell. 0 (the default) builds it every step. The same
+    """how much further than their radius the neighbour grid's queries reach, as a
+    fraction of the grid's smallest cell side (r0 for the paper's controller), at most
+    the room its cells have (cells wider than that side: a dense grid sized by the
+    swarm's box); a grid is then kept for the next step while every UAV lies within
+    3/4 of that of the cell it was sorted into. 0 (the default) builds it every step. The same
     neighbours either way; it changes which subgroups walk their cells once (the same
     sums, with the last bits of some forces changed), so a run's trajectory is not the
     same bytes as with 0. For large swarms in slow phases (0.25: a plain step at 10^6
