@@ -153,8 +153,8 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     row["uav_steps_per_s"] = round(n / ms * 1e3)
     plain, metrics, kept = [], [], []   # per step, on the same state: the forces alone,
     grid = sim.fields.grid              # again with the metrics (their cost: the
-    for _ in range(reps):               # difference), both building the grid, and a
-        grid.kept_for = None            # third time alone with the grid kept
+    for _ in range(reps):               # difference), both building the grid, and (with a
+        grid.kept_for = None            # slack) a third time alone with the grid kept
         t0 = time.perf_counter()
         sim.compute_forces(with_metrics=False)
         ti.sync()
@@ -165,8 +165,9 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
         ti.sync()
         t2 = time.perf_counter()
         built = sim.grid_builds
-        sim.compute_forces(with_metrics=False)
-        ti.sync()
+        if grid_slack > 0:
+            sim.compute_forces(with_metrics=False)
+            ti.sync()
         t3 = time.perf_counter()
         sim.integrate()
         sim.heading_step(L)
@@ -174,7 +175,7 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
         t4 = time.perf_counter()
         plain.append((t1 - t0) + (t4 - t3))
         metrics.append((t2 - t1) - (t1 - t0))
-        if sim.grid_builds == built:    # (kept: the grid has room for a slack)
+        if grid_slack > 0 and sim.grid_builds == built:   # (kept: the grid has room)
             kept.append((t3 - t2) + (t4 - t3))
     row["ms_plain_step"] = round(float(np.median(plain)) * 1e3, 3)
     row["ms_metrics"] = round(float(np.median(metrics)) * 1e3, 3)

@@ -25,8 +25,9 @@ axis), so a query still visits the cell of every UAV within its radius; the last
 quarter of s is a margin for rounding. The gathers' distance tests keep the same
 neighbours as a fresh grid would (which subgroups take the one-walk path of
 kernels/forces.py follows the reach in cells, and with it the last bits of their
-forces, see ``grid_slack`` in taichi_swarm/config/run.py). A folded grid is rebuilt every step (its queries keep only the
-UAVs whose current cell they want, so a stale bucket would hide a neighbour).
+forces, see ``grid_slack`` in taichi_swarm/config/run.py). A folded grid is rebuilt
+every step (its queries keep only the UAVs whose current cell they want, so a stale
+bucket would hide a neighbour).
 """
 
 import taichi as ti
@@ -595,18 +596,22 @@ def grid_candidates(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: flo
         count[i] = gather(gd, sw.x, gm, inv, c0, c1, visit_pair, None, 0, None)
 
 
-def kept_grid_problem(meta, fmeta, key, n: int, dim: int, cap: int, min_cell: float):
-    """What is wrong with a kept grid's saved state (``Engine.grid_state``: ``meta``
-    (8,) int, ``fmeta`` (3,) float, ``key`` (n,) int) for n UAVs in ``dim`` dimensions
-    of capacity ``cap`` and cell side at least ``min_cell`` [m], or None: a dense grid
-    with a slack, its cells within the buckets in use, every key a cell of it. (Python,
-    not a kernel: run before anything is restored.)"""
+def kept_grid_problem(arrays, n: int, dim: int, cap: int, min_cell: float):
+    """What is wrong with a kept grid's saved state (``Engine.grid_state``'s arrays
+    ``grid_meta`` (8,) int, ``grid_fmeta`` (3,) float, ``grid_key`` (n,) int, in a
+    mapping such as a checkpoint's) for n UAVs in ``dim`` dimensions of capacity ``cap``
+    and cell side at least ``min_cell`` [m], or None: a dense grid with a slack, its
+    cells within the buckets in use, every key a cell of it. (Python, not a kernel: run
+    before anything is restored.)"""
     import numpy as np
 
     from .fields import GridFields
     from .limits import power_of_two_for
 
-    meta, fmeta, key = np.asarray(meta), np.asarray(fmeta), np.asarray(key)
+    missing = [k for k in ("grid_key", "grid_meta", "grid_fmeta") if k not in arrays]
+    if missing:
+        return f"missing {', '.join(missing)}"
+    meta, fmeta, key = (np.asarray(arrays[k]) for k in ("grid_meta", "grid_fmeta", "grid_key"))
     if (meta.shape != (8,) or fmeta.shape != (3,) or key.shape != (n,)
             or not np.issubdtype(meta.dtype, np.integer) or not np.issubdtype(key.dtype, np.integer)
             or not np.issubdtype(fmeta.dtype, np.floating) or not np.all(np.isfinite(fmeta))):

@@ -150,10 +150,7 @@ def _read_checkpoint(path: Path, cfg: Config, run_dir: Path | None) -> dict[str,
         from taichi_swarm.kernels.limits import capacity_for
 
         n_now = d["x"].shape[0]
-        missing = [k for k in ("grid_key", "grid_meta", "grid_fmeta") if k not in d]
-        problem = (f"missing {', '.join(missing)}" if missing else kept_grid_problem(
-            d["grid_meta"], d["grid_fmeta"], d["grid_key"], n_now, cfg.dim,
-            capacity_for(n_now), 0.0))
+        problem = kept_grid_problem(d, n_now, cfg.dim, capacity_for(n_now), 0.0)
         if problem is not None:
             raise ValueError(f"resume: {path} holds an invalid kept grid ({problem})")
     d["child_ptr"] = [d[f"child_ptr_{m}"] for m in range(1, int(d["n_levels"]) + 1)]

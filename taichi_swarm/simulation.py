@@ -231,10 +231,7 @@ class Engine:
             return
         gd = self.fields.grid
         purpose = self._grid_purpose()
-        missing = [k for k in ("grid_meta", "grid_fmeta") if k not in arrays]
-        problem = (f"missing {', '.join(missing)}" if missing else G.kept_grid_problem(
-            arrays["grid_meta"], arrays["grid_fmeta"], arrays["grid_key"], self.n,
-            self.cfg.dim, self.fields.cap, purpose[1]))
+        problem = G.kept_grid_problem(arrays, self.n, self.cfg.dim, self.fields.cap, purpose[1])
         if problem is not None:
             raise ValueError(f"checkpoint: grid_key, grid_meta, grid_fmeta: not a kept grid of "
                              f"{self.n} UAVs ({problem})")

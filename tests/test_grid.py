@@ -370,14 +370,14 @@ def test_a_damaged_kept_grid_is_named(backend):
         sim.neighbour_grid()
         ok = sim.grid_state()
         args = (sim.n, 2, sim.fields.cap, sim.cfg.model.r0)
-        assert G.kept_grid_problem(ok["grid_meta"], ok["grid_fmeta"], ok["grid_key"], *args) is None
+        assert G.kept_grid_problem(ok, *args) is None
 
         def damaged(name, index, value, dtype=None):
             d = {k: v.copy() for k, v in ok.items()}
             if dtype is not None:
                 d[name] = d[name].astype(dtype)
             d[name][index] = value
-            return G.kept_grid_problem(d["grid_meta"], d["grid_fmeta"], d["grid_key"], *args)
+            return G.kept_grid_problem(d, *args)
 
         assert damaged("grid_meta", 7, 2 ** 22 + 1) == "not a dense grid of its buckets"
         assert damaged("grid_meta", 3, 0) == "not a dense grid of its buckets"
@@ -389,7 +389,8 @@ def test_a_damaged_kept_grid_is_named(backend):
         assert damaged("grid_fmeta", 1, np.nan) == "shapes or types"
         assert damaged("grid_key", 5, -1) == "a key beyond its cells"
         assert damaged("grid_key", 5, int(np.prod(ok["grid_meta"][3:5]))) == "a key beyond its cells"
-        assert G.kept_grid_problem(ok["grid_meta"], ok["grid_fmeta"], ok["grid_key"][:-1],
-                                   *args) == "shapes or types"
+        assert G.kept_grid_problem(dict(ok, grid_key=ok["grid_key"][:-1]), *args) == "shapes or types"
+        assert G.kept_grid_problem({"grid_key": ok["grid_key"]}, *args) == \
+            "missing grid_meta, grid_fmeta"
     finally:
         sim.release()
