@@ -116,7 +116,8 @@ class GridFields:
 class MetricFields:
     """Block partials of the metric reductions (see kernels/metrics.py).
 
-    Per-UAV partials come in blocks of ``BLOCK`` consecutive slots; the node
+    Per-UAV partials come in blocks of ``BLOCK`` consecutive slots (``uav_rows`` of
+    them at most; the passes write them to a host array); the node
     partials in blocks of ``BLOCK`` nodes of one level (block b covers nodes
     ``blk_lo[b]:blk_hi[b]`` of level ``blk_level[b]``; level m's blocks are
     ``level_blk[m]:level_blk[m+1]``). Each node block has its own histogram row,
@@ -132,13 +133,11 @@ class MetricFields:
     CPU_HIST_ROWS = 128
 
     def __init__(self, cap: int, block: int):
-        from .metrics import N_UAV_COLS
-
         self.BLOCK = block
         nb = cap // block + 1
         self.HIST_GROUP = max(1, nb // self.CPU_HIST_ROWS) if _on_cpu() else 1
         self.max_node_blocks = nbn = cap // block + MAX_LEVELS + 1
-        self.uav = ti.field(ti.f64, (nb, N_UAV_COLS))
+        self.uav_rows = nb          # per-UAV partials: rows of the host array they go to
         self.uav_hist = ti.field(ti.i32, (-(-nb // self.HIST_GROUP), HIST_BINS))
         self.node = ti.field(ti.f64, (nbn, 3))
         self.node_hist = ti.field(ti.i32, (nbn, HIST_BINS))
@@ -146,10 +145,6 @@ class MetricFields:
         self.blk_hi = ti.field(ti.i32, nbn)
         self.blk_level = ti.field(ti.i32, nbn)
         self.level_blk = ti.field(ti.i32, MAX_LEVELS + 2)
-        # log-binned histograms (integer counts: order-free) of |D - r| per layer
-        # and of each UAV's yaw deviation from the mean, for percentiles
-        self.err_hist = ti.field(ti.i32, (MAX_LEVELS, HIST_BINS))
-        self.yaw_hist = ti.field(ti.i32, HIST_BINS)
 
 
 class ProximityFields:

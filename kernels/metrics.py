@@ -19,9 +19,12 @@ N_UAV_COLS = 14
 
 
 @ti.kernel
-def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
-    """Block sums/extrema of the per-UAV metric terms (first pass): the kinetic energy
-    0.5 |v|^2 of every UAV, and the force kernel's per-UAV terms (w_obs, dmin, near)."""
+def uav_partials(sw: ti.template(), part: ti.types.ndarray(), n: ti.i32, B: ti.i32):
+    """Block sums/extrema of the per-UAV metric terms (first pass) into rows 0..nb-1 of
+    the host array ``part`` ((>= nb, N_UAV_COLS) float64, nb = ceil(n / B); the
+    columns KE .. ACTIVE and VZ): the kinetic energy 0.5 |v|^2 of every UAV, the force
+    kernel's per-UAV terms (w_obs, dmin, near), and the velocity and yaw (sin, cos)
+    sums and the count of the UAVs in a subgroup."""
     for b in range((n + B - 1) // B):    # (spreading this light, streaming pass was slower)
         ke = ti.cast(0.0, ti.f64)
         w = ti.cast(0.0, ti.f64)
@@ -34,6 +37,11 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
         ss = ti.cast(0.0, ti.f64)
         cc = ti.cast(0.0, ti.f64)
         act = ti.cast(0.0, ti.f64)
+        for i in range(b * B, ti.min(n, (b + 1) * B)):   # the yaws' sums in a loop of their
+            if sw.sub[i] >= 0:                  # own: its polynomials overlap across UAVs
+                sp, cp = sincos_f(sw.psi[i])    # (in the loop below they waited on one
+                ss += ti.cast(sp, ti.f64)       # another); the block is in cache for it
+                cc += ti.cast(cp, ti.f64)
         for i in range(b * B, ti.min(n, (b + 1) * B)):
             v = sw.v[i]
             k = ti.cast(0.5 * v.norm_sqr(), ti.f64)   # (the step's v: forces leave it)
@@ -47,30 +55,31 @@ def uav_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32):
                 vy += ti.cast(v[1], ti.f64)
                 if ti.static(sw.dim == 3):
                     vz += ti.cast(v[2], ti.f64)
-                sp, cp = sincos_f(sw.psi[i])
-                ss += ti.cast(sp, ti.f64)
-                cc += ti.cast(cp, ti.f64)
                 act += 1.0
-        mp.uav[b, KE] = ke
-        mp.uav[b, W] = w
-        mp.uav[b, DMIN] = dmn
-        mp.uav[b, NEAR] = near
-        mp.uav[b, KEMAX] = kmax
-        mp.uav[b, VX] = vx
-        mp.uav[b, VY] = vy
-        mp.uav[b, VZ] = vz
-        mp.uav[b, SIN] = ss
-        mp.uav[b, COS] = cc
-        mp.uav[b, ACTIVE] = act
+        part[b, KE] = ke
+        part[b, W] = w
+        part[b, DMIN] = dmn
+        part[b, NEAR] = near
+        part[b, KEMAX] = kmax
+        part[b, VX] = vx
+        part[b, VY] = vy
+        part[b, VZ] = vz
+        part[b, SIN] = ss
+        part[b, COS] = cc
+        part[b, ACTIVE] = act
 
 
 @ti.kernel
-def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: ti.i32,
-                           G: ti.i32, vmx: ti.f64, vmy: ti.f64, vmz: ti.f64, mean_yaw: ti.f64):
-    """Block maxima of |v - mean v| and of |wrap(psi - mean yaw)|, the sum of
-    |v - mean v|^2 (second pass), and the histogram of the yaw deviations [deg]: one
-    mp.uav_hist row per ``G`` consecutive blocks (``mp.HIST_GROUP``), each row counted
-    by one thread (integer counts: the same totals for any G)."""
+def uav_deviation_partials(sw: ti.template(), mp: ti.template(), part: ti.types.ndarray(),
+                           yaw_hist: ti.types.ndarray(), n: ti.i32, B: ti.i32, G: ti.i32,
+                           vmx: ti.f64, vmy: ti.f64, vmz: ti.f64, mean_yaw: ti.f64):
+    """The second pass, into the host arrays ``part`` (as :func:`uav_partials`; the
+    columns VDEV, YDEV and VDEV2) and ``yaw_hist`` ((HIST_BINS,) int32): per block the
+    largest |v - mean v| and |wrap(psi - mean yaw)| and the sum of |v - mean v|^2, and
+    the histogram of the yaw deviations [deg]. The histogram is counted in one
+    mp.uav_hist row per ``G`` consecutive blocks (``mp.HIST_GROUP``), each row by one
+    thread, and its rows are summed into ``yaw_hist`` (integer counts: the same totals
+    for any G)."""
     nb = (n + B - 1) // B
     ng = (nb + G - 1) // G
     for t in range(spread_count(ng)):        # the rows evenly over the CPU's loop pieces
@@ -97,50 +106,33 @@ def uav_deviation_partials(sw: ti.template(), mp: ti.template(), n: ti.i32, B: t
                         ydev = ti.max(ydev, yd)  # in [-pi, pi]: wrap's bits, without a division)
                         q = hist_bin(yd * 57.29577951308232, mp.uav_hist.shape[1])
                         mp.uav_hist[g, q] = mp.uav_hist[g, q] + 1    # row g is this thread's
-                mp.uav[b, VDEV] = ti.sqrt(d2max)     # the largest |v - mean v| (sqrt is monotone)
-                mp.uav[b, YDEV] = ydev
-                mp.uav[b, VDEV2] = vdev2
-
-
-@ti.kernel
-def read_uav_partials(mp: ti.template(), part: ti.types.ndarray(), yaw_hist: ti.types.ndarray(),
-                      nb: ti.i32, with_hist: ti.i32):
-    """Copy the first ``nb`` rows of mp.uav into ``part`` ((>= nb, N_UAV_COLS) float64)
-    and, when ``with_hist`` is 1, mp.yaw_hist into ``yaw_hist`` ((HIST_BINS,) int32): one
-    kernel where a field's ``to_numpy`` is one per field, each with its own array."""
-    ti.loop_config(serialize=True)        # a few thousand values: serial loops, no
-    for b in range(nb):                   # dispatch to the thread pool (that cost 5 times
-        for c in ti.static(range(N_UAV_COLS)):       # the copy)
-            part[b, c] = mp.uav[b, c]
-    ti.loop_config(serialize=True)
-    for q in range(yaw_hist.shape[0] * with_hist):
-        yaw_hist[q] = mp.yaw_hist[q]
+                part[b, VDEV] = ti.sqrt(d2max)     # the largest |v - mean v| (sqrt is monotone)
+                part[b, YDEV] = ydev
+                part[b, VDEV2] = vdev2
+    for q in range(yaw_hist.shape[0]):
+        s = 0
+        for g in range(ng):
+            s += mp.uav_hist[g, q]
+        yaw_hist[q] = s
 
 
 @ti.kernel
 def read_layer_partials(mp: ti.template(), node: ti.types.ndarray(),
                         err_hist: ti.types.ndarray(), n_blocks: ti.i32, n_levels: ti.i32):
     """Copy the first ``n_blocks`` rows of mp.node into ``node`` ((>= n_blocks, 3)
-    float64) and rows 0..n_levels of mp.err_hist into ``err_hist`` ((MAX_LEVELS,
-    HIST_BINS) int32)."""
-    ti.loop_config(serialize=True)        # serial, as in read_uav_partials
-    for b in range(n_blocks):
-        for c in ti.static(range(3)):
+    float64), and sum the histogram rows of each level m's node blocks
+    (``mp.level_blk[m]:level_blk[m + 1]`` of mp.node_hist) into row m = 1..n_levels of
+    ``err_hist`` ((MAX_LEVELS, HIST_BINS) int32; row 0 is zeroed)."""
+    ti.loop_config(serialize=True)        # a few thousand values: a serial loop, no
+    for b in range(n_blocks):             # dispatch to the thread pool (that cost 5 times
+        for c in ti.static(range(3)):     # the copy)
             node[b, c] = mp.node[b, c]
-    ti.loop_config(serialize=True)
-    for m in range(n_levels + 1):
-        for q in range(err_hist.shape[1]):
-            err_hist[m, q] = mp.err_hist[m, q]
-
-
-@ti.kernel
-def yaw_hist_reduce(mp: ti.template(), rows: ti.i32):
-    """yaw_hist = the sum of the first ``rows`` rows of uav_hist."""
-    for q in range(mp.yaw_hist.shape[0]):
+    for m, q in ti.ndrange(n_levels + 1, err_hist.shape[1]):
         s = 0
-        for b in range(rows):
-            s += mp.uav_hist[b, q]
-        mp.yaw_hist[q] = s
+        if m >= 1:
+            for b in range(mp.level_blk[m], mp.level_blk[m + 1]):
+                s += mp.node_hist[b, q]
+        err_hist[m, q] = s
 
 
 @ti.kernel
@@ -195,12 +187,3 @@ def pair_metrics(mp: ti.template(), b: ti.i32, xa, xc, ia: ti.i32, ic: ti.i32, w
     _, err, pot = layer_pair(xa, xc, ia, ic, r, zeta, dmin)
     return layer_pair_terms(mp, b, err, pot, wgt, acc)
 
-
-@ti.kernel
-def err_hist_reduce(mp: ti.template(), n_levels: ti.i32):
-    """err_hist[m] = the sum of the node_hist rows of level m's blocks, m = 1..n_levels."""
-    for m, q in ti.ndrange((1, n_levels + 1), mp.err_hist.shape[1]):
-        s = 0
-        for b in range(mp.level_blk[m], mp.level_blk[m + 1]):
-            s += mp.node_hist[b, q]
-        mp.err_hist[m, q] = s

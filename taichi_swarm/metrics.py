@@ -123,12 +123,17 @@ class MetricsRecorder:
         self.engine = engine
         self._host: tuple[np.ndarray, np.ndarray] | None = None
 
-    def _host_partials(self, mp: Any) -> tuple[np.ndarray, np.ndarray]:
-        """The host arrays the per-UAV partials (float64, one row per UAV block) and the
-        yaw histogram (int32) are read into, allocated once."""
-        if self._host is None or self._host[0].shape[0] != mp.uav.shape[0]:
-            self._host = (np.zeros(mp.uav.shape, np.float64),
-                          np.zeros(mp.yaw_hist.shape, np.int32))
+    def _host_partials(self, nb: int) -> tuple[np.ndarray, np.ndarray]:
+        """The host arrays the metric passes write: the per-UAV partials ((>= nb,
+        N_UAV_COLS) float64, one row per UAV block) and the yaw histogram ((HIST_BINS,)
+        int32), allocated once per capacity."""
+        from taichi_swarm.kernels import metrics as KM
+        from taichi_swarm.kernels.limits import HIST_BINS
+
+        if self._host is None or self._host[0].shape[0] < nb:
+            rows = self.engine.fields.metrics.uav_rows
+            self._host = (np.zeros((max(rows, nb), KM.N_UAV_COLS), np.float64),
+                          np.zeros(HIST_BINS, np.int32))
         return self._host
 
     def columns(self) -> list[str]:
@@ -149,20 +154,14 @@ class MetricsRecorder:
         n = eng.n
         B = mp.BLOCK
         nb = (n + B - 1) // B
-        KM.uav_partials(sw, mp, n, B)
-        part, yh = self._host_partials(mp)
-        KM.read_uav_partials(mp, part, yh, nb, 0)
-        part = part[:nb]
+        host, yh = self._host_partials(nb)
+        KM.uav_partials(sw, host, n, B)                # the passes write the host arrays
+        part = host[:nb]
         act = part[:, KM.ACTIVE].sum()
         vm = part[:, [KM.VX, KM.VY, KM.VZ]].sum(0) / max(act, 1.0)
         mean_yaw = float(np.arctan2(part[:, KM.SIN].sum(), part[:, KM.COS].sum()))
-        G = mp.HIST_GROUP
-        KM.uav_deviation_partials(sw, mp, n, B, G, float(vm[0]), float(vm[1]), float(vm[2]),
-                                  mean_yaw)
-        KM.yaw_hist_reduce(mp, (nb + G - 1) // G)
-        part, yh = self._host_partials(mp)
-        KM.read_uav_partials(mp, part, yh, nb, 1)
-        part = part[:nb]
+        KM.uav_deviation_partials(sw, mp, host, yh, n, B, mp.HIST_GROUP, float(vm[0]),
+                                  float(vm[1]), float(vm[2]), mean_yaw)
         row: dict[str, Any] = eng.controller.metric_values()
         kin = float(part[:, KM.KE].sum())
         pot = row.pop("potential") + float(part[:, KM.W].sum())

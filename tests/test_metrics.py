@@ -143,16 +143,18 @@ def test_yaw_histogram_and_deviation_partials_match_numpy(backend, block):
     sw.sub.from_numpy(sub)
     vm, mean_yaw = (0.1, -0.2), 0.4
     nb = -(-n // block)
-    KM.uav_deviation_partials(sw, mp, n, block, G, vm[0], vm[1], 0.0, mean_yaw)
-    KM.yaw_hist_reduce(mp, -(-nb // G))
+    part = np.full((nb + 3, KM.N_UAV_COLS), -1.0)     # (the pass writes rows 0..nb-1)
+    yaw_hist = np.full(HIST_BINS, -5, np.int32)
+    KM.uav_deviation_partials(sw, mp, part, yaw_hist, n, block, G, vm[0], vm[1], 0.0,
+                              mean_yaw)
 
     act = sub[:n] >= 0
     d2 = ((v[:n].astype(np.float64) - vm) ** 2).sum(1)
     yd = np.abs(wrap_angle(psi[:n].astype(np.float64) - mean_yaw))
     deg = (yd[act] * 57.29577951308232).astype(np.float32)
     bins = np.clip((deg.view(np.int32) >> BIN_SHIFT) - BIN_OFFSET, 0, HIST_BINS - 1)
-    assert np.array_equal(mp.yaw_hist.to_numpy(), np.bincount(bins, minlength=HIST_BINS))
-    part = mp.uav.to_numpy()[:nb]
+    assert np.array_equal(yaw_hist, np.bincount(bins, minlength=HIST_BINS))
+    assert np.all(part[nb:] == -1.0)
     for b in range(nb):
         sl = slice(b * block, min(n, (b + 1) * block))
         a = act[sl]
@@ -162,3 +164,52 @@ def test_yaw_histogram_and_deviation_partials_match_numpy(backend, block):
         # the kernel wraps angles with the default float's pi: 1e-7 relative
         assert part[b, KM.YDEV] == pytest.approx(ydev, rel=1e-6), b
         assert part[b, KM.VDEV2] == pytest.approx(d2[sl][a].sum(), rel=1e-12, abs=1e-300), b
+
+
+@pytest.mark.parametrize("block", [1, 64])
+def test_first_pass_partials_match_numpy(backend, block):
+    """The first metric pass against float64 numpy, block by block: the kinetic energy
+    (sum and largest), the force kernel's per-UAV terms, and the velocity sums, yaw
+    (sin, cos) sums and count of the UAVs in a subgroup (frozen ones left out of those),
+    written to rows 0..nb-1 of the host array and nowhere else."""
+    from taichi_swarm.kernels import metrics as KM
+    from taichi_swarm.kernels.fields import SwarmFields
+
+    cap = 4096
+    sw = SwarmFields(cap)
+    n = 3001
+    rng = np.random.default_rng(11)
+    v = rng.normal(size=(cap, 2)).astype(np.float32)
+    psi = rng.uniform(-np.pi, np.pi, cap).astype(np.float32)
+    w_obs = rng.uniform(0.0, 3.0, cap).astype(np.float32)
+    dmin = rng.uniform(0.1, 2.0, cap).astype(np.float32)
+    near = rng.integers(0, 4, cap).astype(np.int32)
+    sub = np.zeros(cap, np.int32)
+    sub[rng.choice(n, 40, replace=False)] = -1                  # frozen
+    sub[:block] = -1                        # a block with no UAV in a subgroup
+    for name, a in (("v", v), ("psi", psi), ("w_obs", w_obs), ("dmin", dmin),
+                    ("near", near), ("sub", sub)):
+        getattr(sw, name).from_numpy(a)
+    nb = -(-n // block)
+    part = np.full((nb + 3, KM.N_UAV_COLS), -1.0)
+    KM.uav_partials(sw, part, n, block)
+
+    act = sub[:n] >= 0
+    v64 = v[:n].astype(np.float64)
+    ke = 0.5 * (v[:n] ** 2).sum(1).astype(np.float64)
+    assert np.all(part[nb:] == -1.0)
+    for b in range(nb):
+        sl = slice(b * block, min(n, (b + 1) * block))
+        a = act[sl]
+        assert part[b, KM.KE] == pytest.approx(ke[sl].sum(), rel=1e-6), b
+        assert part[b, KM.KEMAX] == pytest.approx(ke[sl].max(), rel=1e-6), b
+        assert part[b, KM.W] == pytest.approx(w_obs[sl].astype(np.float64).sum(), rel=1e-12), b
+        assert part[b, KM.DMIN] == dmin[sl].min(), b
+        assert part[b, KM.NEAR] == near[sl].sum(), b
+        assert part[b, KM.ACTIVE] == a.sum(), b
+        assert part[b, KM.VX] == pytest.approx(v64[sl][a, 0].sum(), rel=1e-12, abs=1e-12), b
+        assert part[b, KM.VY] == pytest.approx(v64[sl][a, 1].sum(), rel=1e-12, abs=1e-12), b
+        assert part[b, KM.VZ] == 0.0, b
+        ps = psi[:n][sl][a].astype(np.float64)     # the polynomials: error < 1e-6 each
+        assert part[b, KM.SIN] == pytest.approx(np.sin(ps).sum(), abs=1e-6 * (a.sum() + 1)), b
+        assert part[b, KM.COS] == pytest.approx(np.cos(ps).sum(), abs=1e-6 * (a.sum() + 1)), b

@@ -225,13 +225,13 @@ class MultiLayerController:
             # fused: formation_forces gathered level 1's blocks, upper_layer_forces the rest
             if not self.fused_metrics:
                 KM.layer_metrics(sw, gr, f.metrics, 0, self.n_node_blocks, m.zeta, m.d_clamp)
-            KM.err_hist_reduce(f.metrics, L)
 
     def metric_columns(self) -> list[str]:
         return [layer_column(s, m) for m in range(1, self.n_layers + 1) for s in LAYER_STATS]
 
     def metric_values(self) -> dict[str, Any]:
         from taichi_swarm.kernels import metrics as KM
+        from taichi_swarm.kernels.limits import HIST_BINS, MAX_LEVELS
 
         mp, L = self.fields.metrics, self.n_layers
         row: dict[str, Any] = {"potential": 0.0}
@@ -239,8 +239,8 @@ class MultiLayerController:
             return row
         if self._host_partials is None or self._host_partials[0].shape != mp.node.shape:
             self._host_partials = (np.zeros(mp.node.shape, np.float64),   # read into
-                                   np.zeros(mp.err_hist.shape, np.int32))
-        node, hist = self._host_partials                    # left by forces(with_metrics)
+                                   np.zeros((MAX_LEVELS, HIST_BINS), np.int32))
+        node, hist = self._host_partials      # from what forces(with_metrics) left
         KM.read_layer_partials(mp, node, hist, self.n_node_blocks, L)
         node = node[: self.n_node_blocks]
         first = self.level_blocks
