@@ -90,8 +90,18 @@ def check_arch(arch: str, timeout: float = 120.0) -> None:
                          "use --arch cpu")
 
 
-#: The Taichi release (major, minor) whose frontend :func:`lighter_taichi_frontend` patches.
+#: The Taichi release (major, minor) whose frontend :func:`lighter_taichi_frontend` and
+#: :func:`serial_cpu_loops` patch.
 FRONTEND_TAICHI = (1, 7)
+#: With ``threads`` 0 (the default), a run of at most this many UAVs takes one CPU thread
+#: (:func:`run_threads`), whose kernels then run without Taichi's thread pool
+#: (:func:`serial_cpu_loops`). Each parallel loop hands its work to the pool's threads
+#: and waits for them; on a 2-vCPU virtual machine that hand-over cost about 0.1 ms per
+#: loop, against a step of a few microseconds of work at n = 27: the paper's case took
+#: 1.9 ms per step on two threads and 0.77 ms on one, 4096 UAVs 2.3 and 1.05 ms, 10^4
+#: 3.2 and 1.8 ms; at 30000 the two were even. The bound leaves larger swarms to every
+#: core on machines whose pool starts faster.
+SERIAL_MAX_UAVS = 4096
 
 
 def _short_source_position(self: Any, node: Any) -> str:
@@ -138,15 +148,61 @@ def lighter_taichi_frontend(on: bool) -> None:
     setattr(ctx, "get_pos_info", _short_source_position)
 
 
+_serial_originals: dict[str, Any] = {}
+_SERIAL_BUILDERS = ("build_range_for", "build_ndrange_for", "build_grouped_ndrange_for")
+
+
+def serial_cpu_loops(on: bool) -> None:
+    """Compile every range loop of the kernels compiled from now on as a serial loop
+    (``on``), or restore Taichi's own choice (a range loop at a kernel's top level runs in
+    parallel). :func:`init_backend` turns it on exactly for a CPU backend of one thread:
+    there Taichi still hands every parallel loop to its thread pool and waits for the
+    pool's one thread, at the cost of two thread wake-ups per loop (``SERIAL_MAX_UAVS``);
+    a serial loop runs in the calling thread. The loops do the same work in the same
+    order as on one pool thread, so the results are the same bytes (the runs of
+    ``tests/test_runner.py`` compare one thread with two). Loops over a field's cells
+    (``for i in f``) keep Taichi's choice: it cannot serialise them. Taichi's offline
+    cache keys kernels by the thread count too, so the two forms never mix. Like
+    :func:`lighter_taichi_frontend`, it acts on the whole process and only on the Taichi
+    versions it was written against."""
+    import taichi as ti
+    from taichi.lang.ast.ast_transformer import ASTTransformer
+
+    if tuple(ti.__version__[:2]) != FRONTEND_TAICHI \
+            or not all(hasattr(ASTTransformer, b) for b in _SERIAL_BUILDERS):
+        return
+    for b in _SERIAL_BUILDERS:
+        orig = _serial_originals.setdefault(b, getattr(ASTTransformer, b))
+        if on:
+            def build(ctx: Any, node: Any, _orig: Any = orig) -> Any:
+                ti.loop_config(serialize=True)       # applies to the loop built next
+                return _orig(ctx, node)
+            setattr(ASTTransformer, b, staticmethod(build))
+        else:
+            setattr(ASTTransformer, b, staticmethod(orig))
+
+
+def run_threads(threads: int, n: int, arch: str = "cpu") -> int:
+    """The CPU threads a run of ``n`` UAVs asks :func:`init_backend` for: ``threads``
+    where given (>= 1), else (0) 1 on the CPU for at most ``SERIAL_MAX_UAVS`` UAVs and 0
+    (every core) otherwise. The results do not depend on it."""
+    if threads or arch != "cpu":
+        return threads
+    return 1 if n <= SERIAL_MAX_UAVS else 0
+
+
 def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
                  debug: bool = False, seed: int = 0) -> Backend:
     """Initialise Taichi (idempotent for identical arguments).
 
     arch: 'cpu' (default), 'gpu', 'cuda', 'vulkan', 'metal' or 'opengl'.
-    threads: CPU threads; 0 = all cores.
+    threads: CPU threads; 0 = all cores. With one (on the CPU), kernels compile to serial
+        loops (:func:`serial_cpu_loops`).
     precision: 'f32' or 'f64' default float type of kernels.
-    seed: Taichi's own RNG seed (the engine draws its random numbers from a
-        counter-based hash, so this only affects ``ti.random``, which it does not use).
+    seed: Taichi's own RNG seed, for ``ti.random`` in a user's own kernels. The engine
+        draws its random numbers from a counter-based hash and never passes a run's
+        seed here: Taichi's offline cache keys every kernel by this seed, so runs of
+        other seeds would compile every kernel again.
     Re-initialising with other arguments resets Taichi: fields allocated
     before are invalid afterwards.
     """
@@ -163,6 +219,7 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
     from taichi_swarm.kernels.fields import FieldPool
 
     lighter_taichi_frontend(not debug)
+    serial_cpu_loops(threads == 1 and arch == "cpu")
     runs_on = arch if arch != "gpu" else _probed_arch.get(arch, "")
     ti_arch = {"cpu": ti.cpu, "gpu": ti.gpu, "cuda": ti.cuda, "vulkan": ti.vulkan,
                "metal": ti.metal, "opengl": ti.opengl}[arch]

@@ -41,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run a config and write a run directory")
     r.add_argument("config", help="TOML config file")
     r.add_argument("--arch", default="cpu", help="Taichi backend: cpu (default), gpu, cuda, vulkan")
-    r.add_argument("--threads", type=int, default=0, help="CPU threads (default: all cores)")
+    r.add_argument("--threads", type=int, default=0,
+                   help="CPU threads (default: 1 for at most 4096 UAVs, else all cores)")
     r.add_argument("--seed", type=int, default=None, help="overrides the config's seed")
     r.add_argument("--out", default=None, help="run directory (default: runs/<config>-<time>)")
     r.add_argument("--init", default=None, help="start from this state file (.npz)")

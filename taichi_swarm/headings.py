@@ -105,12 +105,13 @@ class VicsekHeadings:
         from taichi_swarm.kernels import flocking as KF
         from taichi_swarm.kernels import grid as G
         from taichi_swarm.kernels.fields import ProximityFields
+        from taichi_swarm.kernels.readback import rows
 
         f, c = self.fields, self.cfg.consensus
         pf = f.extra("proximity", ProximityFields)
         B = pf.BLOCK
         KF.yaw_sum_partials(f.swarm, pf.part, self.n_active, B)
-        part = pf.part.to_numpy()[: (self.n_active + B - 1) // B]
+        part = rows(pf.part, (self.n_active + B - 1) // B)
         spread = KF.yaw_max_deviation(f.swarm, self.n_active,
                                       float(np.arctan2(part[:, 0].sum(), part[:, 1].sum())))
         G.grid_build(f.swarm, f.grid, self.n_active, max(self.radius, self.ctl.grid_cell()), 0.0)

@@ -198,6 +198,7 @@ class MetricsRecorder:
         the controller's fixed count, or one per neighbour within r."""
         from taichi_swarm.kernels import proximity as KP
         from taichi_swarm.kernels.fields import ProximityFields
+        from taichi_swarm.kernels.readback import rows
 
         eng = self.engine
         pf = eng.fields.extra("proximity", ProximityFields)
@@ -205,7 +206,7 @@ class MetricsRecorder:
         na, B = eng.n_active, pf.BLOCK
         nb = (na + B - 1) // B
         KP.proximity_partials(eng.fields.swarm, eng.fields.grid, pf.part, na, B, d, r)
-        part = pf.part.to_numpy()[:nb]
+        part = rows(pf.part, nb)
         pairs = float(part[:, 1].sum())
         KP.components_init(pf.labels, na)
         while KP.components_hook(eng.fields.swarm, eng.fields.grid, pf.labels, na, r):

@@ -92,7 +92,7 @@ class RunOutputs:
                 [k] + list(engine.controller.pair_distances(engine.slot_positions())))
         if "yaws" in self.logs:
             psi = np.full(self.cfg.n, np.nan)
-            psi[engine.ids] = engine.state().psi
+            psi[engine.ids] = engine.state_array("psi")
             self.logs["yaws"].write_values([k] + ["" if np.isnan(p) else p for p in psi])
 
     def write_step(self, engine: Any, phase: str, k: int, final: bool,

@@ -20,7 +20,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .backend import init_backend
+from .backend import init_backend, run_threads
 from .checkpoint import FILE_NAME as CHECKPOINT, config_digest, guard_finding, write_checkpoint
 from .config import Config, config_to_toml
 from .faults import apply_due_faults, plan_faults, track_recovery
@@ -84,8 +84,8 @@ class Runner:
         try:                                  # input errors surface before any file exists
             state0 = starting_state(cfg, self.given_state)
             self.fault_plan = plan_faults(cfg)
-            self.backend = init_backend(self.arch, self.threads, cfg.precision, self.debug,
-                                        cfg.seed)
+            self.backend = init_backend(self.arch, run_threads(self.threads, cfg.n, self.arch),
+                                        cfg.precision, self.debug)
             if self.out is not None:
                 self.lock = claim_run_dir(self.out)
         except BaseException:
@@ -121,8 +121,8 @@ class Runner:
             self.start_iso = r.manifest.get("start", "")
             self._old_handlers = install_signal_handlers(self._on_signal)
             self.fault_plan = plan_faults(r.cfg)
-            self.backend = init_backend(self.arch, self.threads, r.cfg.precision, False,
-                                        r.cfg.seed)
+            self.backend = init_backend(self.arch, run_threads(self.threads, r.cfg.n, self.arch),
+                                        r.cfg.precision, False)
         except BaseException:
             if self is not None:
                 restore_signal_handlers(self._old_handlers)

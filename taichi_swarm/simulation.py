@@ -278,9 +278,11 @@ class Engine:
     def state_array(self, name: str) -> np.ndarray:
         """One array of :meth:`state`: ``x`` (n, dim) [m], ``v`` (n, dim) [m/s] or ``psi``
         (n,) [rad], float64 by row (a state file is written one array at a time)."""
-        a = getattr(self.fields.swarm, name).to_numpy()
-        b = np.empty((self.n,) + a.shape[1:], np.float64)
-        b[self.slot_rows] = a[: self.n]            # float32 -> float64 exactly, by row
+        from taichi_swarm.kernels.readback import rows
+
+        a = rows(getattr(self.fields.swarm, name), self.n)   # float32 -> float64 exactly
+        b = np.empty_like(a)
+        b[self.slot_rows] = a                                 # by row
         return b
 
     def columns(self) -> list[str]:
@@ -301,4 +303,6 @@ class Engine:
 
     def slot_positions(self) -> np.ndarray:
         """(n_active, dim) float64 positions of the active UAVs in slot order [m]."""
-        return self.fields.swarm.x.to_numpy()[: self.n_active].astype(np.float64)
+        from taichi_swarm.kernels.readback import rows
+
+        return rows(self.fields.swarm.x, self.n_active)

@@ -1,4 +1,5 @@
-"""The backend's lighter Taichi frontend: errors still say where, and debug restores Taichi's."""
+"""The backend: the lighter Taichi frontend (errors still say where, debug restores
+Taichi's), serial loops on one CPU thread, the threads a run asks for."""
 
 import inspect
 
@@ -79,3 +80,81 @@ def test_debug_mode_restores_taichis_frontend_and_leaving_it_lightens_it_again()
         init_backend("cpu", precision="f32")             # the suite's backend
     assert ctx.get_pos_info is _short_source_position
     assert hasattr(kernel_impl.getsourcelines, "cache_info")
+
+
+_LOOP_FORMS = """
+import sys
+import taichi as ti
+from taichi_swarm.backend import serial_cpu_loops
+for on in sys.argv[1:]:
+    serial_cpu_loops(on == "1")
+ti.init(arch=ti.cpu, kernel_profiler=True, offline_cache=False, log_level=ti.ERROR)
+x = ti.field(ti.f32, 64)
+@ti.kernel
+def k(n: ti.i32):
+    for i in range(n):
+        x[i] += 1.0
+    for i, j in ti.ndrange(4, 4):
+        x[i * 4 + j] += 1.0
+k(64)
+ti.sync()
+ti.profiler.print_kernel_profiler_info("count")
+print("sum", x.to_numpy().sum())
+"""
+
+
+@pytest.mark.parametrize("switches, serial", [(["1"], True), (["0"], False),
+                                              (["1", "0"], False)])
+def test_serial_cpu_loops_compiles_range_loops_serially_and_turns_off(tmp_path, switches,
+                                                                     serial):
+    """With the switch on, a kernel's top-level range and ndrange loops compile to a
+    serial task (Taichi's kernel profiler names a task after its kind); off, and
+    after on then off, they are two parallel range loops again. The sums are the same."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "loops.py"          # (Taichi reads a kernel's source from its file)
+    script.write_text(_LOOP_FORMS)
+    p = subprocess.run([sys.executable, str(script), *switches], capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    tasks = [w for w in p.stdout.split() if w.startswith("k_c")]
+    parallel = [t for t in tasks if t.endswith("_range_for")]
+    if serial:            # (Taichi merges consecutive serial loops into one task)
+        assert tasks and not parallel and all(t.endswith("_serial") for t in tasks), tasks
+    else:
+        assert len(parallel) == 2, tasks
+    assert "sum 80.0" in p.stdout
+
+
+def test_run_threads_takes_one_thread_for_small_swarms_only_when_not_given():
+    from taichi_swarm.backend import SERIAL_MAX_UAVS, run_threads
+
+    assert run_threads(0, 27) == 1
+    assert run_threads(0, SERIAL_MAX_UAVS) == 1
+    assert run_threads(0, SERIAL_MAX_UAVS + 1) == 0          # every core
+    assert run_threads(2, 27) == 2 and run_threads(1, 10**6) == 1     # given: kept
+    assert run_threads(0, 27, "cuda") == 0
+
+
+def test_rows_match_to_numpy(backend):
+    """kernels.readback.rows: the first n rows of vector and scalar fields as float64,
+    the same values as to_numpy; n = 0 gives an empty array; n out of range is refused."""
+    import numpy as np
+    import taichi as ti
+
+    from taichi_swarm.kernels.readback import rows
+
+    rng = np.random.default_rng(2)
+    for dim in (2, 3):
+        f = ti.Vector.field(dim, ti.f32, 50)
+        f.from_numpy(rng.normal(size=(50, dim)).astype(np.float32))
+        got = rows(f, 37)
+        assert got.dtype == np.float64 and got.shape == (37, dim)
+        assert np.array_equal(got, f.to_numpy()[:37].astype(np.float64))
+        assert rows(f, 0).shape == (0, dim)
+    s = ti.field(ti.f32, 50)
+    s.from_numpy(rng.normal(size=50).astype(np.float32))
+    assert np.array_equal(rows(s, 50), s.to_numpy().astype(np.float64))
+    with pytest.raises(ValueError, match="rows: n must be in"):
+        rows(s, 51)
