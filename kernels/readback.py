@@ -32,6 +32,8 @@ def rows(src, n: int):
     shape = src.shape
     if n < 0 or n > shape[0]:
         raise ValueError(f"rows: n must be in [0, {shape[0]}], got {n}")
+    if getattr(src, "m", 1) != 1:
+        raise ValueError("rows: a scalar or vector field, not a matrix field")
     if hasattr(src, "n"):                      # a vector field
         out = np.empty((n, src.n), np.float64)
         if n:

@@ -37,7 +37,8 @@ class Simulation:
     ``init`` file or scatter), a :class:`SwarmState` or a dict with ``x``
     (n, dim) [m] and optionally ``v`` (n, dim) [m/s], ``psi`` (n,) [rad].
     out_dir: write a run directory there (None: no files). arch, threads:
-    the Taichi backend.
+    the Taichi backend (threads 0: one CPU thread for at most 4096 UAVs, else every
+    core; :func:`taichi_swarm.backend.run_threads`).
     """
 
     def __init__(self, cfg: Config, init: SwarmState | dict | None = None,

@@ -155,7 +155,8 @@ _SERIAL_BUILDERS = ("build_range_for", "build_ndrange_for", "build_grouped_ndran
 def serial_cpu_loops(on: bool) -> None:
     """Compile every range loop of the kernels compiled from now on as a serial loop
     (``on``), or restore Taichi's own choice (a range loop at a kernel's top level runs in
-    parallel). :func:`init_backend` turns it on exactly for a CPU backend of one thread:
+    parallel). :func:`init_backend` turns it on exactly for a CPU backend of one thread
+    (in debug mode too):
     there Taichi still hands every parallel loop to its thread pool and waits for the
     pool's one thread, at the cost of two thread wake-ups per loop (``SERIAL_MAX_UAVS``);
     a serial loop runs in the calling thread. The loops do the same work in the same
@@ -164,7 +165,10 @@ def serial_cpu_loops(on: bool) -> None:
     (``for i in f``) keep Taichi's choice: it cannot serialise them. Taichi's offline
     cache keys kernels by the thread count too, so the two forms never mix. Like
     :func:`lighter_taichi_frontend`, it acts on the whole process and only on the Taichi
-    versions it was written against."""
+    versions it was written against. (The directive is given before Taichi builds the
+    loop's bounds: a bound that called a function with a range loop of its own would
+    hand the directive to that loop; no kernel's bound does, and
+    ``tests/test_backend.py`` checks the engine's kernels on one thread.)"""
     import taichi as ti
     from taichi.lang.ast.ast_transformer import ASTTransformer
 
@@ -184,11 +188,16 @@ def serial_cpu_loops(on: bool) -> None:
 
 def run_threads(threads: int, n: int, arch: str = "cpu") -> int:
     """The CPU threads a run of ``n`` UAVs asks :func:`init_backend` for: ``threads``
-    where given (>= 1), else (0) 1 on the CPU for at most ``SERIAL_MAX_UAVS`` UAVs and 0
-    (every core) otherwise. The results do not depend on it."""
-    if threads or arch != "cpu":
+    where given (>= 1); else (0) every core (0) for more than ``SERIAL_MAX_UAVS`` UAVs, and
+    for at most that many 1 on the CPU, unless this process already runs a CPU backend
+    of several threads, which is kept (a small run does not reset the backend, and
+    the fields on it, that a script or a test set up). The results do not depend on
+    it."""
+    if threads or arch != "cpu" or n > SERIAL_MAX_UAVS:
         return threads
-    return 1 if n <= SERIAL_MAX_UAVS else 0
+    if _current is not None and _current.arch == "cpu" and _current.threads > 1:
+        return _current.threads
+    return 1
 
 
 def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
@@ -224,6 +233,7 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
     ti_arch = {"cpu": ti.cpu, "gpu": ti.gpu, "cuda": ti.cuda, "vulkan": ti.vulkan,
                "metal": ti.metal, "opengl": ti.opengl}[arch]
     if _current is not None:
+        _current = None               # (a failed init below leaves no backend behind)
         ti.reset()                    # the old backend's fields (and its pool) are gone
     ti.init(arch=ti_arch, default_fp=ti.f32 if precision == "f32" else ti.f64,
             default_ip=ti.i32, cpu_max_num_threads=threads, random_seed=seed % 2**31,

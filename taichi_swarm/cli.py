@@ -110,7 +110,7 @@ def check_threads(threads: int | None) -> None:
     limit = int(os.environ.get("TAICHI_SWARM_MAX_THREADS", 0) or
                 THREADS_PER_CORE * (os.cpu_count() or 1))
     if not 0 <= threads <= limit:
-        raise ConfigError(f"--threads: must be in [0, {limit}] (0 = all cores; "
+        raise ConfigError(f"--threads: must be in [0, {limit}] (0 = automatic; "
                           f"TAICHI_SWARM_MAX_THREADS raises the bound), got {threads}")
 
 

@@ -155,12 +155,12 @@ class MetricsRecorder:
         B = mp.BLOCK
         nb = (n + B - 1) // B
         host, yh = self._host_partials(nb)
-        KM.uav_partials(sw, host, n, B)                # the passes write the host arrays
-        part = host[:nb]
+        part = host[:nb]           # the passes write these rows (a GPU copies just them)
+        KM.uav_partials(sw, part, n, B)
         act = part[:, KM.ACTIVE].sum()
         vm = part[:, [KM.VX, KM.VY, KM.VZ]].sum(0) / max(act, 1.0)
         mean_yaw = float(np.arctan2(part[:, KM.SIN].sum(), part[:, KM.COS].sum()))
-        KM.uav_deviation_partials(sw, mp, host, yh, n, B, mp.HIST_GROUP, float(vm[0]),
+        KM.uav_deviation_partials(sw, mp, part, yh, n, B, mp.HIST_GROUP, float(vm[0]),
                                   float(vm[1]), float(vm[2]), mean_yaw)
         row: dict[str, Any] = eng.controller.metric_values()
         kin = float(part[:, KM.KE].sum())

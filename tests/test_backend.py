@@ -127,14 +127,70 @@ def test_serial_cpu_loops_compiles_range_loops_serially_and_turns_off(tmp_path, 
     assert "sum 80.0" in p.stdout
 
 
-def test_run_threads_takes_one_thread_for_small_swarms_only_when_not_given():
-    from taichi_swarm.backend import SERIAL_MAX_UAVS, run_threads
+def test_run_threads_takes_one_thread_for_small_swarms_only_when_not_given(monkeypatch):
+    """The automatic choice: one thread up to SERIAL_MAX_UAVS, every core above; a given
+    count is kept; a CPU backend of several threads that the process runs is kept for a
+    small run (no reset), one of a single thread is not kept for a large one."""
+    from taichi_swarm import backend as BK
+    from taichi_swarm.backend import SERIAL_MAX_UAVS, Backend, run_threads
 
+    monkeypatch.setattr(BK, "_current", None)
     assert run_threads(0, 27) == 1
     assert run_threads(0, SERIAL_MAX_UAVS) == 1
     assert run_threads(0, SERIAL_MAX_UAVS + 1) == 0          # every core
     assert run_threads(2, 27) == 2 and run_threads(1, 10**6) == 1     # given: kept
     assert run_threads(0, 27, "cuda") == 0
+    monkeypatch.setattr(BK, "_current", Backend("cpu", 3, "f32", False))
+    assert run_threads(0, 27) == 3 and run_threads(0, 10**6) == 0
+    monkeypatch.setattr(BK, "_current", Backend("cpu", 1, "f32", False))
+    assert run_threads(0, 27) == 1 and run_threads(0, 10**6) == 0
+
+
+_ENGINE_TASKS = """
+import sys
+import taichi as ti
+_init = ti.init
+def _profiled(*a, **k):
+    k["kernel_profiler"] = True
+    return _init(*a, **k)
+ti.init = _profiled
+from taichi_swarm.backend import init_backend
+from taichi_swarm.config import load_config
+from taichi_swarm.runner import initial_state
+from taichi_swarm.simulation import Engine
+init_backend("cpu", int(sys.argv[1]))
+cfg = load_config(sys.argv[2])
+sim = Engine(cfg, initial_state(cfg))
+for _ in range(3):
+    sim.compute_forces(with_metrics=True)
+    sim.metrics()
+    sim.integrate()
+    sim.heading_step(1)
+sim.state()
+ti.sync()
+ti.profiler.print_kernel_profiler_info("count")
+"""
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_the_engines_kernels_run_no_parallel_loop_on_one_thread(tmp_path, threads):
+    """Through init_backend: on one thread, no task of a logged step's kernels (forces,
+    metrics with the proximity columns, integration, the yaw update, a state read-back)
+    is a parallel loop; on two, some are."""
+    import subprocess
+    import sys
+
+    from conftest import PAPER
+
+    script = tmp_path / "engine.py"
+    script.write_text(_ENGINE_TASKS)
+    p = subprocess.run([sys.executable, str(script), str(threads), str(PAPER)],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    tasks = [w for w in p.stdout.split() if "_kernel_" in w]
+    parallel = [t for t in tasks if t.endswith("_range_for") or t.endswith("_struct_for")]
+    assert len(tasks) > 10, p.stdout
+    assert bool(parallel) == (threads > 1), parallel
 
 
 def test_rows_match_to_numpy(backend):

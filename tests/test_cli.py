@@ -23,6 +23,7 @@ def test_run_writes_a_complete_run_directory(tmp_path):
                 "status"):
         assert key in man
     assert man["status"] == "completed" and man["seed"] == 4 and man["n"] == 30
+    assert man["threads"] == 1                 # --threads 0 (default): one for a small swarm
     import tomllib
     cfg = tomllib.loads((out / "config.toml").read_text())
     assert cfg["n"] == 30 and cfg["seed"] == 4 and cfg["formation"]["max_steps"] == 60
