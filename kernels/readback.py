@@ -6,7 +6,12 @@ field's cells, which Taichi always hands to its thread pool; these copy the firs
 float32 -> float64 is exact, so the values are those of ``to_numpy().astype``.
 """
 
+from typing import TYPE_CHECKING, Any
+
 import taichi as ti
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 @ti.kernel
@@ -25,8 +30,9 @@ def scalar_rows(src: ti.template(), out: ti.types.ndarray(), n: ti.i32):
         out[i] = ti.cast(src[i], ti.f64)
 
 
-def rows(src, n: int):
-    """(n, src.n) or (n,) float64: the first ``n`` rows of a vector or scalar field."""
+def rows(src: Any, n: int) -> "np.ndarray":
+    """(n, src.n) or (n,) float64: the first ``n`` rows of a vector or scalar field (of
+    one axis, as the engine's per-slot fields)."""
     import numpy as np
 
     shape = src.shape

@@ -96,11 +96,13 @@ FRONTEND_TAICHI = (1, 7)
 #: With ``threads`` 0 (the default), a run of at most this many UAVs takes one CPU thread
 #: (:func:`run_threads`), whose kernels then run without Taichi's thread pool
 #: (:func:`serial_cpu_loops`). Each parallel loop hands its work to the pool's threads
-#: and waits for them; on a 2-vCPU virtual machine that hand-over cost about 0.1 ms per
-#: loop, against a step of a few microseconds of work at n = 27: the paper's case took
-#: 1.9 ms per step on two threads and 0.77 ms on one, 4096 UAVs 2.3 and 1.05 ms, 10^4
-#: 3.2 and 1.8 ms; at 30000 the two were even. The bound leaves larger swarms to every
-#: core on machines whose pool starts faster.
+#: and waits for them; on a 2-vCPU virtual machine that hand-over cost 55-110 us per
+#: loop, against a few microseconds of work per loop at n = 27. There
+#: (``experiments/benchmark.py --threads 2`` and ``1``, README "Performance") a step
+#: took 1.6-1.7 ms on two threads and 0.5-0.7 ms on one at n = 27, 2.3-2.9 and 0.8 ms
+#: at 4096, 3.0-3.1 and 1.1-1.7 ms at 10^4, and one thread was at least as fast up to
+#: 3 x 10^5. The bound leaves larger swarms to every core on machines with more cores
+#: and a pool that starts faster.
 SERIAL_MAX_UAVS = 4096
 
 
@@ -156,10 +158,9 @@ def serial_cpu_loops(on: bool) -> None:
     """Compile every range loop of the kernels compiled from now on as a serial loop
     (``on``), or restore Taichi's own choice (a range loop at a kernel's top level runs in
     parallel). :func:`init_backend` turns it on exactly for a CPU backend of one thread
-    (in debug mode too):
-    there Taichi still hands every parallel loop to its thread pool and waits for the
-    pool's one thread, at the cost of two thread wake-ups per loop (``SERIAL_MAX_UAVS``);
-    a serial loop runs in the calling thread. The loops do the same work in the same
+    (in debug mode too): there Taichi still hands every parallel loop to its thread pool
+    and waits for the pool's one thread, at the cost of two thread wake-ups per loop
+    (``SERIAL_MAX_UAVS``); a serial loop runs in the calling thread. The loops do the same work in the same
     order as on one pool thread, so the results are the same bytes (the runs of
     ``tests/test_runner.py`` compare one thread with two). Loops over a field's cells
     (``for i in f``) keep Taichi's choice: it cannot serialise them. Taichi's offline
