@@ -11,7 +11,7 @@ wrapped to (-pi, pi]. In float32, sin/cos and atan2 are polynomials
 
 import taichi as ti
 
-from .fastmath import _single, sincos_f
+from .fastmath import HALF_PI, _single, sincos_f
 
 PI = 3.141592653589793
 TWO_PI = 6.283185307179586
@@ -81,9 +81,56 @@ def yaw_sums_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
         subgroup_yaw_sums(sw, gr, k)
 
 
+@ti.func
+def sincos_lanes(a):
+    """:func:`sincos_f` of every lane of the vector ``a`` (angles in [-pi, pi]), with its
+    bits: in float32 its range reduction as selects (the same operations on the same
+    values, so the same results; tests/test_consensus.py compares them bit by bit),
+    which lets a block be computed in SIMD lanes; in float64 the library's."""
+    s = a
+    c = a
+    if ti.static(_single()):
+        hi = a > HALF_PI
+        lo = a < -HALF_PI
+        b = ti.select(hi, PI - a, ti.select(lo, -PI - a, a))
+        z = b * b
+        s = b * (1.0 + z * (-1.6666667e-1 + z * (8.3333333e-3 + z * (-1.9841270e-4 + z * (
+            2.7557319e-6 + z * -2.5052108e-8)))))
+        c = 1.0 + z * (-0.5 + z * (4.1666667e-2 + z * (-1.3888889e-3 + z * (2.4801587e-5 + z * (
+            -2.7557319e-7 + z * 2.0876757e-9)))))
+        c = ti.select(hi | lo, -c, c)
+    else:
+        s = ti.sin(a)
+        c = ti.cos(a)
+    return s, c
+
+
+@ti.func
+def yaw_lanes(sw: ti.template(), yl: ti.template(), blk: ti.i32, n: ti.i32):
+    """sin and cos of the yaws of slots LANES * blk .. (of the first n) into lane block blk.
+    A whole block is loaded, computed and stored as vectors (Taichi reloads a field's
+    address after every store, so stores one by one would keep the lanes apart); the
+    last, partial block goes one yaw at a time."""
+    W = ti.static(yl.LANES)
+    i0 = blk * W
+    if i0 + W <= n:
+        a = ti.Vector([0.0] * W)
+        for q in ti.static(range(W)):
+            a[q] = sw.psi[i0 + q]
+        s, c = sincos_lanes(a)
+        yl.sin[blk] = s
+        yl.cos[blk] = c
+    else:
+        for q in range(n - i0):
+            s, c = sincos_f(sw.psi[i0 + q])
+            yl.sin[blk][q] = s
+            yl.cos[blk][q] = c
+
+
 @ti.kernel
-def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: ti.i32,
-               root: ti.i32, kappa: float, max_turn: float):
+def yaw_update(sw: ti.template(), gr: ti.template(), yl: ti.template(), n: ti.i32,
+               n_sub: ti.i32, concurrent: ti.i32, root: ti.i32, kappa: float,
+               max_turn: float):
     """One consensus step for the UAVs of every subgroup, which also refreshes the
     subgroups' S and MMu from the new yaws (ready for the next step).
 
@@ -94,8 +141,12 @@ def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: 
     A subgroup none of whose yaws changed (a settled swarm: the steps round away)
     keeps its S and MMu: they are the sums of the same yaws, so the bits are those a
     recomputation gives (the caller makes S valid on entry: ``yaw_sums_level1``).
+    The new yaws' sin and cos are computed LANES at a time into ``yl``
+    (:class:`kernels.fields.YawLaneFields`; skipped when no yaw moved) and summed per
+    moved subgroup in member order, as :func:`subgroup_yaw_sums` sums them.
     """
     sw.max_yaw_dev[None] = 0.0
+    yl.any_moved[None] = 0
     for k in range(n_sub):
         target = gr.mu[root] if concurrent == 1 else gr.tgt[k]
         dev = 0.0
@@ -112,5 +163,18 @@ def yaw_update(sw: ti.template(), gr: ti.template(), n_sub: ti.i32, concurrent: 
                 sw.psi[i] = p
                 moved = 1
         ti.atomic_max(sw.max_yaw_dev[None], dev)   # once per subgroup
-        if moved == 1:       # else S holds the sums of these very yaws (valid on entry)
-            subgroup_yaw_sums(sw, gr, k)
+        yl.moved[k] = ti.cast(moved, ti.u8)
+        ti.atomic_max(yl.any_moved[None], moved)
+    for blk in range((n + yl.LANES - 1) // yl.LANES):
+        if yl.any_moved[None] == 1:
+            yaw_lanes(sw, yl, blk, n)
+    for k in range(n_sub):
+        if yl.moved[k] == 1:   # else S holds the sums of these very yaws (valid on entry)
+            s = 0.0
+            c = 0.0
+            for i in range(gr.clo[k], gr.chi[k]):
+                s += yl.sin[i // yl.LANES][i % yl.LANES]
+                c += yl.cos[i // yl.LANES][i % yl.LANES]
+            S = ti.Vector([s, c])
+            gr.S[k] = S
+            gr.MMu[k] = unit(S)

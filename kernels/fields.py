@@ -164,6 +164,22 @@ class HeadingFields:
         self.psi_next = ti.field(float, cap)
 
 
+class YawLaneFields:
+    """The layered heading schedules' scratch (kernels/consensus.py): the sine and cosine
+    of every slot's yaw in blocks of ``LANES`` consecutive slots (one matrix row per
+    block, so a block's values are computed and stored as one vector: on the CPU the
+    polynomials run in SIMD lanes), and per level-1 node whether a yaw of its moved."""
+
+    LANES = 8
+
+    def __init__(self, cap: int):
+        blocks = -(-cap // self.LANES)
+        self.sin = ti.field(ti.types.vector(self.LANES, float), blocks)
+        self.cos = ti.field(ti.types.vector(self.LANES, float), blocks)
+        self.moved = ti.field(ti.u8, cap)
+        self.any_moved = ti.field(ti.i32, ())   # (0-d: a thread-local reduction on the CPU)
+
+
 class SwarmView:
     """A :class:`SwarmFields` whose x and v are other fields (what the controller knows,
     :mod:`.realism`); every other field is the swarm's. Kernels take it where they take

@@ -51,6 +51,7 @@ class LayeredHeadings:
         """One consensus update; ``stage`` >= 1 sequential (the active layer), 0 concurrent."""
         from taichi_swarm.kernels import consensus as C
         from taichi_swarm.kernels import levels as S
+        from taichi_swarm.kernels.fields import YawLaneFields
 
         L = self.ctl.n_layers
         if L == 0:
@@ -73,7 +74,8 @@ class LayeredHeadings:
                          1 if layer == 1 else 0)
         c = self.cfg.consensus
         max_turn = math.radians(c.omega_max_deg) * self.cfg.model.dt
-        C.yaw_update(sw, gr, off[2], 1 if concurrent else 0, off[L], c.kappa, max_turn)
+        C.yaw_update(sw, gr, self.fields.extra("yaw_lanes", YawLaneFields), self.ctl.topology.n,
+                     off[2], 1 if concurrent else 0, off[L], c.kappa, max_turn)
         self.sums_valid = True         # the update refreshed the level-1 sums
         return float(sw.max_yaw_dev[None])
 

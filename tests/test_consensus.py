@@ -219,6 +219,48 @@ def test_settled_subgroups_keep_sums_equal_to_a_recomputation(backend):
         sim.release()
 
 
+def test_yaw_lanes_give_the_bits_of_the_scalar_sin_cos(backend):
+    # yaw_update sums the new yaws' sin and cos from lane blocks computed as vectors
+    # (sincos_lanes: the range reduction as selects) where the level-1 sums of
+    # yaw_sums_level1 call sincos_f one yaw at a time: every lane, the last partial block
+    # too, must have sincos_f's bits (random yaws, the edges of the reduction and their
+    # neighbours, zeros, tiny values)
+    import taichi as ti
+
+    from taichi_swarm.kernels.consensus import yaw_lanes
+    from taichi_swarm.kernels.fastmath import sincos_f
+    from taichi_swarm.kernels.fields import SwarmFields, YawLaneFields
+
+    rng = np.random.default_rng(5)
+    f32 = np.float32
+    edges = [f32(np.pi), -f32(np.pi), f32(np.pi / 2), -f32(np.pi / 2), f32(0.0), -f32(0.0),
+             f32(1e-30), -f32(1e-30), f32(3.0), -f32(3.0)]
+    near = [np.nextafter(e, d) for e in edges for d in (f32(-4.0), f32(4.0))]
+    psi = np.concatenate([np.array(edges + near, f32),
+                          rng.uniform(-np.pi, np.pi, 20000).astype(f32)])
+    psi = np.clip(psi, -f32(np.pi), f32(np.pi))
+    n = psi.size - 3                        # a last block of fewer than LANES yaws
+    assert n % YawLaneFields.LANES != 0
+    sw, yl = SwarmFields(psi.size), YawLaneFields(psi.size)
+    sw.psi.from_numpy(psi)
+    want_s = ti.field(float, psi.size)
+    want_c = ti.field(float, psi.size)
+
+    @ti.kernel
+    def both(n: ti.i32):
+        for blk in range((n + yl.LANES - 1) // yl.LANES):
+            yaw_lanes(sw, yl, blk, n)
+        for i in range(n):
+            want_s[i], want_c[i] = sincos_f(sw.psi[i])
+
+    both(n)
+    got_s = yl.sin.to_numpy().reshape(-1)[:n]
+    got_c = yl.cos.to_numpy().reshape(-1)[:n]
+    np.testing.assert_array_equal(got_s.view(np.int32), want_s.to_numpy()[:n].view(np.int32))
+    np.testing.assert_array_equal(got_c.view(np.int32), want_c.to_numpy()[:n].view(np.int32))
+    assert np.abs(got_s - np.sin(psi[:n].astype(np.float64))).max() < 1e-6   # and they are sines
+
+
 def test_one_comparison_wrap_gives_the_bits_of_the_floor_wrap(backend):
     # the deviation metrics wrap a float32 yaw minus the float64 mean yaw (both in
     # [-pi, pi]) with wrap_near, one comparison, where wrap takes a division and a
