@@ -145,6 +145,10 @@ class MetricFields:
         self.blk_hi = ti.field(ti.i32, nbn)
         self.blk_level = ti.field(ti.i32, nbn)
         self.level_blk = ti.field(ti.i32, MAX_LEVELS + 2)
+        # HIST_BINS, set with the node blocks (kernels/upload.py) and read by the kernels
+        # that clear a histogram row: a run-time bound, so LLVM does not unroll the row's
+        # 272 stores (which made the metric kernels compile about a fifth slower)
+        self.n_bins = ti.field(ti.i32, ())
 
 
 class ProximityFields:

@@ -96,7 +96,7 @@ def upper_layer_forces(gr: ti.template(), mp: ti.template(), lo: ti.i32, hi: ti.
         for t in range(spread_count(nb)):    # the blocks evenly over the CPU's loop pieces
             blk = first + spread_item(t, nb)
             if blk < n_blocks:
-                for q in range(mp.node_hist.shape[1]):
+                for q in range(mp.n_bins[None]):     # (a run-time bound: see MetricFields)
                     mp.node_hist[blk, q] = 0
                 acc = ti.Vector([0.0, 0.0, 0.0], ti.f64)  # max |D - r|, sum |D - r|, energy
                 for k in range(mp.blk_lo[blk], mp.blk_hi[blk]):
@@ -430,12 +430,11 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     The collision parameters (n_active .. wx) are those of :func:`kernels.collision.params`.
     """
     if ti.static(with_metrics and fused):
-        nbins = ti.static(mp.node_hist.shape[1])
         nb1 = mp.level_blk[2]                # level 1's metric blocks (subgroups blk_lo:blk_hi),
         for t in range(spread_count(nb1)):   # evenly over the CPU's loop pieces
             blk = spread_item(t, nb1)
             if blk < nb1:
-                for q in range(nbins):
+                for q in range(mp.n_bins[None]):     # (a run-time bound: see MetricFields)
                     mp.node_hist[blk, q] = 0
                 lacc = ti.Vector([0.0, 0.0, 0.0], ti.f64)  # max |D - r|, sum |D - r|, energy
                 for k in range(mp.blk_lo[blk], mp.blk_hi[blk]):

@@ -85,8 +85,8 @@ def uav_deviation_partials(sw: ti.template(), mp: ti.template(), part: ti.types.
     for t in range(spread_count(ng)):        # the rows evenly over the CPU's loop pieces
         g = spread_item(t, ng)
         if g < ng:
-            for q in range(mp.uav_hist.shape[1]):
-                mp.uav_hist[g, q] = 0
+            for q in range(yaw_hist.shape[0]):    # (its length, HIST_BINS: a run-time
+                mp.uav_hist[g, q] = 0             # bound, see MetricFields.n_bins)
             for b in range(g * G, ti.min(nb, (g + 1) * G)):
                 d2max = ti.cast(0.0, ti.f64)
                 vdev2 = ti.cast(0.0, ti.f64)
@@ -159,8 +159,7 @@ def layer_block(sw: ti.template(), gr: ti.template(), mp: ti.template(), b: ti.i
     """:func:`layer_metrics` of node block b, serially."""
     lev = mp.blk_level[b]
     acc = ti.Vector([0.0, 0.0, 0.0], ti.f64)      # max |D - r|, sum |D - r|, energy
-    nbins = mp.node_hist.shape[1]
-    for q in range(nbins):
+    for q in range(mp.n_bins[None]):        # (a run-time bound: see MetricFields)
         mp.node_hist[b, q] = 0
     for k in range(mp.blk_lo[b], mp.blk_hi[b]):
         clo, chi = gr.clo[k], gr.chi[k]

@@ -38,13 +38,15 @@ def _graph_rows(g: ti.template(), level_off: nd, clo: nd, chi: nd, parent: nd, l
 def _metric_blocks(mp: ti.template(), blk_lo: nd, blk_hi: nd, blk_level: nd,
                    level_blk: nd):
     """The layer metrics' node blocks (kernels.fields.MetricFields): blk_lo, blk_hi,
-    blk_level (max_node_blocks,) int32 and level_blk (MAX_LEVELS + 2,) int32."""
+    blk_level (max_node_blocks,) int32 and level_blk (MAX_LEVELS + 2,) int32; and the
+    histograms' bin count ``n_bins``."""
     for b in range(blk_lo.shape[0]):
         mp.blk_lo[b] = blk_lo[b]
         mp.blk_hi[b] = blk_hi[b]
         mp.blk_level[b] = blk_level[b]
     for m in range(level_blk.shape[0]):
         mp.level_blk[m] = level_blk[m]
+    mp.n_bins[None] = mp.node_hist.shape[1]
 
 
 @ti.kernel

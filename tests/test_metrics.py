@@ -50,6 +50,9 @@ def test_percentile_columns_match_numpy(backend):
     psi = np.random.default_rng(4).normal(0.3, 0.2, n)
     sim = make_sim(x, psi=psi)
     try:
+        mp = sim.fields.metrics              # the passes reset the histogram rows they count
+        mp.node_hist.from_numpy(np.full(mp.node_hist.shape, 7, np.int32))
+        mp.uav_hist.from_numpy(np.full(mp.uav_hist.shape, 7, np.int32))
         sim.compute_forces(with_metrics=True)
         row = sim.metrics()
         xs = slots(sim, sim.fields.swarm.x)
