@@ -142,8 +142,9 @@ def yaw_update(sw: ti.template(), gr: ti.template(), yl: ti.template(), n: ti.i3
     keeps its S and MMu: they are the sums of the same yaws, so the bits are those a
     recomputation gives (the caller makes S valid on entry: ``yaw_sums_level1``).
     The new yaws' sin and cos are computed LANES at a time into ``yl``
-    (:class:`kernels.fields.YawLaneFields`; skipped when no yaw moved) and summed per
-    moved subgroup in member order, as :func:`subgroup_yaw_sums` sums them.
+    (:class:`kernels.fields.YawLaneFields`; only the blocks that hold a moved
+    subgroup's UAVs) and summed per moved subgroup in member order, as
+    :func:`subgroup_yaw_sums` sums them.
     """
     sw.max_yaw_dev[None] = 0.0
     yl.any_moved[None] = 0
@@ -163,18 +164,22 @@ def yaw_update(sw: ti.template(), gr: ti.template(), yl: ti.template(), n: ti.i3
                 sw.psi[i] = p
                 moved = 1
         ti.atomic_max(sw.max_yaw_dev[None], dev)   # once per subgroup
-        yl.moved[k] = ti.cast(moved, ti.u8)
+        yl.moved[k] = moved
         ti.atomic_max(yl.any_moved[None], moved)
-    for blk in range((n + yl.LANES - 1) // yl.LANES):
-        if yl.any_moved[None] == 1:
+    W = ti.static(yl.LANES)
+    for blk in range(yl.any_moved[None] * ((n + W - 1) // W)):   # (none if no yaw moved)
+        m = 0
+        for i in range(blk * W, ti.min(n, (blk + 1) * W)):   # a block of no moved
+            m |= yl.moved[sw.sub[i]]                           # subgroup is not read
+        if m == 1:
             yaw_lanes(sw, yl, blk, n)
-    for k in range(n_sub):
+    for k in range(yl.any_moved[None] * n_sub):
         if yl.moved[k] == 1:   # else S holds the sums of these very yaws (valid on entry)
             s = 0.0
             c = 0.0
             for i in range(gr.clo[k], gr.chi[k]):
-                s += yl.sin[i // yl.LANES][i % yl.LANES]
-                c += yl.cos[i // yl.LANES][i % yl.LANES]
+                s += yl.sin[i // W][i % W]
+                c += yl.cos[i // W][i % W]
             S = ti.Vector([s, c])
             gr.S[k] = S
             gr.MMu[k] = unit(S)

@@ -146,8 +146,8 @@ class MetricFields:
         self.blk_level = ti.field(ti.i32, nbn)
         self.level_blk = ti.field(ti.i32, MAX_LEVELS + 2)
         # HIST_BINS, set with the node blocks (kernels/upload.py) and read by the kernels
-        # that clear a histogram row: a run-time bound, so LLVM does not unroll the row's
-        # 272 stores (which made the metric kernels compile about a fifth slower)
+        # that clear a row of node_hist: a run-time bound, so LLVM does not unroll the
+        # row's 272 stores (which made a logged step's kernels compile 15-25% slower)
         self.n_bins = ti.field(ti.i32, ())
 
 
@@ -170,9 +170,11 @@ class HeadingFields:
 
 class YawLaneFields:
     """The layered heading schedules' scratch (kernels/consensus.py): the sine and cosine
-    of every slot's yaw in blocks of ``LANES`` consecutive slots (one matrix row per
+    of every slot's yaw in blocks of ``LANES`` consecutive slots (one vector row per
     block, so a block's values are computed and stored as one vector: on the CPU the
-    polynomials run in SIMD lanes), and per level-1 node whether a yaw of its moved."""
+    polynomials run in SIMD lanes); per level-1 node (subgroup), 1 where the last
+    update moved one of its yaws; and whether any moved. 12 bytes per slot (20 in
+    float64)."""
 
     LANES = 8
 
@@ -180,7 +182,7 @@ class YawLaneFields:
         blocks = -(-cap // self.LANES)
         self.sin = ti.field(ti.types.vector(self.LANES, float), blocks)
         self.cos = ti.field(ti.types.vector(self.LANES, float), blocks)
-        self.moved = ti.field(ti.u8, cap)
+        self.moved = ti.field(ti.i32, cap)      # (32 bits: every backend has them)
         self.any_moved = ti.field(ti.i32, ())   # (0-d: a thread-local reduction on the CPU)
 
 

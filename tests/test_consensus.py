@@ -192,8 +192,8 @@ def test_settled_subgroups_keep_sums_equal_to_a_recomputation(backend):
     # yaws
     from taichi_swarm.kernels import consensus as C
 
-    sim = make(3000, 4, consensus__kappa=0.5, consensus__omega_max_deg=200.0)
-    try:
+    sim = make(3001, 4, consensus__kappa=0.5, consensus__omega_max_deg=200.0)   # (a
+    try:                                  # last lane block of one UAV: 3001 = 8 * 375 + 1)
         sw, gr, n_sub = sim.fields.swarm, sim.fields.graph, sim.controller.n_sub
         settled = []
         for it in range(200):
@@ -204,7 +204,8 @@ def test_settled_subgroups_keep_sums_equal_to_a_recomputation(backend):
                 settled.append(np.mean(after.view(np.int32) == before.view(np.int32)))
         assert max(settled) > 0.9                  # most yaws settled at some point
         psi = sw.psi.to_numpy()
-        psi[: sim.n: 97] += np.float32(1e-3)       # then one step with a few moving
+        psi[: sim.n: 97] += np.float32(1e-3)       # then one step with a few moving,
+        psi[sim.n - 1] += np.float32(1e-3)         # the last (partial) lane block's too
         sw.psi.from_numpy(psi)
         sim.headings.invalidate()
         before = psi[: sim.n].copy()
@@ -219,7 +220,7 @@ def test_settled_subgroups_keep_sums_equal_to_a_recomputation(backend):
         sim.release()
 
 
-def test_yaw_lanes_give_the_bits_of_the_scalar_sin_cos(backend):
+def test_yaw_lanes_give_the_bits_of_the_scalar_sin_cos(precise_backend):
     # yaw_update sums the new yaws' sin and cos from lane blocks computed as vectors
     # (sincos_lanes: the range reduction as selects) where the level-1 sums of
     # yaw_sums_level1 call sincos_f one yaw at a time: every lane, the last partial block
@@ -259,6 +260,7 @@ def test_yaw_lanes_give_the_bits_of_the_scalar_sin_cos(backend):
     np.testing.assert_array_equal(got_s.view(np.int32), want_s.to_numpy()[:n].view(np.int32))
     np.testing.assert_array_equal(got_c.view(np.int32), want_c.to_numpy()[:n].view(np.int32))
     assert np.abs(got_s - np.sin(psi[:n].astype(np.float64))).max() < 1e-6   # and they are sines
+    assert got_s.dtype == (np.float32 if precise_backend.precision == "f32" else np.float64)
 
 
 def test_one_comparison_wrap_gives_the_bits_of_the_floor_wrap(backend):
