@@ -11,7 +11,7 @@ wrapped to (-pi, pi]. In float32, sin/cos and atan2 are polynomials
 
 import taichi as ti
 
-from .fastmath import HALF_PI, _single, sincos_f
+from .fastmath import _single, sincos_f, sincos_lanes
 
 PI = 3.141592653589793
 TWO_PI = 6.283185307179586
@@ -79,30 +79,6 @@ def yaw_sums_level1(sw: ti.template(), gr: ti.template(), n_sub: ti.i32):
     """Per subgroup: S = (sum sin, sum cos) of its UAVs' yaws; MMu = S / |S|."""
     for k in range(n_sub):
         subgroup_yaw_sums(sw, gr, k)
-
-
-@ti.func
-def sincos_lanes(a):
-    """:func:`sincos_f` of every lane of the vector ``a`` (angles in [-pi, pi]), with its
-    bits: in float32 its range reduction as selects (the same operations on the same
-    values, so the same results; tests/test_consensus.py compares them bit by bit),
-    which lets a block be computed in SIMD lanes; in float64 the library's."""
-    s = a
-    c = a
-    if ti.static(_single()):
-        hi = a > HALF_PI
-        lo = a < -HALF_PI
-        b = ti.select(hi, PI - a, ti.select(lo, -PI - a, a))
-        z = b * b
-        s = b * (1.0 + z * (-1.6666667e-1 + z * (8.3333333e-3 + z * (-1.9841270e-4 + z * (
-            2.7557319e-6 + z * -2.5052108e-8)))))
-        c = 1.0 + z * (-0.5 + z * (4.1666667e-2 + z * (-1.3888889e-3 + z * (2.4801587e-5 + z * (
-            -2.7557319e-7 + z * 2.0876757e-9)))))
-        c = ti.select(hi | lo, -c, c)
-    else:
-        s = ti.sin(a)
-        c = ti.cos(a)
-    return s, c
 
 
 @ti.func

@@ -24,6 +24,18 @@ def _single() -> bool:
 
 
 @ti.func
+def _sincos_poly(b):
+    """(sin b, cos b) for b in [-pi/2, pi/2]: Taylor series to b^11 and b^12 (error
+    < 1e-8); b a float or a vector of them (lane by lane)."""
+    z = b * b
+    s = b * (1.0 + z * (-1.6666667e-1 + z * (8.3333333e-3 + z * (-1.9841270e-4 + z * (
+        2.7557319e-6 + z * -2.5052108e-8)))))
+    c = 1.0 + z * (-0.5 + z * (4.1666667e-2 + z * (-1.3888889e-3 + z * (2.4801587e-5 + z * (
+        -2.7557319e-7 + z * 2.0876757e-9)))))
+    return s, c
+
+
+@ti.func
 def sincos_f(a):
     """(sin a, cos a) for a in [-pi, pi]."""
     s = 0.0
@@ -37,12 +49,28 @@ def sincos_f(a):
         elif a < -HALF_PI:
             b = -PI - a
             sgn = -1.0
-        z = b * b                              # Taylor series to b^11 and b^12 (error < 1e-8)
-        s = b * (1.0 + z * (-1.6666667e-1 + z * (8.3333333e-3 + z * (-1.9841270e-4 + z * (
-            2.7557319e-6 + z * -2.5052108e-8)))))
-        c = 1.0 + z * (-0.5 + z * (4.1666667e-2 + z * (-1.3888889e-3 + z * (2.4801587e-5 + z * (
-            -2.7557319e-7 + z * 2.0876757e-9)))))
+        s, c = _sincos_poly(b)
         c *= sgn
+    else:
+        s = ti.sin(a)
+        c = ti.cos(a)
+    return s, c
+
+
+@ti.func
+def sincos_lanes(a):
+    """:func:`sincos_f` of every lane of the vector ``a`` (angles in [-pi, pi]), with its
+    bits: in float32 its range reduction as selects (the same operations on the same
+    values, so the same results; tests/test_consensus.py compares them bit by bit),
+    which lets a block be computed in SIMD lanes (kernels/consensus.yaw_lanes); in
+    float64 the library's."""
+    s = a
+    c = a
+    if ti.static(_single()):
+        hi = a > HALF_PI
+        lo = a < -HALF_PI
+        s, c = _sincos_poly(ti.select(hi, PI - a, ti.select(lo, -PI - a, a)))
+        c = ti.select(hi | lo, -c, c)
     else:
         s = ti.sin(a)
         c = ti.cos(a)
