@@ -29,8 +29,10 @@ and reports:
 - ``topology_s``: building the multi-layer graph; ``tightness`` and
   ``greedy_tightness``: mean distance to the subgroup centroid of our grouping
   and of greedy nearest-neighbour grouping (n <= 1e5);
-- ``first_step_s``: the first step including kernel compilation, with Taichi's
-  offline cache cold (an empty cache folder) and warm;
+- ``first_step_cold_s`` and ``first_step_warm_s``: the first step (a logged one)
+  including kernel compilation, with Taichi's offline cache empty (a new cache folder
+  per row, in a process that stops after that step) and then holding that row's
+  kernels (the process that measures the rest);
 - ``peak_rss_mb``: peak resident memory of the process.
 
 ``--topology-only`` builds the layer graph alone (no kernels, no reference step):
@@ -56,8 +58,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import itertools
 import json
+import math
 import os
 import platform
 import resource
@@ -68,6 +72,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from taichi_swarm.config import MAX_N0
+from taichi_swarm.io import atomic_write_bytes
 
 FIELDS = ["n", "dim", "N0", "start", "layers", "ms_step", "grid_builds", "ms_plain_step",
           "ms_metrics", "ms_kept_grid_step",
@@ -95,8 +102,9 @@ def start_state(cfg, start: str):
 def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: bool,
            N0: int = 2, start: str = "paper", dense_factor: float = 100.0,
            dense_warmup: int = 10, dim: int = 2, topology_only: bool = False,
-           grid_slack: float = 0.0) -> dict:
-    """Measure one n in this process; returns a row of FIELDS."""
+           grid_slack: float = 0.0, first_step_only: bool = False) -> dict:
+    """Measure one n in this process; returns a row of FIELDS (``first_step_only``: up
+    to the first step's time, ``first_step_s``)."""
     import taichi as ti
 
     from taichi_swarm import reference as ref
@@ -139,6 +147,9 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     step(True)
     ti.sync()
     row["first_step_s"] = round(time.perf_counter() - t, 3)
+    if first_step_only:
+        sim.release()
+        return row
     for _ in range(dense_warmup if start == "dense" else 3):
         step(False)
     ti.sync()
@@ -218,8 +229,11 @@ def reference_worker(n: int, log_every: int, N0: int = 2, dim: int = 2) -> dict:
     np.arctan2(np.sin(psi).sum(), np.cos(psi).sum())
     metrics_s = time.perf_counter() - t
     return {"ref_ms_step": round((step_s + metrics_s / log_every) * 1e3, 3)}
+
+
 def run_worker(n: int, args: argparse.Namespace, cache: str | None, mode: str = "engine",
-               N0: int = 2, start: str = "paper", dim: int = 2) -> dict:
+               N0: int = 2, start: str = "paper", dim: int = 2,
+               first_step_only: bool = False) -> dict:
     env = dict(os.environ)
     if cache is not None:
         env["TI_OFFLINE_CACHE_FILE_PATH"] = cache
@@ -232,77 +246,131 @@ def run_worker(n: int, args: argparse.Namespace, cache: str | None, mode: str = 
         cmd.append("--no-greedy")
     if args.topology_only:
         cmd.append("--topology-only")
+    if first_step_only:
+        cmd.append("--first-step-only")
     p = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if p.returncode != 0:
-        raise RuntimeError(f"benchmark worker n={n} failed:\n{p.stderr[-2000:]}")
+        last = [ln for ln in p.stderr.strip().splitlines() if ln.strip()][-1:] or [
+            f"exit status {p.returncode}"]
+        raise WorkerFailed(f"the {mode} measurement of n={n}, N0={N0}, {start} start, "
+                           f"{dim}-D failed: {last[0].strip()}")
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+ARCHES = ("cpu", "gpu", "cuda", "vulkan", "metal", "opengl")
+
+
+def argument_problem(args: argparse.Namespace) -> str | None:
+    """A one-line description of the first bad command-line value, or None."""
+    for nf in args.n:
+        if not (math.isfinite(nf) and nf == int(nf) and 1 <= nf <= 1e8):
+            return f"--n: every size must be an integer in [1, 1e8], got {nf:g}"
+    for N0 in args.N0:
+        if not 1 <= N0 <= MAX_N0:
+            return f"--N0: every value must be an integer in [1, {MAX_N0}], got {N0}"
+    if args.threads < 0:
+        return f"--threads: must be >= 0 (0: every core), got {args.threads}"
+    if args.log_every < 1:
+        return f"--log-every: must be >= 1, got {args.log_every}"
+    if args.reps < 1:
+        return f"--reps: must be >= 1, got {args.reps}"
+    if not (math.isfinite(args.dense_factor) and args.dense_factor > 0):
+        return f"--dense-factor: must be > 0, got {args.dense_factor:g}"
+    if args.dense_warmup < 0:
+        return f"--dense-warmup: must be >= 0, got {args.dense_warmup}"
+    if not 0.0 <= args.grid_slack <= 1.0:
+        return f"--grid-slack: must be in [0, 1] (the config's grid_slack), got {args.grid_slack:g}"
+    if args.worker is None:
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            return f"--out: {out} exists and is not a folder"
+        if (out / "benchmark.csv").exists():
+            return (f"--out: {out} already holds a benchmark.csv (a finished benchmark is "
+                    "never written over: choose a new --out)")
+    return None
+
+
+def write_rows(path: Path, rows: list[dict]) -> None:
+    """benchmark.csv with the rows so far, replaced atomically (after every row, so an
+    interrupted benchmark keeps what it measured)."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=FIELDS, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: r.get(k, "") for k in FIELDS})
+    atomic_write_bytes(path, buf.getvalue().encode())
+
+
+class WorkerFailed(Exception):
+    """A measurement process failed; the message says which and why, in one line."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="taichi_swarm benchmark")
-    ap.add_argument("--n", nargs="+", type=float, default=[1e4, 1e5, 1e6])
-    ap.add_argument("--arch", default="cpu")
-    ap.add_argument("--threads", type=int, default=0)
-    ap.add_argument("--log-every", type=int, default=10)
-    ap.add_argument("--reps", type=int, default=20)
-    ap.add_argument("--no-reference", action="store_true")
-    ap.add_argument("--no-greedy", action="store_true")
-    ap.add_argument("--N0", nargs="+", type=int, default=[2], help="group sizes N0 + 1")
-    ap.add_argument("--start", nargs="+", default=["paper"], choices=["paper", "dense", "far"])
-    ap.add_argument("--dense-factor", type=float, default=100.0)
-    ap.add_argument("--dense-warmup", type=int, default=10)
+    ap = argparse.ArgumentParser(description="taichi_swarm benchmark: time per controller step "
+                                 "against n, next to a numpy + cKDTree step")
+    ap.add_argument("--n", nargs="+", type=float, default=[1e4, 1e5, 1e6],
+                    help="swarm sizes, integers in [1, 1e8] (1e6 is read as 1000000; "
+                         "default: 1e4 1e5 1e6)")
+    ap.add_argument("--arch", default="cpu", choices=list(ARCHES),
+                    help="Taichi backend (default: cpu; gpu picks any GPU backend)")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="CPU threads, >= 0 (0, the default: every core)")
+    ap.add_argument("--log-every", type=int, default=10,
+                    help="a logged step (metrics) every this many steps, >= 1 (default: 10)")
+    ap.add_argument("--reps", type=int, default=20,
+                    help="timed steps per figure, >= 1 (default: 20)")
+    ap.add_argument("--no-reference", action="store_true",
+                    help="skip the numpy + cKDTree step (it takes about a second per step "
+                         "at 10^6 UAVs)")
+    ap.add_argument("--no-greedy", action="store_true",
+                    help="skip the greedy nearest-neighbour grouping that the tightness "
+                         "column is compared with (n <= 1e5)")
+    ap.add_argument("--N0", nargs="+", type=int, default=[2],
+                    help=f"N0 values, integers in [1, {MAX_N0}]: groups of N0 + 1 UAVs "
+                         "(default: 2)")
+    ap.add_argument("--start", nargs="+", default=["paper"], choices=["paper", "dense", "far"],
+                    help="starts: the paper's density, --dense-factor times it, or 1%% of "
+                         "the UAVs ten swarm sides away (default: paper)")
+    ap.add_argument("--dense-factor", type=float, default=100.0,
+                    help="the dense start's density over the paper's, > 0 (default: 100)")
+    ap.add_argument("--dense-warmup", type=int, default=10,
+                    help="steps before a dense start is timed, >= 0 (default: 10)")
     ap.add_argument("--dim", nargs="+", type=int, default=[2], choices=[2, 3],
                     help="dimensions: 2 (the plane), 3 (space)")
     ap.add_argument("--grid-slack", type=float, default=0.0,
                     help="the config's grid_slack (0, the default: the grid built every step)")
     ap.add_argument("--topology-only", action="store_true",
                     help="time the layer-graph build alone")
-    ap.add_argument("--out", default="runs/benchmark")
+    ap.add_argument("--out", default="runs/benchmark",
+                    help="folder for benchmark.csv and benchmark.png; one that already holds "
+                         "a benchmark.csv is refused (default: runs/benchmark)")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--mode", default="engine", help=argparse.SUPPRESS)
+    ap.add_argument("--first-step-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if not 0.0 <= args.grid_slack <= 1.0:
-        ap.error(f"--grid-slack: must be in [0, 1] (the config's grid_slack), got {args.grid_slack:g}")
+    problem = argument_problem(args)
+    if problem:
+        ap.error(problem)
     if args.worker is not None:
         if args.mode == "reference":
             row = reference_worker(args.worker, args.log_every, args.N0[0], args.dim[0])
         else:
             row = worker(args.worker, args.arch, args.threads, args.log_every, args.reps,
                          not args.no_greedy, args.N0[0], args.start[0], args.dense_factor,
-                         args.dense_warmup, args.dim[0], args.topology_only, args.grid_slack)
+                         args.dense_warmup, args.dim[0], args.topology_only, args.grid_slack,
+                         args.first_step_only)
         print(json.dumps(row))
         return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    with tempfile.TemporaryDirectory() as cache:
-        k = 0
-        for dim, N0, start in itertools.product(args.dim, args.N0, args.start):
-            for nf in args.n:
-                n = int(nf)
-                if args.topology_only:
-                    row = run_worker(n, args, None, N0=N0, start=start, dim=dim)
-                    rows.append(row)
-                    print(f"n={n:>9} dim={dim} N0={N0} {start}: {row['layers']} layers, "
-                          f"topology {row['topology_s']:.2f} s, tightness {row['tightness']} m, "
-                          f"peak RSS {row['peak_rss_mb']:.0f} MB", flush=True)
-                    continue
-                if k == 0:                   # empty cache folder: cold compile
-                    cold = run_worker(n, args, cache, N0=N0, start=start, dim=dim)
-                row = run_worker(n, args, cache, N0=N0, start=start, dim=dim)  # warm cache
-                if not args.no_reference and start == "paper":
-                    row.update(run_worker(n, args, None, mode="reference", N0=N0, dim=dim))
-                    row["speedup"] = round(row["ref_ms_step"] / row["ms_step"], 2)
-                row["first_step_cold_s"] = cold["first_step_s"] if k == 0 else ""
-                row["first_step_warm_s"] = row.pop("first_step_s")
-                rows.append(row)
-                k += 1
-                print(_fmt_row(row), flush=True)
-    with open(out / "benchmark.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=FIELDS, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in FIELDS})
+    rows: list[dict] = []
+    try:
+        measure(args, out, rows)
+    except WorkerFailed as e:
+        kept = (f"; {out / 'benchmark.csv'} keeps the {len(rows)} "
+                f"row{'s' if len(rows) != 1 else ''} measured before it" if rows else "")
+        print(f"benchmark.py: {e}{kept}", file=sys.stderr)
+        return 1
     if args.topology_only:
         print(f"machine: {platform.machine()}, {os.cpu_count()} cpus; wrote {out}/benchmark.csv")
         return 0
@@ -320,6 +388,34 @@ def main(argv: list[str] | None = None) -> int:
     _plot(rows, out / "benchmark.png")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cpus; wrote {out}/benchmark.csv, .png")
     return 0
+
+
+def measure(args: argparse.Namespace, out: Path, rows: list[dict]) -> None:
+    """Every (dim, N0, start, n) of the command line, each in its own process; each row
+    goes into ``rows`` and ``out``/benchmark.csv as soon as it is measured."""
+    for dim, N0, start in itertools.product(args.dim, args.N0, args.start):
+        for nf in args.n:
+            n = int(nf)
+            if args.topology_only:
+                row = run_worker(n, args, None, N0=N0, start=start, dim=dim)
+                rows.append(row)
+                write_rows(out / "benchmark.csv", rows)
+                print(f"n={n:>9} dim={dim} N0={N0} {start}: {row['layers']} layers, "
+                      f"topology {row['topology_s']:.2f} s, tightness {row['tightness']} m, "
+                      f"peak RSS {row['peak_rss_mb']:.0f} MB", flush=True)
+                continue
+            with tempfile.TemporaryDirectory() as cache:   # this row's kernels alone
+                cold = run_worker(n, args, cache, N0=N0, start=start, dim=dim,
+                                  first_step_only=True)      # compiles them into it
+                row = run_worker(n, args, cache, N0=N0, start=start, dim=dim)  # warm
+            if not args.no_reference and start == "paper":
+                row.update(run_worker(n, args, None, mode="reference", N0=N0, dim=dim))
+                row["speedup"] = round(row["ref_ms_step"] / row["ms_step"], 2)
+            row["first_step_cold_s"] = cold["first_step_s"]
+            row["first_step_warm_s"] = row.pop("first_step_s")
+            rows.append(row)
+            write_rows(out / "benchmark.csv", rows)
+            print(_fmt_row(row), flush=True)
 
 
 def _fmt_row(r: dict) -> str:

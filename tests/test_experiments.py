@@ -91,7 +91,8 @@ def check_benchmark(tmp_path):
     script("benchmark.py", "--n", 81, "--reps", 2, "--no-reference", "--no-greedy", "--out",
            out, cwd=tmp_path)
     (row,) = rows(out / "benchmark.csv")
-    assert row["n"] == "81" and float(row["ms_step"]) > 0 and row["first_step_cold_s"]
+    assert row["n"] == "81" and float(row["ms_step"]) > 0
+    assert float(row["first_step_cold_s"]) > 0 and float(row["first_step_warm_s"]) > 0
     assert float(row["ms_plain_step"]) > 0 and row["ms_metrics"]     # a logged step apart
     assert (out / "benchmark.png").stat().st_size > 1000
 
@@ -181,3 +182,64 @@ def test_benchmark_reference_step_runs(tmp_path):
                        capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert p.returncode == 0, p.stderr[-4000:]
     assert float(json.loads(p.stdout.strip().splitlines()[-1])["ref_ms_step"]) > 0
+
+
+def load_benchmark():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("benchmark_script", EXPERIMENTS / "benchmark.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--n", "1.5"], "--n"), (["--n", "0"], "--n"), (["--n", "nan"], "--n"),
+    (["--N0", "0"], "--N0"), (["--threads", "-1"], "--threads"), (["--reps", "0"], "--reps"),
+    (["--log-every", "0"], "--log-every"), (["--dense-factor", "inf"], "--dense-factor"),
+    (["--dense-warmup", "-1"], "--dense-warmup"), (["--grid-slack", "2"], "--grid-slack")])
+def test_benchmark_refuses_bad_values_in_one_line(tmp_path, args, field):
+    p = subprocess.run([sys.executable, str(EXPERIMENTS / "benchmark.py"), *args, "--out",
+                        str(tmp_path / "b")], capture_output=True, text=True, cwd=tmp_path,
+                       timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip().splitlines()[-1].startswith(f"benchmark.py: error: {field}:")
+    assert not (tmp_path / "b").exists()                    # nothing measured, nothing made
+
+
+def test_benchmark_never_writes_over_a_finished_benchmark(tmp_path):
+    out = tmp_path / "b"
+    out.mkdir()
+    (out / "benchmark.csv").write_text("n,ms_step\n81,1.0\n")
+    p = subprocess.run([sys.executable, str(EXPERIMENTS / "benchmark.py"), "--n", "81",
+                        "--out", str(out)], capture_output=True, text=True, cwd=tmp_path,
+                       timeout=120)
+    assert p.returncode == 2 and "already holds a benchmark.csv" in p.stderr
+    assert (out / "benchmark.csv").read_text() == "n,ms_step\n81,1.0\n"
+
+
+def test_benchmark_keeps_the_rows_measured_before_a_worker_fails(tmp_path, monkeypatch, capsys):
+    # each row reaches benchmark.csv when it is measured; a failing measurement ends the
+    # benchmark with a one-line message and exit status 1, the rows before it kept
+    bench = load_benchmark()
+    calls = []
+
+    def fake_worker(n, args, cache, mode="engine", N0=2, start="paper", dim=2,
+                    first_step_only=False):
+        calls.append((n, first_step_only))
+        if n == 100:
+            raise bench.WorkerFailed(f"the {mode} measurement of n={n} failed: MemoryError")
+        return {"n": n, "dim": dim, "N0": N0, "start": start, "layers": 4, "ms_step": 1.5,
+                "grid_builds": 1.0, "ms_plain_step": 1.0, "ms_metrics": 0.5,
+                "uav_steps_per_s": 54000, "topology_s": 0.01, "tightness": 2.7,
+                "first_step_s": 0.2, "peak_rss_mb": 100.0, "arch": "cpu", "threads": 1,
+                "grid_slack": 0.0}
+
+    monkeypatch.setattr(bench, "run_worker", fake_worker)
+    out = tmp_path / "b"
+    assert bench.main(["--n", "81", "100", "--no-reference", "--out", str(out)]) == 1
+    assert calls == [(81, True), (81, False), (100, True)]   # cold, warm, then n = 100 cold
+    (row,) = rows(out / "benchmark.csv")
+    assert row["n"] == "81" and row["ms_step"] == "1.5" and row["first_step_cold_s"] == "0.2"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "n=100 failed: MemoryError" in err[0] and "keeps the 1 row measured" in err[0]
