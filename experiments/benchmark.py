@@ -1,14 +1,15 @@
 """Benchmark: time per controller step against n, and against a numpy + cKDTree step.
 
     python experiments/benchmark.py                       # n = 1e4, 1e5, 1e6 on the CPU
-    python experiments/benchmark.py --n 1e4 1e5 --threads 2 --arch cpu
+    python experiments/benchmark.py --n 1e4 1e5 --threads 2 --out runs/bench-2t
     python experiments/benchmark.py --arch cuda --n 1e6 1e7 --no-reference
     python experiments/benchmark.py --n 262144 --N0 1 2 3 4 --start paper dense far --no-reference
     python experiments/benchmark.py --dim 2 3 --n 1e6 --N0 2 3   # space against the plane
     python experiments/benchmark.py --topology-only --n 1e6 1e7 --N0 2 3 4 5
 
-Each n runs in its own process (so peak memory is that of the whole process)
-and reports:
+Each row (an n, N0, start and dim) is measured in its own process, after a
+process of its own has compiled its kernels into an empty cache and timed the
+first step; the numpy reference runs in a third. A row reports:
 
 - ``ms_step``: one full step (grid rebuild, every layer, obstacles,
   integration, yaw consensus at the top layer) plus the metrics of a logged
@@ -33,7 +34,8 @@ and reports:
   including kernel compilation, with Taichi's offline cache empty (a new cache folder
   per row, in a process that stops after that step) and then holding that row's
   kernels (the process that measures the rest);
-- ``peak_rss_mb``: peak resident memory of the process.
+- ``peak_rss_mb``: peak resident memory of the measuring process (its first step's
+  kernels come from the cache; it compiles those of a step without metrics).
 
 ``--topology-only`` builds the layer graph alone (no kernels, no reference step):
 ``layers``, ``topology_s``, ``tightness`` (and ``greedy_tightness``, as above) and
@@ -51,7 +53,10 @@ should depend on n and the local density only: ``far`` should cost what
 and/or 3 (space: the paper's density in volume terms, a cube; the reference
 step is the same numpy + cKDTree code in 3-D).
 
-Writes ``benchmark.csv`` and ``benchmark.png`` (log-log) into ``--out``.
+Writes ``benchmark.csv`` into ``--out`` (``runs/benchmark`` by default), a row as soon
+as it is measured, so an interrupted or failed benchmark keeps its rows, and at the
+end ``benchmark.png`` (log-log; not for ``--topology-only``). A folder that already
+holds a ``benchmark.csv`` is refused: give each benchmark its own ``--out``.
 """
 
 from __future__ import annotations
@@ -73,6 +78,7 @@ from pathlib import Path
 
 import numpy as np
 
+from taichi_swarm.backend import ARCHES
 from taichi_swarm.config import MAX_N0
 from taichi_swarm.io import atomic_write_bytes
 
@@ -126,8 +132,9 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     row: dict = {"n": n, "dim": dim, "N0": N0, "start": start, "layers": topo.n_layers, "topology_s": round(topo_s, 3),
                  "arch": "-" if be is None else arch, "threads": "-" if be is None else be.threads,
                  "grid_slack": grid_slack}
-    row["tightness"] = round(subgroup_tightness(st.x, topo.subgroup_of_ids()), 4)
-    if greedy and n <= 100_000:
+    if not first_step_only:
+        row["tightness"] = round(subgroup_tightness(st.x, topo.subgroup_of_ids()), 4)
+    if greedy and n <= 100_000 and not first_step_only:
         row["greedy_tightness"] = round(subgroup_tightness(
             st.x, ref.greedy_nn_grouping(st.x, cfg.N0 + 1)), 4)
     if topology_only:
@@ -246,18 +253,16 @@ def run_worker(n: int, args: argparse.Namespace, cache: str | None, mode: str = 
         cmd.append("--no-greedy")
     if args.topology_only:
         cmd.append("--topology-only")
-    if first_step_only:
-        cmd.append("--first-step-only")
+    if first_step_only:                  # (the layer graph's tightness is not wanted)
+        cmd += ["--first-step-only", "--no-greedy"]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if p.returncode != 0:
-        last = [ln for ln in p.stderr.strip().splitlines() if ln.strip()][-1:] or [
-            f"exit status {p.returncode}"]
-        raise WorkerFailed(f"the {mode} measurement of n={n}, N0={N0}, {start} start, "
-                           f"{dim}-D failed: {last[0].strip()}")
+        how = (f"killed by signal {-p.returncode}" if p.returncode < 0
+               else f"exit status {p.returncode}")
+        last = [ln.strip() for ln in p.stderr.splitlines() if ln.strip()][-1:]
+        raise BenchmarkFailed(f"the {mode} measurement of n={n}, N0={N0}, {start} start, "
+                              f"{dim}-D failed ({how})" + (f": {last[0]}" if last else ""))
     return json.loads(p.stdout.strip().splitlines()[-1])
-
-
-ARCHES = ("cpu", "gpu", "cuda", "vulkan", "metal", "opengl")
 
 
 def argument_problem(args: argparse.Namespace) -> str | None:
@@ -285,8 +290,14 @@ def argument_problem(args: argparse.Namespace) -> str | None:
         if out.exists() and not out.is_dir():
             return f"--out: {out} exists and is not a folder"
         if (out / "benchmark.csv").exists():
-            return (f"--out: {out} already holds a benchmark.csv (a finished benchmark is "
-                    "never written over: choose a new --out)")
+            return (f"--out: {out} already holds a benchmark.csv (a benchmark, finished or "
+                    "not, is never written over: choose a new --out)")
+        try:                                   # a folder this benchmark can write into
+            out.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryFile(dir=out):
+                pass
+        except OSError as e:
+            return f"--out: cannot write into {out} ({e.strerror or e})"
     return None
 
 
@@ -298,11 +309,24 @@ def write_rows(path: Path, rows: list[dict]) -> None:
     w.writeheader()
     for r in rows:
         w.writerow({k: r.get(k, "") for k in FIELDS})
-    atomic_write_bytes(path, buf.getvalue().encode())
+    try:
+        atomic_write_bytes(path, buf.getvalue().encode())
+    except OSError as e:
+        raise BenchmarkFailed(f"cannot write {path}: {e.strerror or e}") from e
 
 
-class WorkerFailed(Exception):
-    """A measurement process failed; the message says which and why, in one line."""
+def rows_written(path: Path) -> int:
+    """The rows a benchmark.csv holds (0 if there is none)."""
+    try:
+        with open(path, newline="") as fh:
+            return sum(1 for _ in csv.DictReader(fh))
+    except OSError:
+        return 0
+
+
+class BenchmarkFailed(Exception):
+    """A measurement process failed, or benchmark.csv could not be written; the message
+    says which and why, in one line."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -362,15 +386,16 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(row))
         return 0
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
     try:
         measure(args, out, rows)
-    except WorkerFailed as e:
-        kept = (f"; {out / 'benchmark.csv'} keeps the {len(rows)} "
-                f"row{'s' if len(rows) != 1 else ''} measured before it" if rows else "")
-        print(f"benchmark.py: {e}{kept}", file=sys.stderr)
-        return 1
+    except (BenchmarkFailed, KeyboardInterrupt) as e:
+        why = "interrupted" if isinstance(e, KeyboardInterrupt) else str(e)
+        done = rows_written(out / "benchmark.csv")
+        kept = (f"; {out / 'benchmark.csv'} keeps the {done} "
+                f"row{'s' if done != 1 else ''} measured before it" if done else "")
+        print(f"benchmark.py: {why}{kept}", file=sys.stderr)
+        return 130 if isinstance(e, KeyboardInterrupt) else 1
     if args.topology_only:
         print(f"machine: {platform.machine()}, {os.cpu_count()} cpus; wrote {out}/benchmark.csv")
         return 0
@@ -408,13 +433,14 @@ def measure(args: argparse.Namespace, out: Path, rows: list[dict]) -> None:
                 cold = run_worker(n, args, cache, N0=N0, start=start, dim=dim,
                                   first_step_only=True)      # compiles them into it
                 row = run_worker(n, args, cache, N0=N0, start=start, dim=dim)  # warm
+            row["first_step_cold_s"] = cold["first_step_s"]
+            row["first_step_warm_s"] = row.pop("first_step_s")
+            rows.append(row)                 # kept, should the reference step fail
+            write_rows(out / "benchmark.csv", rows)
             if not args.no_reference and start == "paper":
                 row.update(run_worker(n, args, None, mode="reference", N0=N0, dim=dim))
                 row["speedup"] = round(row["ref_ms_step"] / row["ms_step"], 2)
-            row["first_step_cold_s"] = cold["first_step_s"]
-            row["first_step_warm_s"] = row.pop("first_step_s")
-            rows.append(row)
-            write_rows(out / "benchmark.csv", rows)
+                write_rows(out / "benchmark.csv", rows)
             print(_fmt_row(row), flush=True)
 
 

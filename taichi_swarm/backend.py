@@ -98,7 +98,7 @@ FRONTEND_TAICHI = (1, 7)
 #: (:func:`serial_cpu_loops`). Each parallel loop hands its work to the pool's threads
 #: and waits for them; on a 2-vCPU virtual machine that hand-over cost 55-110 us per
 #: loop, against a few microseconds of work per loop at n = 27. There
-#: (``experiments/benchmark.py --threads 2`` and ``1``, README "Performance") a step
+#: (``experiments/benchmark.py --threads 2`` and ``1``, docs/performance-history.md) a step
 #: took 1.6-1.7 ms on two threads and 0.5-0.7 ms on one at n = 27, 2.3-2.9 and 0.8 ms
 #: at 4096, 3.0-3.1 and 1.1-1.7 ms at 10^4, and one thread was at least as fast up to
 #: 3 x 10^5. The bound leaves larger swarms to every core on machines with more cores

@@ -195,7 +195,8 @@ def load_benchmark():
 
 @pytest.mark.parametrize("args, field", [
     (["--n", "1.5"], "--n"), (["--n", "0"], "--n"), (["--n", "nan"], "--n"),
-    (["--N0", "0"], "--N0"), (["--threads", "-1"], "--threads"), (["--reps", "0"], "--reps"),
+    (["--n", "inf"], "--n"), (["--n", "2e8"], "--n"), (["--N0", "0"], "--N0"),
+    (["--N0", "1025"], "--N0"), (["--arch", "bogus"], "argument --arch"), (["--threads", "-1"], "--threads"), (["--reps", "0"], "--reps"),
     (["--log-every", "0"], "--log-every"), (["--dense-factor", "inf"], "--dense-factor"),
     (["--dense-warmup", "-1"], "--dense-warmup"), (["--grid-slack", "2"], "--grid-slack")])
 def test_benchmark_refuses_bad_values_in_one_line(tmp_path, args, field):
@@ -203,18 +204,31 @@ def test_benchmark_refuses_bad_values_in_one_line(tmp_path, args, field):
                         str(tmp_path / "b")], capture_output=True, text=True, cwd=tmp_path,
                        timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr
-    assert p.stderr.strip().splitlines()[-1].startswith(f"benchmark.py: error: {field}:")
+    assert p.stderr.strip().splitlines()[-1].startswith(f"benchmark.py: error: {field}")
     assert not (tmp_path / "b").exists()                    # nothing measured, nothing made
+
+
+@pytest.mark.parametrize("where", ["a file", "below a file"])
+def test_benchmark_refuses_an_out_it_cannot_write_into(tmp_path, where):
+    (tmp_path / "f").write_text("x")
+    out = tmp_path / "f" if where == "a file" else tmp_path / "f" / "sub"
+    p = subprocess.run([sys.executable, str(EXPERIMENTS / "benchmark.py"), "--topology-only",
+                        "--n", "81", "--out", str(out)], capture_output=True, text=True,
+                       cwd=tmp_path, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip().splitlines()[-1].startswith("benchmark.py: error: --out:")
+    assert (tmp_path / "f").read_text() == "x"
 
 
 def test_benchmark_never_writes_over_a_finished_benchmark(tmp_path):
     out = tmp_path / "b"
     out.mkdir()
     (out / "benchmark.csv").write_text("n,ms_step\n81,1.0\n")
-    p = subprocess.run([sys.executable, str(EXPERIMENTS / "benchmark.py"), "--n", "81",
-                        "--out", str(out)], capture_output=True, text=True, cwd=tmp_path,
-                       timeout=120)
-    assert p.returncode == 2 and "already holds a benchmark.csv" in p.stderr
+    p = subprocess.run([sys.executable, str(EXPERIMENTS / "benchmark.py"), "--topology-only",
+                        "--no-greedy", "--n", "81", "--out", str(out)], capture_output=True,
+                       text=True, cwd=tmp_path, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert "already holds a benchmark.csv" in p.stderr
     assert (out / "benchmark.csv").read_text() == "n,ms_step\n81,1.0\n"
 
 
@@ -228,11 +242,12 @@ def test_benchmark_keeps_the_rows_measured_before_a_worker_fails(tmp_path, monke
                     first_step_only=False):
         calls.append((n, first_step_only))
         if n == 100:
-            raise bench.WorkerFailed(f"the {mode} measurement of n={n} failed: MemoryError")
+            raise bench.BenchmarkFailed(f"the {mode} measurement of n={n} failed: MemoryError")
         return {"n": n, "dim": dim, "N0": N0, "start": start, "layers": 4, "ms_step": 1.5,
                 "grid_builds": 1.0, "ms_plain_step": 1.0, "ms_metrics": 0.5,
                 "uav_steps_per_s": 54000, "topology_s": 0.01, "tightness": 2.7,
-                "first_step_s": 0.2, "peak_rss_mb": 100.0, "arch": "cpu", "threads": 1,
+                "first_step_s": 0.9 if first_step_only else 0.2, "peak_rss_mb": 100.0,
+                "arch": "cpu", "threads": 1,
                 "grid_slack": 0.0}
 
     monkeypatch.setattr(bench, "run_worker", fake_worker)
@@ -240,6 +255,61 @@ def test_benchmark_keeps_the_rows_measured_before_a_worker_fails(tmp_path, monke
     assert bench.main(["--n", "81", "100", "--no-reference", "--out", str(out)]) == 1
     assert calls == [(81, True), (81, False), (100, True)]   # cold, warm, then n = 100 cold
     (row,) = rows(out / "benchmark.csv")
-    assert row["n"] == "81" and row["ms_step"] == "1.5" and row["first_step_cold_s"] == "0.2"
+    assert row["n"] == "81" and row["ms_step"] == "1.5"
+    assert row["first_step_cold_s"] == "0.9" and row["first_step_warm_s"] == "0.2"
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "n=100 failed: MemoryError" in err[0] and "keeps the 1 row measured" in err[0]
+
+
+def test_benchmark_worker_commands_and_failures(monkeypatch):
+    # the cold worker is told to stop after the first step (and to skip the greedy
+    # grouping); a failed worker's message names the row, its exit status and its last
+    # line of stderr
+    bench = load_benchmark()
+    seen = []
+
+    def fake_run(cmd, **kw):
+        seen.append(cmd)
+        if "--N0" in cmd and cmd[cmd.index("--N0") + 1] == "3":
+            return subprocess.CompletedProcess(cmd, -9, "", "Taichi warming up\n")
+        return subprocess.CompletedProcess(cmd, 0, '{"first_step_s": 1.0}\n', "")
+
+    monkeypatch.setattr(bench.subprocess, "run", fake_run)
+    args = bench.argparse.Namespace(arch="cpu", threads=1, log_every=10, reps=2,
+                                    dense_factor=100.0, dense_warmup=10, grid_slack=0.0,
+                                    no_greedy=False, topology_only=False)
+    assert bench.run_worker(81, args, "/tmp/c", N0=2, first_step_only=True) == {
+        "first_step_s": 1.0}
+    assert "--first-step-only" in seen[-1] and "--no-greedy" in seen[-1]
+    bench.run_worker(81, args, "/tmp/c", N0=2)
+    assert "--first-step-only" not in seen[-1] and "--no-greedy" not in seen[-1]
+    with pytest.raises(bench.BenchmarkFailed) as e:
+        bench.run_worker(81, args, None, N0=3, start="far")
+    assert str(e.value) == ("the engine measurement of n=81, N0=3, far start, 2-D failed "
+                            "(killed by signal 9): Taichi warming up")
+
+
+def test_benchmark_stops_in_one_line_when_its_csv_cannot_be_written(tmp_path, monkeypatch,
+                                                                    capsys):
+    bench = load_benchmark()
+    monkeypatch.setattr(bench, "run_worker", lambda n, *a, **k: {
+        "n": n, "dim": 2, "N0": 2, "start": "paper", "layers": 4, "ms_step": 1.5,
+        "grid_builds": 1.0, "ms_plain_step": 1.0, "ms_metrics": 0.5,
+        "uav_steps_per_s": 54000, "topology_s": 0.01, "tightness": 2.7, "first_step_s": 0.2,
+        "peak_rss_mb": 100.0, "arch": "cpu", "threads": 1, "grid_slack": 0.0})
+    real, writes = bench.atomic_write_bytes, []
+
+    def full_disk(path, data):
+        writes.append(path)
+        if len(writes) == 2:
+            raise OSError(28, "No space left on device")
+        real(path, data)
+
+    monkeypatch.setattr(bench, "atomic_write_bytes", full_disk)
+    out = tmp_path / "b"
+    assert bench.main(["--n", "81", "100", "--no-reference", "--out", str(out)]) == 1
+    (row,) = rows(out / "benchmark.csv")                  # the first row, written before
+    assert row["n"] == "81"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "No space left on device" in err[0]
+    assert "keeps the 1 row measured" in err[0]

@@ -63,7 +63,8 @@ class Config:
     neighbours either way; it changes which subgroups walk their cells once (the same
     sums, with the last bits of some forces changed), so a run's trajectory is not the
     same bytes as with 0. For large swarms in slow phases (0.25: a plain step at 10^6
-    with the grid kept 15-21% faster, README "Performance")"""
+    with the grid kept 15-21% faster, docs/performance-history.md, "`eef4672` against
+    `d973f65`")"""
     model: ModelConfig = field(default_factory=ModelConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
     consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
