@@ -2,10 +2,13 @@
 
     python experiments/benchmark.py                       # n = 1e4, 1e5, 1e6 on the CPU
     python experiments/benchmark.py --n 1e4 1e5 --threads 2 --out runs/bench-2t
-    python experiments/benchmark.py --arch cuda --n 1e6 1e7 --no-reference
-    python experiments/benchmark.py --n 262144 --N0 1 2 3 4 --start paper dense far --no-reference
-    python experiments/benchmark.py --dim 2 3 --n 1e6 --N0 2 3   # space against the plane
-    python experiments/benchmark.py --topology-only --n 1e6 1e7 --N0 2 3 4 5
+    python experiments/benchmark.py --arch cuda --n 1e6 1e7 --no-reference --out runs/bench-gpu
+    python experiments/benchmark.py --n 262144 --N0 1 2 3 4 --start paper dense far
+        --no-reference --out runs/bench-starts                 # (one command)
+    python experiments/benchmark.py --dim 2 3 --n 1e6 --N0 2 3 --out runs/bench-3d
+    python experiments/benchmark.py --topology-only --n 1e6 1e7 --N0 2 3 4 5 --out runs/bench-topo
+
+(each with its own ``--out``: a folder that holds a benchmark already is refused)
 
 Each row (an n, N0, start and dim) is measured in its own process, after a
 process of its own has compiled its kernels into an empty cache and timed the
