@@ -118,21 +118,16 @@ def uav_deviation_partials(sw: ti.template(), mp: ti.template(), part: ti.types.
 
 @ti.kernel
 def read_layer_partials(mp: ti.template(), node: ti.types.ndarray(),
-                        err_hist: ti.types.ndarray(), n_blocks: ti.i32, n_levels: ti.i32):
+                        node_hist: ti.types.ndarray(), n_blocks: ti.i32):
     """Copy the first ``n_blocks`` rows of mp.node into ``node`` ((>= n_blocks, 3)
-    float64), and sum the histogram rows of each level m's node blocks
-    (``mp.level_blk[m]:level_blk[m + 1]`` of mp.node_hist) into row m = 1..n_levels of
-    ``err_hist`` ((MAX_LEVELS, HIST_BINS) int32; row 0 is zeroed)."""
-    ti.loop_config(serialize=True)        # a few thousand values: a serial loop, no
-    for b in range(n_blocks):             # dispatch to the thread pool (that cost 5 times
-        for c in ti.static(range(3)):     # the copy)
+    float64) and of mp.node_hist into ``node_hist`` ((>= n_blocks, HIST_BINS) int32);
+    the driver sums each level's histogram rows (integer counts: the same totals in any
+    order). A copy, not the sums: a loop that sums rows compiled 0.2 s longer."""
+    for b in range(n_blocks):
+        for c in ti.static(range(3)):
             node[b, c] = mp.node[b, c]
-    for m, q in ti.ndrange(n_levels + 1, err_hist.shape[1]):
-        s = 0
-        if m >= 1:
-            for b in range(mp.level_blk[m], mp.level_blk[m + 1]):
-                s += mp.node_hist[b, q]
-        err_hist[m, q] = s
+        for q in range(node_hist.shape[1]):   # (a run-time bound: see MetricFields.n_bins)
+            node_hist[b, q] = mp.node_hist[b, q]
 
 
 @ti.kernel

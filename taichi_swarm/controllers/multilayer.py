@@ -231,7 +231,6 @@ class MultiLayerController:
 
     def metric_values(self) -> dict[str, Any]:
         from taichi_swarm.kernels import metrics as KM
-        from taichi_swarm.kernels.limits import HIST_BINS, MAX_LEVELS
 
         mp, L = self.fields.metrics, self.n_layers
         row: dict[str, Any] = {"potential": 0.0}
@@ -239,19 +238,20 @@ class MultiLayerController:
             return row
         if self._host_partials is None or self._host_partials[0].shape != mp.node.shape:
             self._host_partials = (np.zeros(mp.node.shape, np.float64),   # read into
-                                   np.zeros((MAX_LEVELS, HIST_BINS), np.int32))
-        node, hist = self._host_partials      # from what forces(with_metrics) left
-        KM.read_layer_partials(mp, node, hist, self.n_node_blocks, L)
+                                   np.zeros(mp.node_hist.shape, np.int32))
+        node, node_hist = self._host_partials      # from what forces(with_metrics) left
+        KM.read_layer_partials(mp, node, node_hist, self.n_node_blocks)
         node = node[: self.n_node_blocks]
         first = self.level_blocks
         pot = 0.0
         for m in range(1, L + 1):
             blk = node[first[m]: first[m + 1]]
+            hist = node_hist[first[m]: first[m + 1]].sum(0)    # integer counts
             row[layer_column("max", m)] = float(blk[:, KM.EMAX].max())
             row[layer_column("mean", m)] = float(blk[:, KM.ESUM].sum()
                                                  / max(self.pairs_per_level[m - 1], 1))
-            row[layer_column("p50", m)] = hist_percentile(hist[m], 0.5)
-            row[layer_column("p95", m)] = hist_percentile(hist[m], 0.95)
+            row[layer_column("p50", m)] = hist_percentile(hist, 0.5)
+            row[layer_column("p95", m)] = hist_percentile(hist, 0.95)
             pot += float(blk[:, KM.ENERGY].sum())
         row["potential"] = pot
         return row
