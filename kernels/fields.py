@@ -111,6 +111,8 @@ class GridFields:
         self.moved = ti.field(ti.i32, cap // self.BLOCK + 1)   # grid_outdated's block flags
         self.kept_for: tuple | None = None   # what the grid was built for, while it may
                                              # be kept (taichi_swarm.simulation.Engine)
+        self.folded = True       # whether the last build made a folded grid (True until a
+                                 # build says: the kernels then compile both walks)
 
 
 class MetricFields:

@@ -169,7 +169,7 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
         c0, c1 = reach(gm, inv, xi, ti.max(r, r0))     # r0: the metrics' reach
         acc = gather(gd, sw.x, gm, inv, c0, c1, alpha_pair, ti.Struct(p=p, i=i, xi=xi, vi=vi),
                      ti.Struct(fo=ti.Vector.zero(ti.i64, sw.dim), dmn=r0, near=0),
-                     (sw, with_metrics))
+                     (sw, with_metrics), True)
         f = ti.cast(acc.fo, float) * (1.0 / fx) + beta_terms(xi, vi, od, p)
         if with_gamma == 1:
             e = xi - p.qr
@@ -208,7 +208,7 @@ def vicsek_step(sw: ti.template(), gd: ti.template(), psi_next: ti.template(),
         c0, c1 = reach(gm, inv, xi, radius)
         S = gather(gd, sw.x, gm, inv, c0, c1, vicsek_pair,
                    ti.Struct(xi=xi, r2=radius * radius, fx=VICSEK_FX),
-                   ti.Vector([0, 0], ti.i64), (sw, False))
+                   ti.Vector([0, 0], ti.i64), (sw, False), True)
         Sf = ti.cast(S, float) * (1.0 / VICSEK_FX)
         psi = sw.psi[i]
         err = wrap_near(atan2_f(Sf[0], Sf[1]) - psi)

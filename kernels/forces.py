@@ -247,7 +247,7 @@ def member(sw: ti.template(), lo: ti.i32, hi: ti.i32, q: ti.template()):
 def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, inv, lo: ti.i32,
                   hi: ti.i32, r: float, zeta: float, fup, c, with_metrics: ti.template(),
                   mp: ti.template(), blk: ti.i32, lacc, fused: ti.template(),
-                  slots: ti.template()):
+                  slots: ti.template(), folded: ti.template()):
     """The forces of a group of 2..``slots`` UAVs (slots <= COMPACT_MAX) whose members
     lie within a few cells: layer-1 forces among them in registers (each pair once), one
     cell walk for all of them. Returns (0, lacc) (and does nothing) when the group is not
@@ -279,7 +279,7 @@ def compact_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
                                x4=xs[4]),
                      ti.Struct(a0=avoid_acc(c, sw.dim), a1=avoid_acc(c, sw.dim),
                                a2=avoid_acc(c, sw.dim), a3=avoid_acc(c, sw.dim),
-                               a4=avoid_acc(c, sw.dim)), with_metrics)
+                               a4=avoid_acc(c, sw.dim)), with_metrics, folded)
         accs = [acc.a0, acc.a1, acc.a2, acc.a3, acc.a4]
         if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
             for a in ti.static(range(slots)):
@@ -341,7 +341,7 @@ def chunk_reach(sw: ti.template(), gm, inv, mb: ti.i32, hi: ti.i32, r0: float):
 def chunked_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, inv,
                   lo: ti.i32, hi: ti.i32, r: float, zeta: float, fup, c,
                   with_metrics: ti.template(), mp: ti.template(), blk: ti.i32, lacc,
-                  fused: ti.template()):
+                  fused: ti.template(), folded: ti.template()):
     """The forces of a group of more than CHUNK UAVs whose members, CHUNK at a time,
     lie within a few cells: one cell walk per CHUNK members (a group of six walks
     twice, not six times); the layer-1 forces as the per-member path sums them.
@@ -360,7 +360,7 @@ def chunked_group(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, i
             acc = gather_within(gd, sw.x, gm, inv, c0, c1, chunk_pair,
                          ti.Struct(c=c, lo=lo, hi=hi, mb=mb, x0=x0, x1=x1, x2=x2),
                          ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
-                                   d=avoid_acc(c, sw.dim)), with_metrics)
+                                   d=avoid_acc(c, sw.dim)), with_metrics, folded)
             accs = [acc.a, acc.b, acc.d]
             xs = [x0, x1, x2]
             for q in ti.static(range(CHUNK)):
@@ -403,7 +403,8 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                      zeta: float, n_active: ti.i32, n_discs: ti.i32, eta: float,
                      eta_lin: float, r0: float, dmin: float, safety: float, fx: float, wx: float,
                      with_metrics: ti.template(), compact: ti.template(),
-                     triangles: ti.template(), chunks: ti.template(), fused: ti.template()):
+                     triangles: ti.template(), chunks: ti.template(), fused: ti.template(),
+                     folded: ti.template()):
     """Formation force per UAV (no damping) into ``sw.f``; call with keyword arguments.
 
     Per subgroup (:func:`subgroup_forces`): the layer-1 forces among its UAVs, the layer
@@ -428,6 +429,8 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     of level 1, in the order of :func:`kernels.metrics.layer_metrics`, from the same
     :func:`layer_pair` values).
     The collision parameters (n_active .. wx) are those of :func:`kernels.collision.params`.
+    ``folded``: whether the grid may be folded (``gd.folded``, as the last build recorded
+    it); False compiles the walks of a dense grid alone (:func:`kernels.grid.gather`).
     """
     if ti.static(with_metrics and fused):
         nb1 = mp.level_blk[2]                # level 1's metric blocks (subgroups blk_lo:blk_hi),
@@ -441,7 +444,7 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                     lacc = subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active,
                                            n_discs, eta, eta_lin, r0, dmin, safety, fx, wx,
                                            with_metrics, compact, triangles, chunks, mp, blk,
-                                           lacc, True)
+                                           lacc, True, folded)
                 mp.node[blk, EMAX] = lacc[0]
                 mp.node[blk, ESUM] = lacc[1]
                 mp.node[blk, ENERGY] = lacc[2]
@@ -449,7 +452,8 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
         for k in range(n_sub):
             subgroup_forces(sw, gr, gd, od, k, n_layers, zeta, n_active, n_discs, eta,
                             eta_lin, r0, dmin, safety, fx, wx, with_metrics, compact,
-                            triangles, chunks, mp, 0, ti.Vector([0.0, 0.0, 0.0], ti.f64), False)
+                            triangles, chunks, mp, 0, ti.Vector([0.0, 0.0, 0.0], ti.f64), False,
+                            folded)
 
 
 @ti.func
@@ -458,7 +462,8 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
                     n_discs: ti.i32, eta: float, eta_lin: float, r0: float, dmin: float,
                     safety: float, fx: float, wx: float, with_metrics: ti.template(),
                     compact: ti.template(), triangles: ti.template(), chunks: ti.template(),
-                    mp: ti.template(), blk: ti.i32, lacc, fused: ti.template()):
+                    mp: ti.template(), blk: ti.i32, lacc, fused: ti.template(),
+                    folded: ti.template()):
     """:func:`formation_forces` of subgroup k; returns lacc with its level-1 pairs
     (:func:`pair_sink`)."""
     gm, inv = grid_view(gd)      # per subgroup: locals the inner loops keep in registers
@@ -486,7 +491,7 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
                              ti.Struct(c=c, lo=lo, hi=lo + 3, mb=lo, x0=x0, x1=x1, x2=x2),
                              ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
                                        d=avoid_acc(c, sw.dim)),
-                             with_metrics)
+                             with_metrics, folded)
                 if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
                     acc.a.dmn, acc.b.dmn, acc.a.near = sibling_metrics(
                         x0, x1, c, acc.a.dmn, acc.b.dmn, acc.a.near)
@@ -504,11 +509,11 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
             fits = fits and size != 3
         if fits:
             done, lacc = compact_group(sw, od, gd, gm, inv, lo, hi, r, zeta, fup, c,
-                                       with_metrics, mp, blk, lacc, fused, compact)
+                                       with_metrics, mp, blk, lacc, fused, compact, folded)
     if ti.static(chunks):          # larger groups, CHUNK members a walk (compiled for
         if done == 0 and hi - lo > CHUNK:             # graphs with many of them: N0 >= 5)
             done, lacc = chunked_group(sw, od, gd, gm, inv, lo, hi, r, zeta, fup, c,
-                                       with_metrics, mp, blk, lacc, fused)
+                                       with_metrics, mp, blk, lacc, fused, folded)
     if done == 0:
         lacc = layer1_forces(sw, lo, hi, r, zeta, dmin, mp, blk, lacc, fused)
         for i in range(lo, hi):
@@ -516,7 +521,7 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
             c0, c1 = reach(gm, inv, xi, r0)
             acc = gather(gd, sw.x, gm, inv, c0, c1, avoid_pair,
                          ti.Struct(c=c, i=i, xi=xi, slo=lo, shi=hi),
-                         avoid_acc(c, sw.dim), with_metrics)
+                         avoid_acc(c, sw.dim), with_metrics, folded)
             finish_uav(sw, od, i, sw.f[i] + fup, acc, c, with_metrics)
     return lacc
 
@@ -536,5 +541,5 @@ def loose_uav_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), fi
         c0, c1 = reach(gm, inv, xi, r0)
         acc = gather(gd, sw.x, gm, inv, c0, c1, avoid_pair,
                      ti.Struct(c=c, i=i, xi=xi, slo=0, shi=0), avoid_acc(c, sw.dim),
-                     with_metrics)
+                     with_metrics, True)
         finish_uav(sw, od, i, ti.Vector.zero(float, sw.dim), acc, c, with_metrics)

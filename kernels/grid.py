@@ -28,6 +28,12 @@ kernels/forces.py follows the reach in cells, and with it the last bits of their
 forces, see ``grid_slack`` in taichi_swarm/config/run.py). A folded grid is rebuilt
 every step (its queries keep only the UAVs whose current cell they want, so a stale
 bucket would hide a neighbour).
+
+Every build records its mode on the grid's Python object (``gd.folded``, from
+:func:`grid_build` and :func:`grid_from_keys`), so a kernel that takes it as a
+compile-time argument leaves the folded walk out while the grid is dense (the
+formation kernel: a second copy of its pair work, a third of its compile time); such
+a kernel compiles a second variant, with both walks, when a grid comes out folded.
 """
 
 import taichi as ti
@@ -238,11 +244,18 @@ def box_part(bx, lo: ti.template()):
     return ti.Vector([bx[off + d] for d in ti.static(range(D))])
 
 
+def grid_build(sw, gd, n: int, min_cell: float, slack: float) -> None:
+    """Sort UAV slots 0..n-1 into cells (:func:`build_cells`) and record on ``gd`` whether
+    the grid came out folded (``gd.folded``, for the kernels that compile a walk of a
+    dense grid alone: see :func:`gather`)."""
+    gd.folded = build_cells(sw, gd, n, min_cell, slack) != DENSE
+
+
 @ti.kernel
-def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float,
-               slack: float):
-    """Sort UAV slots 0..n-1 into cells; afterwards bucket b holds
-    ``sorted[start[b]:start[b+1]]`` (in no particular order).
+def build_cells(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float,
+                slack: float) -> ti.i32:
+    """:func:`grid_build`'s kernel; returns the grid's mode (DENSE or FOLDED). Afterwards
+    bucket b holds ``sorted[start[b]:start[b+1]]`` (in no particular order).
 
     The cell side is ``max(min_cell, (box volume / TD)^(1/D))`` (D = 2 or 3; TD the
     capacity class's buckets, <= T) for a dense grid over the swarm's bounding box, whose
@@ -349,6 +362,7 @@ def grid_build(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float,
                 gd.key[i] = key
                 gd.slot[i] = ti.atomic_add(gd.count[key], 1)
     sort_by_key(gd, n, min_cell)
+    return gd.meta[0]
 
 
 @ti.func
@@ -399,17 +413,23 @@ def sort_by_key(gd: ti.template(), n: ti.i32, min_cell: float):
         gd.sorted[gd.start[gd.key[i]] + gd.slot[i]] = i
 
 
-@ti.kernel
-def grid_from_keys(gd: ti.template(), n: ti.i32, min_cell: float):
+def grid_from_keys(gd, n: int, min_cell: float) -> None:
     """Rebuild the buckets of the slots 0..n-1 from ``key`` and the grid's parameters
     (``meta``, ``fmeta``) as a checkpoint holds them: the grid a run had kept, not one
     from the current positions (the next folded side, ``fmeta[1]``, is recomputed: set
-    it afterwards)."""
+    it afterwards); records ``gd.folded`` as :func:`grid_build` does."""
+    gd.folded = cells_from_keys(gd, n, min_cell) != DENSE
+
+
+@ti.kernel
+def cells_from_keys(gd: ti.template(), n: ti.i32, min_cell: float) -> ti.i32:
+    """:func:`grid_from_keys`'s kernel; returns the grid's mode."""
     for c in range(gd.meta[7] * gd.BLOCK):
         gd.count[c] = 0
     for i in range(n):
         gd.slot[i] = ti.atomic_add(gd.count[gd.key[i]], 1)
     sort_by_key(gd, n, min_cell)
+    return gd.meta[0]
 
 
 @ti.kernel
@@ -463,29 +483,43 @@ def grid_outdated(sw: ti.template(), gd: ti.template(), n: ti.i32) -> ti.i32:
 
 @ti.func
 def gather_rows(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, cz: ti.i32,
-                pair: ti.template(), ctx, acc, opts: ti.template(), flat: ti.template()):
+                pair: ti.template(), ctx, acc, opts: ti.template(), flat: ti.template(),
+                folded: ti.template()):
     """:func:`gather` over the rows cy = c0[1]..c1[1] of the z layer ``cz`` (0 in 2-D);
-    ``flat``: at most FLAT_ROWS of them (see :func:`gather_within`)."""
-    if gm[0] == DENSE:              # each row of the reach is one bucket range, no stranger
-        if c0[0] <= c1[0]:
-            if ti.static(flat):     # the rows' ranges as one loop: one exit to mispredict
-                if c0[1] <= c1[1]:  # (no row: nothing to read, as in the row loop)
-                    acc = flat_rows(gd, x, gm, c0, c1, cz, pair, ctx, acc, opts)
-            else:
-                for cy in range(c0[1], c1[1] + 1):
-                    row = dense_row(gm, cy, cz)
-                    for e in range(gd.start[row + c0[0]], gd.start[row + c1[0] + 1]):
+    ``flat``: at most FLAT_ROWS of them (see :func:`gather_within`); ``folded``: whether
+    the grid may be folded (else its walk is not compiled, see :func:`gather`)."""
+    if ti.static(folded):
+        if gm[0] == DENSE:
+            acc = dense_rows(gd, x, gm, c0, c1, cz, pair, ctx, acc, opts, flat)
+        else:
+            for cy in range(c0[1], c1[1] + 1):
+                for q in range(2):
+                    lo, hi = folded_segment(gd, gm, c0, c1, cy, cz, q)
+                    for e in range(lo, hi):
                         j = gd.sorted[e]
-                        acc = pair(ctx, acc, j, x[j], opts)
+                        xj = x[j]
+                        if in_folded_row(inv, xj, c0, c1, cy, cz) == 1:
+                            acc = pair(ctx, acc, j, xj, opts)
     else:
-        for cy in range(c0[1], c1[1] + 1):
-            for q in range(2):
-                lo, hi = folded_segment(gd, gm, c0, c1, cy, cz, q)
-                for e in range(lo, hi):
+        acc = dense_rows(gd, x, gm, c0, c1, cz, pair, ctx, acc, opts, flat)
+    return acc
+
+
+@ti.func
+def dense_rows(gd: ti.template(), x: ti.template(), gm, c0, c1, cz: ti.i32, pair: ti.template(),
+               ctx, acc, opts: ti.template(), flat: ti.template()):
+    """:func:`gather_rows` of a dense grid: each row of the reach is one bucket range, no
+    stranger."""
+    if c0[0] <= c1[0]:
+        if ti.static(flat):     # the rows' ranges as one loop: one exit to mispredict
+            if c0[1] <= c1[1]:  # (no row: nothing to read, as in the row loop)
+                acc = flat_rows(gd, x, gm, c0, c1, cz, pair, ctx, acc, opts)
+        else:
+            for cy in range(c0[1], c1[1] + 1):
+                row = dense_row(gm, cy, cz)
+                for e in range(gd.start[row + c0[0]], gd.start[row + c1[0] + 1]):
                     j = gd.sorted[e]
-                    xj = x[j]
-                    if in_folded_row(inv, xj, c0, c1, cy, cz) == 1:
-                        acc = pair(ctx, acc, j, xj, opts)
+                    acc = pair(ctx, acc, j, x[j], opts)
     return acc
 
 
@@ -517,7 +551,7 @@ def flat_rows(gd: ti.template(), x: ti.template(), gm, c0, c1, cz: ti.i32, pair:
 
 @ti.func
 def gather(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.template(), ctx, acc,
-           opts: ti.template()):
+           opts: ti.template(), folded: ti.template()):
     """The neighbour loop: ``acc = pair(ctx, acc, j, x[j], opts)`` for every slot j whose
     position lies in the cells ``c0..c1`` (from :func:`reach` or :func:`reach_box`);
     returns acc.
@@ -528,28 +562,32 @@ def gather(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.templa
     unchanged (such as whether to add metric terms). Candidates come in no fixed order, so ``pair``
     must accumulate order-free (integer or fixed-point sums, min, max) for results
     that do not depend on the thread count. Filtering by distance is ``pair``'s job.
+    ``folded`` (compile-time): True where the grid may be folded; False where the caller
+    knows it is dense (``gd.folded``, which :func:`grid_build` records): the folded
+    walk, a second copy of ``pair``, is then not compiled (in the formation kernel it
+    took a third of the compile time).
     """
-    return gather_layers(gd, x, gm, inv, c0, c1, pair, ctx, acc, opts, False)
+    return gather_layers(gd, x, gm, inv, c0, c1, pair, ctx, acc, opts, False, folded)
 
 
 @ti.func
 def gather_within(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.template(),
-                  ctx, acc, opts: ti.template()):
+                  ctx, acc, opts: ti.template(), folded: ti.template()):
     """:func:`gather` for a reach of at most FLAT_ROWS cells along every axis (the caller
     checked ``within_cells(c0, c1, FLAT_ROWS - 1)``): in a dense grid the rows of each z
     layer are walked as one loop, so the short rows' loop exits, a mispredicted branch
     each, cost one per layer. The same candidates in the same order."""
-    return gather_layers(gd, x, gm, inv, c0, c1, pair, ctx, acc, opts, True)
+    return gather_layers(gd, x, gm, inv, c0, c1, pair, ctx, acc, opts, True, folded)
 
 
 @ti.func
 def gather_layers(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.template(),
-                  ctx, acc, opts: ti.template(), flat: ti.template()):
+                  ctx, acc, opts: ti.template(), flat: ti.template(), folded: ti.template()):
     if ti.static(gm.n == 8):        # 3-D: the (y, x) rows of every z layer of the reach
         for cz in range(c0[2], c1[2] + 1):
-            acc = gather_rows(gd, x, gm, inv, c0, c1, cz, pair, ctx, acc, opts, flat)
+            acc = gather_rows(gd, x, gm, inv, c0, c1, cz, pair, ctx, acc, opts, flat, folded)
     else:
-        acc = gather_rows(gd, x, gm, inv, c0, c1, 0, pair, ctx, acc, opts, flat)
+        acc = gather_rows(gd, x, gm, inv, c0, c1, 0, pair, ctx, acc, opts, flat, folded)
     return acc
 
 
@@ -574,7 +612,7 @@ def grid_neighbours(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: flo
         c0, c1 = reach(gm, inv, xi, radius)
         acc = gather(gd, sw.x, gm, inv, c0, c1, count_pair,
                      ti.Struct(i=i, xi=xi, radius=radius),
-                     ti.Struct(count=0, idsum=ti.cast(0, ti.i64)), None)
+                     ti.Struct(count=0, idsum=ti.cast(0, ti.i64)), None, True)
         count[i] = acc.count
         idsum[i] = acc.idsum
 
@@ -593,7 +631,7 @@ def grid_candidates(sw: ti.template(), gd: ti.template(), n: ti.i32, radius: flo
     gm, inv = grid_view(gd)
     for i in range(n):
         c0, c1 = reach(gm, inv, sw.x[i], radius)
-        count[i] = gather(gd, sw.x, gm, inv, c0, c1, visit_pair, None, 0, None)
+        count[i] = gather(gd, sw.x, gm, inv, c0, c1, visit_pair, None, 0, None, True)
 
 
 def kept_grid_problem(arrays, n: int, dim: int, cap: int, min_cell: float):

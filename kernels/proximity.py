@@ -46,7 +46,7 @@ def proximity_partials(sw: ti.template(), gd: ti.template(), part: ti.template()
             c0, c1 = reach(gm, inv, xi, r)
             acc = gather(gd, sw.x, gm, inv, c0, c1, prox_pair,
                          ti.Struct(i=i, xi=xi, r2=r * r, d=d, n_active=n_active),
-                         ti.Struct(dev=ti.cast(0, ti.i64), pairs=0, nbr=0), None)
+                         ti.Struct(dev=ti.cast(0, ti.i64), pairs=0, nbr=0), None, True)
             dev += ti.cast(acc.dev, ti.f64) * (1.0 / DEV_FX)
             pairs += ti.cast(acc.pairs, ti.f64)
             nsum += ti.cast(acc.nbr, ti.f64)
@@ -90,7 +90,7 @@ def components_hook(sw: ti.template(), gd: ti.template(), labels: ti.template(),
         xi = sw.x[i]
         c0, c1 = reach(gm, inv, xi, r)
         hooks += gather(gd, sw.x, gm, inv, c0, c1, hook_pair,
-                        ti.Struct(i=i, xi=xi, r2=r * r, n_active=n_active), 0, (labels,))
+                        ti.Struct(i=i, xi=xi, r2=r * r, n_active=n_active), 0, (labels,), True)
     for i in range(n_active):
         labels[i] = find(labels, i)
     return hooks

@@ -207,7 +207,7 @@ class Engine:
             return
         G.grid_build(sw, gd, n, cell, slack)
         self.grid_builds += 1              # kept only if it has room for a slack (dense,
-        keep = slack > 0 and int(gd.meta[0]) == G.DENSE and float(gd.fmeta[2]) > 0  # cells
+        keep = slack > 0 and not gd.folded and float(gd.fmeta[2]) > 0  # cells
         gd.kept_for = purpose if keep else None                                 # > cell)
 
     def grid_state(self) -> dict[str, np.ndarray]:

@@ -308,9 +308,51 @@ def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
                            sim.fields.metrics, n_sub=ctl.n_sub, n_layers=sim.L, zeta=m.zeta,
                            with_metrics=True, compact=ctl.compact_groups,
                            triangles=ctl.triangle_groups, chunks=ctl.chunked_groups,
-                           fused=ctl.fused_metrics, **c)
+                           fused=ctl.fused_metrics, folded=gd.folded, **c)
         np.testing.assert_array_equal(sim.fields.swarm.f.to_numpy(), f_a)
         np.testing.assert_array_equal(sim.fields.swarm.w_obs.to_numpy(), w_a)
+    finally:
+        sim.release()
+
+
+@pytest.mark.parametrize("N0", [1, 2, 3, 5])
+def test_dense_grid_walk_compiled_alone_gives_the_same_bits(backend, N0):
+    """The formation kernel compiles the folded grid's walk only where the last build made
+    a folded grid (``gd.folded``, recorded by every build): on a dense grid both
+    compilations must give the same bits, metrics included, or a run's bytes would
+    depend on whether its grid had ever been folded."""
+    from taichi_swarm.controllers.multilayer import CollisionParams
+    from taichi_swarm.kernels import forces as K
+    from taichi_swarm.kernels import grid as G
+
+    n = 3000
+    x = scatter(n, 25.0 * np.sqrt(n / 27), 60 + N0)
+    sim = make_sim(x, N0)
+    try:
+        sw, gd, ctl, m = sim.fields.swarm, sim.fields.grid, sim.controller, sim.cfg.model
+        sim.compute_forces(with_metrics=True)
+        assert gd.folded is False and int(gd.meta[0]) == G.DENSE
+        c = CollisionParams.of(sim.cfg, sim.n_active, ctl.n_discs).kwargs()
+        got = []
+        for folded in (False, True):
+            K.formation_forces(sw, sim.fields.graph, gd, sim.fields.obstacles,
+                               sim.fields.metrics, n_sub=ctl.n_sub, n_layers=sim.L,
+                               zeta=m.zeta, with_metrics=True, compact=ctl.compact_groups,
+                               triangles=ctl.triangle_groups, chunks=ctl.chunked_groups,
+                               fused=ctl.fused_metrics, folded=folded, **c)
+            got.append([fld.to_numpy() for fld in (sw.f, sw.w_obs, sw.dmin, sw.near)]
+                       + [sim.fields.metrics.node.to_numpy()])
+        for a, b in zip(*got):
+            np.testing.assert_array_equal(a, b)
+        xs = sw.x.to_numpy()
+        far = xs.copy()
+        far[: n // 100] += 5e4                      # far outliers: a folded grid
+        sw.x.from_numpy(far)
+        G.grid_build(sw, gd, sim.n, ctl.grid_cell(), 0.0)
+        assert gd.folded is True and int(gd.meta[0]) == G.FOLDED
+        sw.x.from_numpy(xs)
+        G.grid_build(sw, gd, sim.n, ctl.grid_cell(), 0.0)
+        assert gd.folded is False
     finally:
         sim.release()
 

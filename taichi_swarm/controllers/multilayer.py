@@ -215,7 +215,8 @@ class MultiLayerController:
         K.formation_forces(sw, gr, gd, od, f.metrics, n_sub=self.n_sub, n_layers=L,
                            zeta=m.zeta, with_metrics=with_metrics,
                            compact=self.compact_groups, triangles=self.triangle_groups,
-                           chunks=self.chunked_groups, fused=self.fused_metrics, **c)
+                           chunks=self.chunked_groups, fused=self.fused_metrics,
+                           folded=gd.folded, **c)
         first = n_active if self.n_sub > 0 else 0
         if first < n:
             K.loose_uav_forces(sw, gd, od, first=first, n=n, with_metrics=with_metrics, **c)
