@@ -202,7 +202,7 @@ def test_the_chunked_path_takes_most_groups_of_six_and_gives_their_forces(backen
             if hi - lo > K.CHUNK:
                 ok, _ = K.chunked_group(sw, od, gd, gm, inv, lo, hi, gr.r[k], zeta,
                                         gr.Facc[k], c, False, mp, 0,
-                                        ti.Vector([0.0, 0.0, 0.0], ti.f64), False)
+                                        ti.Vector([0.0, 0.0, 0.0], ti.f64), False, True)
             taken[k] = ok
 
     n = 601
