@@ -122,7 +122,7 @@ def read_layer_partials(mp: ti.template(), node: ti.types.ndarray(),
     """Copy the first ``n_blocks`` rows of mp.node into ``node`` ((>= n_blocks, 3)
     float64) and of mp.node_hist into ``node_hist`` ((>= n_blocks, HIST_BINS) int32);
     the driver sums each level's histogram rows (integer counts: the same totals in any
-    order). A copy, not the sums: a loop that sums rows compiled 0.2 s longer."""
+    order). A copy, not the sums: the loop that summed them compiled about 0.15 s longer."""
     for b in range(n_blocks):
         for c in ti.static(range(3)):
             node[b, c] = mp.node[b, c]

@@ -315,8 +315,8 @@ def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
         sim.release()
 
 
-@pytest.mark.parametrize("N0", [1, 2, 3, 5])
-def test_dense_grid_walk_compiled_alone_gives_the_same_bits(backend, N0):
+@pytest.mark.parametrize("N0,dim", [(1, 2), (2, 2), (3, 2), (5, 2), (2, 3), (3, 3)])
+def test_dense_grid_walk_compiled_alone_gives_the_same_bits(backend, N0, dim):
     """The formation kernel compiles the folded grid's walk only where the last build made
     a folded grid (``gd.folded``, recorded by every build): on a dense grid both
     compilations must give the same bits, metrics included, or a run's bytes would
@@ -326,7 +326,10 @@ def test_dense_grid_walk_compiled_alone_gives_the_same_bits(backend, N0):
     from taichi_swarm.kernels import grid as G
 
     n = 3000
-    x = scatter(n, 25.0 * np.sqrt(n / 27), 60 + N0)
+    if dim == 2:
+        x = scatter(n, 25.0 * np.sqrt(n / 27), 60 + N0)
+    else:                                  # the paper's spacing in a cube
+        x = np.random.default_rng(60 + N0).uniform(0.0, (n / 0.00898) ** (1 / 3), (n, 3))
     sim = make_sim(x, N0)
     try:
         sw, gd, ctl, m = sim.fields.swarm, sim.fields.grid, sim.controller, sim.cfg.model
@@ -341,7 +344,8 @@ def test_dense_grid_walk_compiled_alone_gives_the_same_bits(backend, N0):
                                triangles=ctl.triangle_groups, chunks=ctl.chunked_groups,
                                fused=ctl.fused_metrics, folded=folded, **c)
             got.append([fld.to_numpy() for fld in (sw.f, sw.w_obs, sw.dmin, sw.near)]
-                       + [sim.fields.metrics.node.to_numpy()])
+                       + [sim.fields.metrics.node.to_numpy(),
+                          sim.fields.metrics.node_hist.to_numpy()])
         for a, b in zip(*got):
             np.testing.assert_array_equal(a, b)
         xs = sw.x.to_numpy()

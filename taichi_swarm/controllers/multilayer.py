@@ -240,9 +240,9 @@ class MultiLayerController:
         if self._host_partials is None or self._host_partials[0].shape != mp.node.shape:
             self._host_partials = (np.zeros(mp.node.shape, np.float64),   # read into
                                    np.zeros(mp.node_hist.shape, np.int32))
-        node, node_hist = self._host_partials      # from what forces(with_metrics) left
-        KM.read_layer_partials(mp, node, node_hist, self.n_node_blocks)
-        node = node[: self.n_node_blocks]
+        nb = self.n_node_blocks               # (only these rows: a GPU copies what it is
+        node, node_hist = (a[:nb] for a in self._host_partials)   # handed, both ways)
+        KM.read_layer_partials(mp, node, node_hist, nb)   # what forces(with_metrics) left
         first = self.level_blocks
         pot = 0.0
         for m in range(1, L + 1):
