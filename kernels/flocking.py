@@ -152,9 +152,10 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
                     qy: float, qz: float, px: float, py: float, pz: float, with_gamma: ti.i32,
                     fx: float,
                     n_active: ti.i32, n_discs: ti.i32, r0: float, safety: float,
-                    with_metrics: ti.template()):
+                    with_metrics: ti.template(), folded: ti.template()):
     """u_alpha + u_beta + u_gamma of every slot 0..n-1 into ``sw.f`` (call with keyword
-    arguments; see :func:`params`). A frozen UAV (slot >= n_active) is an obstacle to the
+    arguments; see :func:`params`; ``folded``: ``gd.folded``, see
+    :func:`kernels.grid.gather`). A frozen UAV (slot >= n_active) is an obstacle to the
     others: it repels within d and does not attract or enter the velocity consensus. With metrics: w_obs = 0 (the lattice potential
     has no closed form), the minimum distance to any UAV within r0 (r0 if none) and
     the near misses (pairs once)."""
@@ -169,7 +170,7 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
         c0, c1 = reach(gm, inv, xi, ti.max(r, r0))     # r0: the metrics' reach
         acc = gather(gd, sw.x, gm, inv, c0, c1, alpha_pair, ti.Struct(p=p, i=i, xi=xi, vi=vi),
                      ti.Struct(fo=ti.Vector.zero(ti.i64, sw.dim), dmn=r0, near=0),
-                     (sw, with_metrics), True)
+                     (sw, with_metrics), folded)
         f = ti.cast(acc.fo, float) * (1.0 / fx) + beta_terms(xi, vi, od, p)
         if with_gamma == 1:
             e = xi - p.qr
@@ -196,11 +197,12 @@ VICSEK_FX = 2.0 ** 40     # (sin, cos) fixed point: 2^20 neighbours fit in 61 bi
 
 @ti.kernel
 def vicsek_step(sw: ti.template(), gd: ti.template(), psi_next: ti.template(),
-                n_active: ti.i32, radius: float, kappa: float, max_turn: float):
+                n_active: ti.i32, radius: float, kappa: float, max_turn: float,
+                folded: ti.template()):
     """One synchronous Vicsek step of the active UAVs: each turns toward the circular
     mean of the yaws within ``radius`` (itself included) by kappa times the error,
     at most ``max_turn`` (<= 0: no limit). max_yaw_dev = the largest |error| before
-    the step. The grid must be built on the current positions."""
+    the step. The grid must be built on the current positions (``folded``: ``gd.folded``)."""
     sw.max_yaw_dev[None] = 0.0
     for i in range(n_active):
         gm, inv = grid_view(gd)
@@ -208,7 +210,7 @@ def vicsek_step(sw: ti.template(), gd: ti.template(), psi_next: ti.template(),
         c0, c1 = reach(gm, inv, xi, radius)
         S = gather(gd, sw.x, gm, inv, c0, c1, vicsek_pair,
                    ti.Struct(xi=xi, r2=radius * radius, fx=VICSEK_FX),
-                   ti.Vector([0, 0], ti.i64), (sw, False), True)
+                   ti.Vector([0, 0], ti.i64), (sw, False), folded)
         Sf = ti.cast(S, float) * (1.0 / VICSEK_FX)
         psi = sw.psi[i]
         err = wrap_near(atan2_f(Sf[0], Sf[1]) - psi)

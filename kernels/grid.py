@@ -32,8 +32,9 @@ bucket would hide a neighbour).
 Every build records its mode on the grid's Python object (``gd.folded``, from
 :func:`grid_build` and :func:`grid_from_keys`), so a kernel that takes it as a
 compile-time argument leaves the folded walk out while the grid is dense (the
-formation kernel: a second copy of its pair work, a third of its compile time); such
-a kernel compiles a second variant, with both walks, when a grid comes out folded.
+formation kernel: a second copy of its pair work, a third of its compile time; the
+flocking force and Vicsek kernels too); such a kernel compiles a second variant, with
+both walks, when a grid comes out folded.
 """
 
 import taichi as ti
