@@ -59,6 +59,25 @@ def test_olfati_saber_forces_match_the_float64_reference(backend):
         eng.release()
 
 
+def test_olfati_saber_forces_need_no_folded_walk_on_a_dense_grid(backend):
+    """The force kernel leaves the folded grid's walk out while the last build made a dense
+    grid (``gd.folded``): the variant with both walks gives the same bits on that grid."""
+    eng, _, _, _ = _engine(5000)
+    try:
+        sw, gd = eng.fields.swarm, eng.fields.grid
+        eng.compute_forces(with_metrics=True)
+        assert gd.folded is False
+        got = []
+        for folded in (False, True):
+            gd.folded = folded                 # (True: both walks; the grid is dense)
+            eng.controller.forces(eng.n, eng.n_active, True)
+            got.append([fld.to_numpy() for fld in (sw.f, sw.dmin, sw.near)])
+        for a, b in zip(*got):
+            np.testing.assert_array_equal(a, b)
+    finally:
+        eng.release()
+
+
 def test_proximity_metrics_match_brute_force(backend):
     eng, x, v, _ = _engine(20000)
     try:
