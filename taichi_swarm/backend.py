@@ -150,6 +150,260 @@ def lighter_taichi_frontend(on: bool) -> None:
     setattr(ctx, "get_pos_info", _short_source_position)
 
 
+_launch_originals: dict[str, Any] = {}
+_TEMPLATE, _FLOAT, _INT, _UINT, _ARRAY = range(5)
+_PRIMITIVE_TYPES = (bool, int, float, str, type(None))
+_MAX_PLANS = 256       # plans per kernel at most (dead ones are dropped when it is reached)
+
+
+class _LaunchPlan:
+    """How one compiled instance of a kernel is launched: Taichi's key and compiled
+    kernel, weak references to the objects its template arguments were, and for each
+    other argument its slot in the launch context and how it is set."""
+
+    __slots__ = ("key", "t_kernel", "refs", "setters")
+
+    def __init__(self, key: Any, t_kernel: Any, refs: list, setters: list):
+        self.key, self.t_kernel, self.refs, self.setters = key, t_kernel, refs, setters
+
+
+class _LaunchSpec:
+    """What a kernel's signature says about each argument, read once per kernel: its
+    kind (a template, a float, a signed or unsigned int, or an external array, with the
+    number of its element dimensions), names to positions (Taichi 1.7 kernels take no
+    defaults), and the plans by key.
+    ``None`` from :meth:`of` where an argument is of a kind the fast path leaves to
+    Taichi (matrices, structs, argument packs, textures, SoA arrays)."""
+
+    __slots__ = ("kinds", "extra", "index", "plans")
+
+    @staticmethod
+    def of(kernel: Any) -> "_LaunchSpec | None":
+        from taichi.lang.enums import Layout
+        from taichi.lang.matrix import MatrixType
+        from taichi.types import ndarray_type, primitive_types, template
+        from taichi.lang.util import cook_dtype
+        from taichi.types.utils import is_signed
+
+        kinds, extra = [], []
+        for a in kernel.arguments:
+            anno = a.annotation
+            if isinstance(anno, template):
+                kinds.append(_TEMPLATE)
+                extra.append(0)
+            elif id(anno) in primitive_types.real_type_ids:
+                kinds.append(_FLOAT)
+                extra.append(0)
+            elif id(anno) in primitive_types.integer_type_ids:
+                kinds.append(_INT if is_signed(cook_dtype(anno)) else _UINT)
+                extra.append(0)
+            elif isinstance(anno, ndarray_type.NdarrayType) and anno.layout != Layout.SOA:
+                el = anno.dtype
+                if el is None or id(el) in primitive_types.type_ids:
+                    extra.append(0)
+                elif isinstance(el, MatrixType):
+                    extra.append(el.ndim)
+                else:                               # (an array of structs)
+                    return None
+                kinds.append(_ARRAY)
+            else:
+                return None
+        spec = _LaunchSpec()
+        spec.kinds, spec.extra = tuple(kinds), tuple(extra)
+        spec.index = {a.name: i for i, a in enumerate(kernel.arguments)}
+        spec.plans = {}
+        return spec
+
+
+_EMPTY = object()      # (an argument not given)
+_NO_PLAN = object()    # (a key whose calls go through Taichi's path: see _new_plan)
+
+
+def _launch_key(spec: _LaunchSpec, vals: Any) -> tuple | None:
+    """The fast path's key of one call, or None where it leaves the call to Taichi: per
+    template argument its value if it is a plain Python value, else the object's id (a
+    plan also holds a weak reference, so a new object at a freed object's address never
+    takes the old one's plan); per array its dtype, dimensions and element shape (a
+    C-contiguous numpy array of fewer than 2^31 elements); per scalar its Python type."""
+    import numpy as np
+
+    key = []
+    for kind, el, v in zip(spec.kinds, spec.extra, vals):
+        if kind == _TEMPLATE:
+            t = type(v)
+            key.append((t, v) if t in _PRIMITIVE_TYPES else id(v))
+        elif kind == _ARRAY:
+            if type(v) is not np.ndarray or not v.flags.c_contiguous or v.size >= 2**31:
+                return None
+            key.append((v.dtype, v.ndim, v.shape[-el:] if el else ()))
+        else:
+            key.append(type(v))
+    return tuple(key)
+
+
+def _new_plan(kernel: Any, spec: _LaunchSpec, vals: Any) -> _LaunchPlan | None:
+    """The plan of the call just launched through Taichi's own path with ``vals`` (its
+    instance is compiled now), or None where a template argument takes no weak
+    reference (its key is then filed as ``_NO_PLAN``: such calls take Taichi's path)."""
+    import weakref
+
+    instance_id, _ = kernel.mapper.lookup(tuple(vals))
+    key = (kernel.func, instance_id, kernel.autodiff_mode)
+    t_kernel = kernel.compiled_kernels.get(key)
+    if t_kernel is None:
+        return None
+    refs, setters, slot = [], [], 0
+    for pos, (kind, v) in enumerate(zip(spec.kinds, vals)):
+        if kind == _TEMPLATE:
+            if type(v) not in _PRIMITIVE_TYPES:
+                try:
+                    refs.append((pos, weakref.ref(v)))
+                except TypeError:
+                    return None
+            continue
+        setters.append((pos, (slot,), kind, spec.extra[pos]))
+        slot += 1
+    return _LaunchPlan(key, t_kernel, refs, setters)
+
+
+def _fast_kernel_call(self: Any, *args: Any, **kwargs: Any) -> Any:
+    """``Kernel.__call__`` with a shorter path for a call like one seen before (see
+    :func:`faster_kernel_launch`); any other call goes through Taichi's own."""
+    from taichi.lang.enums import AutodiffMode
+
+    slow = _launch_originals["__call__"]
+    spec = self.__dict__.get("_ts_launch")
+    if spec is None:
+        spec = _LaunchSpec.of(self) or False
+        self._ts_launch = spec
+    rt = self.runtime
+    if (spec is False or self.autodiff_mode != AutodiffMode.NONE or rt.fwd_mode_manager
+            or rt.target_tape):
+        return slow(self, *args, **kwargs)
+    vals = args
+    if kwargs or len(args) != len(spec.kinds):
+        if len(args) > len(spec.kinds):
+            return slow(self, *args, **kwargs)
+        vals = list(args) + [_EMPTY] * (len(spec.kinds) - len(args))
+        for name, v in kwargs.items():
+            i = spec.index.get(name, -1)
+            if i < len(args):
+                return slow(self, *args, **kwargs)
+            vals[i] = v
+        if any(v is _EMPTY for v in vals):
+            return slow(self, *args, **kwargs)
+    key = _launch_key(spec, vals)
+    plan = None if key is None else spec.plans.get(key)
+    if plan is _NO_PLAN:
+        return slow(self, *args, **kwargs)
+    if plan is not None and not _live(self, plan, vals):
+        plan = None
+        del spec.plans[key]
+    if plan is None:
+        ret = slow(self, *args, **kwargs)
+        if key is not None:
+            if len(spec.plans) >= _MAX_PLANS:      # (objects passed once: keep it bounded)
+                spec.plans = {k: q for k, q in spec.plans.items()
+                              if q is not _NO_PLAN and _live(self, q, None)}
+            if len(spec.plans) < _MAX_PLANS:
+                spec.plans[key] = _new_plan(self, spec, vals) or _NO_PLAN
+        return ret
+    return _launch(self, plan, vals)
+
+
+def _live(kernel: Any, plan: _LaunchPlan, vals: Any) -> bool:
+    """Whether a plan still holds: its compiled kernel is the kernel's (not after a
+    reset), and its template objects are alive and, given ``vals``, the ones passed (not
+    a new object at a freed object's address)."""
+    if plan.t_kernel is not kernel.compiled_kernels.get(plan.key):
+        return False
+    for p, r in plan.refs:
+        o = r()
+        if o is None or (vals is not None and o is not vals[p]):
+            return False
+    return True
+
+
+def _launch(kernel: Any, plan: _LaunchPlan, vals: Any) -> Any:
+    """What Taichi's ``Kernel.launch_kernel`` does for the arguments a plan covers."""
+    from taichi.lang import runtime_ops
+    from taichi.lang.exception import handle_exception_from_cpp
+
+    rt = kernel.runtime
+    if (rt.global_vars or rt.matrix_fields or not rt.materialized
+            or not _launch_originals["impl"]._root_fb.empty
+            or len(rt.unfinalized_fields_builder) > 1):
+        rt.materialize()    # fields or builders since the last launch: Taichi's checks
+    ctx = plan.t_kernel.make_launch_context()
+    for pos, slot, kind, extra in plan.setters:
+        v = vals[pos]
+        if kind == _FLOAT:
+            ctx.set_arg_float(slot, float(v))
+        elif kind == _INT:
+            ctx.set_arg_int(slot, int(v))
+        elif kind == _UINT:
+            ctx.set_arg_uint(slot, int(v))
+        else:
+            shape = v.shape[:-extra] if extra else v.shape
+            ctx.set_arg_external_array_with_shape(slot, v.ctypes.data, v.nbytes, shape, 0)
+    prog = rt.prog
+    try:
+        prog.launch_kernel(prog.compile_kernel(prog.config(), prog.get_device_caps(),
+                                               plan.t_kernel), ctx)
+    except Exception as e:            # as Taichi's own path reports it
+        e = handle_exception_from_cpp(e)
+        if rt.print_full_traceback:
+            raise e
+        raise e from None
+    ret_dt = kernel.return_type
+    ret = None
+    if ret_dt is not None or kernel.has_print:
+        runtime_ops.sync()
+    if ret_dt is not None:
+        ret = [kernel.construct_kernel_ret(ctx, t, (i,)) for i, t in enumerate(ret_dt)]
+        ret = ret[0] if len(ret_dt) == 1 else ret
+    if _launch_originals["pybuf"]:     # a wrapped stdout: kernel prints go to Python's
+        print(_launch_originals["pop_print"](), end="")
+    return ret
+
+
+def faster_kernel_launch(on: bool) -> None:
+    """Take most of Taichi's Python work off every kernel launch, or put it back.
+
+    On every launch, compiled or not, Taichi 1.7 works out in Python the call's template
+    instance from every argument, checks for new fields and sets each argument through a
+    chain of type tests: a launch of a one-loop kernel took 54-103 us on a 2-vCPU
+    machine, 28-40 us from a plan (docs/performance-history.md). A step launches about 16
+    kernels, so for small swarms that was a large part of a step. With ``on``, a
+    kernel's first call with given template arguments (the same objects, or the same
+    plain values), scalar types and array dtypes, dimensions and element shapes goes
+    through Taichi's own path, which compiles it; later calls like it set their arguments
+    from a plan made then and launch the same compiled kernel. Any other call goes
+    through Taichi's own path, errors included: keywords Taichi would refuse, other
+    types, arrays that are not C-contiguous numpy arrays or hold 2^31 elements or more,
+    template objects that take no weak reference, autodiff, a tape or forward mode, and
+    kernels with matrix, struct or argument-pack arguments. Off (``debug=True``)
+    restores Taichi's path. It acts for the whole process, on a user's own kernels too,
+    and only on the Taichi versions it was written against (``FRONTEND_TAICHI``). Where
+    Python's stdout is wrapped (Jupyter, pytest's capture), a launch hands on what the
+    kernel printed, as Taichi's does."""
+    import taichi as ti
+    from taichi._lib import core
+    from taichi.lang import impl, kernel_impl, shell
+
+    kernel = getattr(kernel_impl, "Kernel", None)
+    if tuple(ti.__version__[:2]) != FRONTEND_TAICHI or kernel is None \
+            or not hasattr(core, "pop_python_print_buffer") \
+            or not all(hasattr(kernel, a) for a in ("__call__", "launch_kernel", "ensure_compiled",
+                                                     "construct_kernel_ret")):
+        return
+    orig = _launch_originals.setdefault("__call__", kernel.__call__)
+    _launch_originals["pybuf"] = bool(getattr(shell, "pybuf_enabled", False))
+    _launch_originals["pop_print"] = core.pop_python_print_buffer
+    _launch_originals["impl"] = impl
+    kernel.__call__ = _fast_kernel_call if on else orig
+
+
 _serial_originals: dict[str, Any] = {}
 _SERIAL_BUILDERS = ("build_range_for", "build_ndrange_for", "build_grouped_ndrange_for")
 
@@ -229,6 +483,7 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
     from taichi_swarm.kernels.fields import FieldPool
 
     lighter_taichi_frontend(not debug)
+    faster_kernel_launch(not debug)
     serial_cpu_loops(threads == 1 and arch == "cpu")
     runs_on = arch if arch != "gpu" else _probed_arch.get(arch, "")
     ti_arch = {"cpu": ti.cpu, "gpu": ti.gpu, "cuda": ti.cuda, "vulkan": ti.vulkan,
