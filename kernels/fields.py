@@ -112,7 +112,9 @@ class GridFields:
         self.kept_for: tuple | None = None   # what the grid was built for, while it may
                                              # be kept (taichi_swarm.simulation.Engine)
         self.folded = True       # whether the last build made a folded grid (True until a
-                                 # build says: the kernels then compile both walks)
+                                 # build says)
+        self.may_fold = False    # whether kernels compile the folded walk too, from the
+                                 # builds so far (kernels/grid.py, record_mode)
 
 
 class MetricFields:
@@ -315,6 +317,7 @@ class FieldPool:
         for fs in self._sets.setdefault((cap, dim), []):
             if not fs.in_use:
                 fs.in_use = True
+                fs.grid.folded, fs.grid.may_fold = True, False     # (a new run's builds say)
                 return fs
         fs = FieldSet(cap, dim)
         fs.in_use = True

@@ -154,7 +154,7 @@ def flocking_forces(sw: ti.template(), gd: ti.template(), od: ti.template(), n: 
                     n_active: ti.i32, n_discs: ti.i32, r0: float, safety: float,
                     with_metrics: ti.template(), folded: ti.template()):
     """u_alpha + u_beta + u_gamma of every slot 0..n-1 into ``sw.f`` (call with keyword
-    arguments; see :func:`params`; ``folded``: ``gd.folded``, see
+    arguments; see :func:`params`; ``folded``: ``gd.may_fold``, see
     :func:`kernels.grid.gather`). A frozen UAV (slot >= n_active) is an obstacle to the
     others: it repels within d and does not attract or enter the velocity consensus. With metrics: w_obs = 0 (the lattice potential
     has no closed form), the minimum distance to any UAV within r0 (r0 if none) and
@@ -202,7 +202,7 @@ def vicsek_step(sw: ti.template(), gd: ti.template(), psi_next: ti.template(),
     """One synchronous Vicsek step of the active UAVs: each turns toward the circular
     mean of the yaws within ``radius`` (itself included) by kappa times the error,
     at most ``max_turn`` (<= 0: no limit). max_yaw_dev = the largest |error| before
-    the step. The grid must be built on the current positions (``folded``: ``gd.folded``)."""
+    the step. The grid must be built on the current positions (``folded``: ``gd.may_fold``)."""
     sw.max_yaw_dev[None] = 0.0
     for i in range(n_active):
         gm, inv = grid_view(gd)

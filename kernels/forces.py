@@ -429,7 +429,7 @@ def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
     of level 1, in the order of :func:`kernels.metrics.layer_metrics`, from the same
     :func:`layer_pair` values).
     The collision parameters (n_active .. wx) are those of :func:`kernels.collision.params`.
-    ``folded``: whether the grid may be folded (``gd.folded``, as the last build recorded
+    ``folded``: whether the grid may be folded (``gd.may_fold``, as the builds recorded
     it); False compiles the walks of a dense grid alone (:func:`kernels.grid.gather`).
     """
     if ti.static(with_metrics and fused):

@@ -30,11 +30,17 @@ every step (its queries keep only the UAVs whose current cell they want, so a st
 bucket would hide a neighbour).
 
 Every build records its mode on the grid's Python object (``gd.folded``, from
-:func:`grid_build` and :func:`grid_from_keys`), so a kernel that takes it as a
-compile-time argument leaves the folded walk out while the grid is dense (the
-formation kernel: a second copy of its pair work, a third of its compile time; the
-flocking force and Vicsek kernels too); such a kernel compiles a second variant, with
-both walks, when a grid comes out folded.
+:func:`grid_build` and :func:`grid_from_keys`), and whether the kernels that walk it
+should hold the folded walk too (``gd.may_fold``, :func:`record_mode`), a compile-time
+argument of the formation kernel (the folded walk is a second copy of its pair work, a
+third of its compile time), the flocking force and the Vicsek kernels. Both variants
+give the same bits on a dense grid. A dense grid whose cells fill its buckets (more
+than 9/10 of them: cells coarsened to the swarm's box, as at the paper's density from a
+few hundred UAVs on) comes out folded at many later builds, whenever the box grows or
+shifts against the cell lattice (in a whole run at n = 10^4, 8136 of 15512 builds), so
+its walkers compile both walks from the start, once; a grid with buckets to spare (cells
+r0 wide: the paper's 27 UAVs, a dense start) gets the dense walk alone until a build
+comes out folded or full, and both from then on.
 """
 
 import taichi as ti
@@ -57,6 +63,7 @@ def cell_of(p, inv_cell: float):
 
 
 DENSE, FOLDED = 1, 2                      # meta[0]: the grid's mode
+FULL = 4             # added to a build's mode where a dense grid's cells fill > 9/10 of T
 
 
 @ti.func
@@ -246,10 +253,20 @@ def box_part(bx, lo: ti.template()):
 
 
 def grid_build(sw, gd, n: int, min_cell: float, slack: float) -> None:
-    """Sort UAV slots 0..n-1 into cells (:func:`build_cells`) and record on ``gd`` whether
-    the grid came out folded (``gd.folded``, for the kernels that compile a walk of a
-    dense grid alone: see :func:`gather`)."""
-    gd.folded = build_cells(sw, gd, n, min_cell, slack) != DENSE
+    """Sort UAV slots 0..n-1 into cells (:func:`build_cells`) and record the grid's mode
+    on ``gd`` (:func:`record_mode`)."""
+    record_mode(gd, build_cells(sw, gd, n, min_cell, slack))
+
+
+def record_mode(gd, code: int) -> None:
+    """Record what a build returned (``DENSE`` or ``FOLDED``, plus ``FULL`` for a dense
+    grid whose cells fill more than 9/10 of its buckets) on ``gd``: ``gd.folded``, whether
+    this grid is folded, and ``gd.may_fold``, whether the kernels that walk it compile the
+    folded walk too (see the module's docstring and :func:`gather`): after a build that
+    came out folded or full, for the rest of the run (a FieldSet taken from the pool
+    starts afresh). The choice changes what compiles, never a result."""
+    gd.folded = code & ~FULL != DENSE
+    gd.may_fold = gd.may_fold or gd.folded or code & FULL != 0
 
 
 @ti.kernel
@@ -363,7 +380,16 @@ def build_cells(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float
                 gd.key[i] = key
                 gd.slot[i] = ti.atomic_add(gd.count[key], 1)
     sort_by_key(gd, n, min_cell)
-    return gd.meta[0]
+    return gd.meta[0] + full_flag(gd)
+
+
+@ti.func
+def full_flag(gd: ti.template()) -> ti.i32:
+    """FULL where the grid is dense and its cells fill more than 9/10 of its buckets, else 0."""
+    cells = ti.cast(gd.meta[3], ti.i64) * gd.meta[4]
+    if ti.static(gd.dim == 3):
+        cells *= gd.meta[6]
+    return ti.select(gd.meta[0] == DENSE and cells * 10 > ti.cast(gd.T, ti.i64) * 9, FULL, 0)
 
 
 @ti.func
@@ -418,19 +444,20 @@ def grid_from_keys(gd, n: int, min_cell: float) -> None:
     """Rebuild the buckets of the slots 0..n-1 from ``key`` and the grid's parameters
     (``meta``, ``fmeta``) as a checkpoint holds them: the grid a run had kept, not one
     from the current positions (the next folded side, ``fmeta[1]``, is recomputed: set
-    it afterwards); records ``gd.folded`` as :func:`grid_build` does."""
-    gd.folded = cells_from_keys(gd, n, min_cell) != DENSE
+    it afterwards); records the mode as :func:`grid_build` does."""
+    record_mode(gd, cells_from_keys(gd, n, min_cell))
 
 
 @ti.kernel
 def cells_from_keys(gd: ti.template(), n: ti.i32, min_cell: float) -> ti.i32:
-    """:func:`grid_from_keys`'s kernel; returns the grid's mode."""
+    """:func:`grid_from_keys`'s kernel; returns the grid's mode (and FULL, as
+    :func:`build_cells`)."""
     for c in range(gd.meta[7] * gd.BLOCK):
         gd.count[c] = 0
     for i in range(n):
         gd.slot[i] = ti.atomic_add(gd.count[gd.key[i]], 1)
     sort_by_key(gd, n, min_cell)
-    return gd.meta[0]
+    return gd.meta[0] + full_flag(gd)
 
 
 @ti.kernel
@@ -564,7 +591,7 @@ def gather(gd: ti.template(), x: ti.template(), gm, inv, c0, c1, pair: ti.templa
     must accumulate order-free (integer or fixed-point sums, min, max) for results
     that do not depend on the thread count. Filtering by distance is ``pair``'s job.
     ``folded`` (compile-time): True where the grid may be folded; False where the caller
-    knows it is dense (``gd.folded``, which :func:`grid_build` records): the folded
+    knows it is dense (``gd.may_fold``, which :func:`grid_build` records): the folded
     walk, a second copy of ``pair``, is then not compiled (in the formation kernel it
     took a third of the compile time).
     """

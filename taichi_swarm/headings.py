@@ -120,7 +120,7 @@ class VicsekHeadings:
         f.grid.kept_for = None                # (the swarm's grid is rebuilt after this one)
         max_turn = math.radians(c.omega_max_deg) * self.cfg.model.dt
         KF.vicsek_step(f.swarm, f.grid, self.buf.psi_next, self.n_active, self.radius, c.kappa,
-                       max_turn, f.grid.folded)
+                       max_turn, f.grid.may_fold)
         return float(spread)
 
 

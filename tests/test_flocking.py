@@ -60,8 +60,8 @@ def test_olfati_saber_forces_match_the_float64_reference(backend):
 
 
 def test_olfati_saber_forces_need_no_folded_walk_on_a_dense_grid(backend):
-    """The force kernel leaves the folded grid's walk out while the last build made a dense
-    grid (``gd.folded``): the variant with both walks gives the same bits on that grid."""
+    """The force kernel leaves the folded grid's walk out while the builds allow it
+    (``gd.may_fold``): on a dense grid the variant with both walks gives the same bits."""
     eng, _, _, _ = _engine(5000)
     try:
         sw, gd = eng.fields.swarm, eng.fields.grid
@@ -69,7 +69,7 @@ def test_olfati_saber_forces_need_no_folded_walk_on_a_dense_grid(backend):
         assert gd.folded is False
         got = []
         for folded in (False, True):
-            gd.folded = folded                 # (True: both walks; the grid is dense)
+            gd.may_fold = folded               # (True: both walks; the grid is dense)
             eng.controller.forces(eng.n, eng.n_active, True)
             got.append([fld.to_numpy() for fld in (sw.f, sw.dmin, sw.near)])
         for a, b in zip(*got):

@@ -308,7 +308,7 @@ def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
                            sim.fields.metrics, n_sub=ctl.n_sub, n_layers=sim.L, zeta=m.zeta,
                            with_metrics=True, compact=ctl.compact_groups,
                            triangles=ctl.triangle_groups, chunks=ctl.chunked_groups,
-                           fused=ctl.fused_metrics, folded=gd.folded, **c)
+                           fused=ctl.fused_metrics, folded=gd.may_fold, **c)
         np.testing.assert_array_equal(sim.fields.swarm.f.to_numpy(), f_a)
         np.testing.assert_array_equal(sim.fields.swarm.w_obs.to_numpy(), w_a)
     finally:
@@ -317,10 +317,10 @@ def test_forces_do_not_depend_on_the_order_within_grid_cells(backend):
 
 @pytest.mark.parametrize("N0,dim", [(1, 2), (2, 2), (3, 2), (5, 2), (2, 3), (3, 3)])
 def test_dense_grid_walk_compiled_alone_gives_the_same_bits(backend, N0, dim):
-    """The formation kernel compiles the folded grid's walk only where the last build made
-    a folded grid (``gd.folded``, recorded by every build): on a dense grid both
+    """The formation kernel compiles the folded grid's walk only where the builds so far
+    ask for it (``gd.may_fold``, recorded by every build): on a dense grid both
     compilations must give the same bits, metrics included, or a run's bytes would
-    depend on whether its grid had ever been folded."""
+    depend on whether its grid had ever been folded or full."""
     from taichi_swarm.controllers.multilayer import CollisionParams
     from taichi_swarm.kernels import forces as K
     from taichi_swarm.kernels import grid as G

@@ -87,6 +87,50 @@ def test_dense_swarm_uses_dense_grid(backend):
         sim.release()
 
 
+def test_a_grid_records_whether_its_walkers_need_the_folded_walk(backend):
+    """Every build records the mode (``gd.folded``) and whether the kernels that walk the
+    grid compile the folded walk too (``gd.may_fold``): not for a dense grid with buckets
+    to spare (cells r0 wide), from the first build on for a dense grid whose cells fill
+    more than 9/10 of its buckets (the paper's density at n = 1000) or a folded one, and
+    for good after either; the formation kernel gets the flag."""
+    from taichi_swarm.kernels import grid as G
+
+    for x, full in ((scatter(1000, 0.25 * 25.0 * np.sqrt(1000 / 27), 3), False),
+                    (scatter(1000, 25.0 * np.sqrt(1000 / 27), 3), True)):
+        sim = make_sim(x)
+        try:
+            sw, gd, r0 = sim.fields.swarm, sim.fields.grid, sim.controller.grid_cell()
+            assert gd.may_fold is False                      # (no build yet)
+            G.grid_build(sw, gd, sim.n, r0, 0.0)
+            cells = int(gd.meta[3]) * int(gd.meta[4])
+            assert gd.folded is False and (cells * 10 > 9 * gd.T) == full
+            assert gd.may_fold is full
+            sw.x.from_numpy(np.concatenate([x[:-10], x[-10:] + 1e5]).astype(np.float32))
+            G.grid_build(sw, gd, sim.n, r0, 0.0)             # far outliers: folded
+            assert gd.folded is True and gd.may_fold is True
+            sw.x.from_numpy(x.astype(np.float32))
+            G.grid_build(sw, gd, sim.n, r0, 0.0)
+            assert gd.folded is False and gd.may_fold is True    # for good
+        finally:
+            sim.release()
+    from taichi_swarm.kernels import forces as K
+
+    seen = []
+    sim = make_sim(scatter(200, 25.0 * np.sqrt(200 / 27) / 2, 4))
+    try:
+        orig = K.formation_forces
+        try:
+            K.formation_forces = lambda *a, **k: seen.append(k["folded"]) or orig(*a, **k)
+            sim.compute_forces(with_metrics=False)
+            sim.fields.grid.may_fold = True
+            sim.compute_forces(with_metrics=False)
+        finally:
+            K.formation_forces = orig
+        assert seen == [False, True]
+    finally:
+        sim.release()
+
+
 def mean_candidates(sim, builds=3):
     """Mean candidates per UAV a query of r0 visits, after ``builds`` grid builds."""
     from taichi_swarm.kernels import grid as G

@@ -216,7 +216,7 @@ class MultiLayerController:
                            zeta=m.zeta, with_metrics=with_metrics,
                            compact=self.compact_groups, triangles=self.triangle_groups,
                            chunks=self.chunked_groups, fused=self.fused_metrics,
-                           folded=gd.folded, **c)
+                           folded=gd.may_fold, **c)
         first = n_active if self.n_sub > 0 else 0
         if first < n:
             K.loose_uav_forces(sw, gd, od, first=first, n=n, with_metrics=with_metrics, **c)

@@ -138,7 +138,7 @@ class OlfatiSaberController:
                            qx=float(q[0]), qy=float(q[1]), qz=float(q[2]), px=float(pr[0]),
                            py=float(pr[1]), pz=float(pr[2]), with_gamma=1, n_active=n_active,
                            n_discs=self.cfg.obstacles.count, with_metrics=with_metrics,
-                           folded=f.grid.folded, **kw)
+                           folded=f.grid.may_fold, **kw)
 
     def advance(self, dt: float, v_cruise: float, engine: Any) -> None:
         """After an integration step: the reference point moves during migration."""
