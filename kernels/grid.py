@@ -263,8 +263,9 @@ def record_mode(gd, code: int) -> None:
     grid whose cells fill more than 9/10 of its buckets) on ``gd``: ``gd.folded``, whether
     this grid is folded, and ``gd.may_fold``, whether the kernels that walk it compile the
     folded walk too (see the module's docstring and :func:`gather`): after a build that
-    came out folded or full, for the rest of the run (a FieldSet taken from the pool
-    starts afresh). The choice changes what compiles, never a result."""
+    came out folded or full, for as long as the run holds the fields (a FieldSet taken
+    from the pool starts afresh, so does a resumed run). The choice changes what
+    compiles, never a result."""
     gd.folded = code & ~FULL != DENSE
     gd.may_fold = gd.may_fold or gd.folded or code & FULL != 0
 
@@ -272,7 +273,8 @@ def record_mode(gd, code: int) -> None:
 @ti.kernel
 def build_cells(sw: ti.template(), gd: ti.template(), n: ti.i32, min_cell: float,
                 slack: float) -> ti.i32:
-    """:func:`grid_build`'s kernel; returns the grid's mode (DENSE or FOLDED). Afterwards
+    """:func:`grid_build`'s kernel; returns the grid's mode (DENSE or FOLDED), plus FULL
+    where a dense grid's cells fill more than 9/10 of its buckets. Afterwards
     bucket b holds ``sorted[start[b]:start[b+1]]`` (in no particular order).
 
     The cell side is ``max(min_cell, (box volume / TD)^(1/D))`` (D = 2 or 3; TD the

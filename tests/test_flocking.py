@@ -78,6 +78,32 @@ def test_olfati_saber_forces_need_no_folded_walk_on_a_dense_grid(backend):
         eng.release()
 
 
+def test_the_flocking_and_vicsek_kernels_get_the_grids_may_fold(backend, monkeypatch):
+    """The Olfati-Saber force kernel and the Vicsek step are handed ``gd.may_fold`` (not
+    the last build's mode alone): False for a dense grid with buckets to spare, True once
+    a build asked for the folded walk."""
+    from taichi_swarm.kernels import flocking as KF
+
+    seen = []
+    forces, vicsek = KF.flocking_forces, KF.vicsek_step
+    monkeypatch.setattr(KF, "flocking_forces",
+                        lambda *a, **k: seen.append(("forces", k["folded"])) or forces(*a, **k))
+    monkeypatch.setattr(KF, "vicsek_step",
+                        lambda *a: seen.append(("vicsek", a[-1])) or vicsek(*a))
+    eng, _, _, _ = _engine(300)
+    try:
+        eng.compute_forces(with_metrics=False)
+        eng.heading_step(0)
+        assert eng.fields.grid.may_fold is False            # (buckets to spare)
+        eng.fields.grid.may_fold = True                     # as after a folded build
+        eng.compute_forces(with_metrics=False)              # (sticky: the builds keep it)
+        eng.heading_step(0)
+    finally:
+        eng.release()
+    assert seen == [("forces", False), ("vicsek", False), ("forces", True),
+                    ("vicsek", True)], seen
+
+
 def test_proximity_metrics_match_brute_force(backend):
     eng, x, v, _ = _engine(20000)
     try:

@@ -105,6 +105,9 @@ def test_a_grid_records_whether_its_walkers_need_the_folded_walk(backend):
             cells = int(gd.meta[3]) * int(gd.meta[4])
             assert gd.folded is False and (cells * 10 > 9 * gd.T) == full
             assert gd.may_fold is full
+            gd.may_fold = False
+            G.grid_from_keys(gd, sim.n, r0)                  # (as a resumed run does)
+            assert gd.folded is False and gd.may_fold is full
             sw.x.from_numpy(np.concatenate([x[:-10], x[-10:] + 1e5]).astype(np.float32))
             G.grid_build(sw, gd, sim.n, r0, 0.0)             # far outliers: folded
             assert gd.folded is True and gd.may_fold is True
