@@ -158,13 +158,16 @@ _MAX_PLANS = 256       # plans per kernel at most (dead ones are dropped when it
 
 class _LaunchPlan:
     """How one compiled instance of a kernel is launched: Taichi's key and compiled
-    kernel, weak references to the objects its template arguments were, and for each
-    other argument its slot in the launch context and how it is set."""
+    kernel, weak references to the objects its template arguments were, for each other
+    argument its slot in the launch context and how it is set, and the program's
+    compile config and device capabilities (fixed for a program; a reset program
+    makes every plan stale, see :func:`_live`)."""
 
-    __slots__ = ("key", "t_kernel", "refs", "setters")
+    __slots__ = ("key", "t_kernel", "refs", "setters", "config", "caps")
 
-    def __init__(self, key: Any, t_kernel: Any, refs: list, setters: list):
+    def __init__(self, key: Any, t_kernel: Any, refs: list, setters: list, prog: Any):
         self.key, self.t_kernel, self.refs, self.setters = key, t_kernel, refs, setters
+        self.config, self.caps = prog.config(), prog.get_device_caps()
 
 
 class _LaunchSpec:
@@ -225,15 +228,14 @@ def _launch_key(spec: _LaunchSpec, vals: Any) -> tuple | None:
     plan also holds a weak reference, so a new object at a freed object's address never
     takes the old one's plan); per array its dtype, dimensions and element shape (a
     C-contiguous numpy array of fewer than 2^31 elements); per scalar its Python type."""
-    import numpy as np
-
+    ndarray = _launch_originals["ndarray"]
     key = []
     for kind, el, v in zip(spec.kinds, spec.extra, vals):
         if kind == _TEMPLATE:
             t = type(v)
             key.append((t, v) if t in _PRIMITIVE_TYPES else id(v))
         elif kind == _ARRAY:
-            if type(v) is not np.ndarray or not v.flags.c_contiguous or v.size >= 2**31:
+            if type(v) is not ndarray or not v.flags.c_contiguous or v.size >= 2**31:
                 return None
             key.append((v.dtype, v.ndim, v.shape[-el:] if el else ()))
         else:
@@ -263,22 +265,20 @@ def _new_plan(kernel: Any, spec: _LaunchSpec, vals: Any) -> _LaunchPlan | None:
             continue
         setters.append((pos, (slot,), kind, spec.extra[pos]))
         slot += 1
-    return _LaunchPlan(key, t_kernel, refs, setters)
+    return _LaunchPlan(key, t_kernel, refs, setters, kernel.runtime.prog)
 
 
 def _fast_kernel_call(self: Any, *args: Any, **kwargs: Any) -> Any:
     """``Kernel.__call__`` with a shorter path for a call like one seen before (see
     :func:`faster_kernel_launch`); any other call goes through Taichi's own."""
-    from taichi.lang.enums import AutodiffMode
-
     slow = _launch_originals["__call__"]
     spec = self.__dict__.get("_ts_launch")
     if spec is None:
         spec = _LaunchSpec.of(self) or False
         self._ts_launch = spec
     rt = self.runtime
-    if (spec is False or self.autodiff_mode != AutodiffMode.NONE or rt.fwd_mode_manager
-            or rt.target_tape):
+    if (spec is False or self.autodiff_mode != _launch_originals["no_autodiff"]
+            or rt.fwd_mode_manager or rt.target_tape):
         return slow(self, *args, **kwargs)
     vals = args
     if kwargs or len(args) != len(spec.kinds):
@@ -326,9 +326,6 @@ def _live(kernel: Any, plan: _LaunchPlan, vals: Any) -> bool:
 
 def _launch(kernel: Any, plan: _LaunchPlan, vals: Any) -> Any:
     """What Taichi's ``Kernel.launch_kernel`` does for the arguments a plan covers."""
-    from taichi.lang import runtime_ops
-    from taichi.lang.exception import handle_exception_from_cpp
-
     rt = kernel.runtime
     if (rt.global_vars or rt.matrix_fields or not rt.materialized
             or not _launch_originals["impl"]._root_fb.empty
@@ -348,9 +345,10 @@ def _launch(kernel: Any, plan: _LaunchPlan, vals: Any) -> Any:
             ctx.set_arg_external_array_with_shape(slot, v.ctypes.data, v.nbytes, shape, 0)
     prog = rt.prog
     try:
-        prog.launch_kernel(prog.compile_kernel(prog.config(), prog.get_device_caps(),
-                                               plan.t_kernel), ctx)
+        prog.launch_kernel(prog.compile_kernel(plan.config, plan.caps, plan.t_kernel), ctx)
     except Exception as e:            # as Taichi's own path reports it
+        from taichi.lang.exception import handle_exception_from_cpp
+
         e = handle_exception_from_cpp(e)
         if rt.print_full_traceback:
             raise e
@@ -358,7 +356,7 @@ def _launch(kernel: Any, plan: _LaunchPlan, vals: Any) -> Any:
     ret_dt = kernel.return_type
     ret = None
     if ret_dt is not None or kernel.has_print:
-        runtime_ops.sync()
+        _launch_originals["sync"]()
     if ret_dt is not None:
         ret = [kernel.construct_kernel_ret(ctx, t, (i,)) for i, t in enumerate(ret_dt)]
         ret = ret[0] if len(ret_dt) == 1 else ret
@@ -387,9 +385,11 @@ def faster_kernel_launch(on: bool) -> None:
     and only on the Taichi versions it was written against (``FRONTEND_TAICHI``). Where
     Python's stdout is wrapped (Jupyter, pytest's capture), a launch hands on what the
     kernel printed, as Taichi's does."""
+    import numpy as np
     import taichi as ti
     from taichi._lib import core
-    from taichi.lang import impl, kernel_impl, shell
+    from taichi.lang import impl, kernel_impl, runtime_ops, shell
+    from taichi.lang.enums import AutodiffMode
 
     kernel = getattr(kernel_impl, "Kernel", None)
     if tuple(ti.__version__[:2]) != FRONTEND_TAICHI or kernel is None \
@@ -400,7 +400,8 @@ def faster_kernel_launch(on: bool) -> None:
     orig = _launch_originals.setdefault("__call__", kernel.__call__)
     _launch_originals["pybuf"] = bool(getattr(shell, "pybuf_enabled", False))
     _launch_originals["pop_print"] = core.pop_python_print_buffer
-    _launch_originals["impl"] = impl
+    _launch_originals.update(impl=impl, ndarray=np.ndarray, sync=runtime_ops.sync,
+                             no_autodiff=AutodiffMode.NONE)
     kernel.__call__ = _fast_kernel_call if on else orig
 
 
