@@ -370,8 +370,8 @@ def faster_kernel_launch(on: bool) -> None:
 
     On every launch, compiled or not, Taichi 1.7 works out in Python the call's template
     instance from every argument, checks for new fields and sets each argument through a
-    chain of type tests: a launch of a one-loop kernel took 54-103 us on a 2-vCPU
-    machine, 28-40 us from a plan (docs/performance-history.md). A step launches about 16
+    chain of type tests: a launch of a one-loop kernel took 49-61 us on a 2-vCPU
+    machine, 15-17 us from a plan (docs/performance-history.md). A step launches 8-16
     kernels, so for small swarms that was a large part of a step. With ``on``, a
     kernel's first call with given template arguments (the same objects, or the same
     plain values), scalar types and array dtypes, dimensions and element shapes goes
