@@ -38,7 +38,11 @@ first step; the numpy reference runs in a third. A row reports:
   per row, in a process that stops after that step) and then holding that row's
   kernels (the process that measures the rest);
 - ``peak_rss_mb``: peak resident memory of the measuring process (its first step's
-  kernels come from the cache; it compiles those of a step without metrics).
+  kernels come from the cache; it compiles those of a step without metrics);
+- ``compiled_while_timed``: kernel instances compiled (or loaded from the cache)
+  during the timed steps, after the warm-up; 0 unless the run reached a kernel
+  variant its first steps did not use, whose compile the step figures then include
+  (the printed row says so).
 
 ``--topology-only`` builds the layer graph alone (no kernels, no reference step):
 ``layers``, ``topology_s``, ``tightness`` (and ``greedy_tightness``, as above) and
@@ -89,7 +93,7 @@ FIELDS = ["n", "dim", "N0", "start", "layers", "ms_step", "grid_builds", "ms_pla
           "ms_metrics", "ms_kept_grid_step",
           "uav_steps_per_s", "ref_ms_step", "speedup", "topology_s",
           "tightness", "greedy_tightness", "first_step_cold_s", "first_step_warm_s",
-          "peak_rss_mb", "arch", "threads", "grid_slack"]
+          "peak_rss_mb", "compiled_while_timed", "arch", "threads", "grid_slack"]
 
 
 PAPER_DENSITY = 27 / 25.0 ** 2          # UAVs per m^2
@@ -163,6 +167,11 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     for _ in range(dense_warmup if start == "dense" else 3):
         step(False)
     ti.sync()
+
+    def compiled() -> int:        # kernel instances this process has compiled or loaded
+        return sum(len(k.compiled_kernels) for k in ti.lang.impl.get_runtime().kernels)
+
+    before = compiled()
     builds = sim.grid_builds
     t = time.perf_counter()
     for k in range(reps):
@@ -202,6 +211,7 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
     row["ms_metrics"] = round(float(np.median(metrics)) * 1e3, 3)
     if kept:
         row["ms_kept_grid_step"] = round(float(np.median(kept)) * 1e3, 3)
+    row["compiled_while_timed"] = compiled() - before
     sim.release()
     row["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     return row
@@ -454,7 +464,9 @@ def _fmt_row(r: dict) -> str:
             f"{r.get('ms_kept_grid_step', '-')} ms; builds {r['grid_builds']}) "
             f"{r['uav_steps_per_s'] / 1e6:7.2f} M UAV-steps/s  ref {ref}  topo {r['topology_s']:.2f} s"
             f"  tight {r['tightness']}/{r.get('greedy_tightness', '-')}  rss {r['peak_rss_mb']} MB"
-            f"  first step {r.get('first_step_cold_s', '')}/{r.get('first_step_warm_s', '')} s")
+            f"  first step {r.get('first_step_cold_s', '')}/{r.get('first_step_warm_s', '')} s"
+            + (f"  ({r['compiled_while_timed']} kernels compiled while timed: the step"
+               " figures include their compile)" if r.get("compiled_while_timed") else ""))
 
 
 def _plot(rows: list[dict], path: Path) -> None:

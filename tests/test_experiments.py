@@ -94,6 +94,7 @@ def check_benchmark(tmp_path):
     assert row["n"] == "81" and float(row["ms_step"]) > 0
     assert float(row["first_step_cold_s"]) > 0 and float(row["first_step_warm_s"]) > 0
     assert float(row["ms_plain_step"]) > 0 and row["ms_metrics"]     # a logged step apart
+    assert row["compiled_while_timed"] == "0"      # (the warm-up compiled every kernel)
     assert (out / "benchmark.png").stat().st_size > 1000
 
 
