@@ -150,7 +150,7 @@ def lighter_taichi_frontend(on: bool) -> None:
     setattr(ctx, "get_pos_info", _short_source_position)
 
 
-_launch_originals: dict[str, Any] = {}
+_launch_taichi: dict[str, Any] = {}   # Taichi's own Kernel.__call__ and what the plans call
 _TEMPLATE, _FLOAT, _INT, _UINT, _ARRAY = range(5)
 _PRIMITIVE_TYPES = (bool, int, float, str, type(None))
 _MAX_PLANS = 256       # plans per kernel at most (dead ones are dropped when it is reached)
@@ -228,7 +228,7 @@ def _launch_key(spec: _LaunchSpec, vals: Any) -> tuple | None:
     plan also holds a weak reference, so a new object at a freed object's address never
     takes the old one's plan); per array its dtype, dimensions and element shape (a
     C-contiguous numpy array of fewer than 2^31 elements); per scalar its Python type."""
-    ndarray = _launch_originals["ndarray"]
+    ndarray = _launch_taichi["ndarray"]
     key = []
     for kind, el, v in zip(spec.kinds, spec.extra, vals):
         if kind == _TEMPLATE:
@@ -271,13 +271,13 @@ def _new_plan(kernel: Any, spec: _LaunchSpec, vals: Any) -> _LaunchPlan | None:
 def _fast_kernel_call(self: Any, *args: Any, **kwargs: Any) -> Any:
     """``Kernel.__call__`` with a shorter path for a call like one seen before (see
     :func:`faster_kernel_launch`); any other call goes through Taichi's own."""
-    slow = _launch_originals["__call__"]
+    slow = _launch_taichi["__call__"]
     spec = self.__dict__.get("_ts_launch")
     if spec is None:
         spec = _LaunchSpec.of(self) or False
         self._ts_launch = spec
     rt = self.runtime
-    if (spec is False or self.autodiff_mode != _launch_originals["no_autodiff"]
+    if (spec is False or self.autodiff_mode != _launch_taichi["no_autodiff"]
             or rt.fwd_mode_manager or rt.target_tape):
         return slow(self, *args, **kwargs)
     vals = args
@@ -328,7 +328,7 @@ def _launch(kernel: Any, plan: _LaunchPlan, vals: Any) -> Any:
     """What Taichi's ``Kernel.launch_kernel`` does for the arguments a plan covers."""
     rt = kernel.runtime
     if (rt.global_vars or rt.matrix_fields or not rt.materialized
-            or not _launch_originals["impl"]._root_fb.empty
+            or not _launch_taichi["impl"]._root_fb.empty
             or len(rt.unfinalized_fields_builder) > 1):
         rt.materialize()    # fields or builders since the last launch: Taichi's checks
     ctx = plan.t_kernel.make_launch_context()
@@ -356,12 +356,12 @@ def _launch(kernel: Any, plan: _LaunchPlan, vals: Any) -> Any:
     ret_dt = kernel.return_type
     ret = None
     if ret_dt is not None or kernel.has_print:
-        _launch_originals["sync"]()
+        _launch_taichi["sync"]()
     if ret_dt is not None:
         ret = [kernel.construct_kernel_ret(ctx, t, (i,)) for i, t in enumerate(ret_dt)]
         ret = ret[0] if len(ret_dt) == 1 else ret
-    if _launch_originals["pybuf"]:     # a wrapped stdout: kernel prints go to Python's
-        print(_launch_originals["pop_print"](), end="")
+    if _launch_taichi["pybuf"]:     # a wrapped stdout: kernel prints go to Python's
+        print(_launch_taichi["pop_print"](), end="")
     return ret
 
 
@@ -397,10 +397,10 @@ def faster_kernel_launch(on: bool) -> None:
             or not all(hasattr(kernel, a) for a in ("__call__", "launch_kernel", "ensure_compiled",
                                                      "construct_kernel_ret")):
         return
-    orig = _launch_originals.setdefault("__call__", kernel.__call__)
-    _launch_originals["pybuf"] = bool(getattr(shell, "pybuf_enabled", False))
-    _launch_originals["pop_print"] = core.pop_python_print_buffer
-    _launch_originals.update(impl=impl, ndarray=np.ndarray, sync=runtime_ops.sync,
+    orig = _launch_taichi.setdefault("__call__", kernel.__call__)
+    _launch_taichi["pybuf"] = bool(getattr(shell, "pybuf_enabled", False))
+    _launch_taichi["pop_print"] = core.pop_python_print_buffer
+    _launch_taichi.update(impl=impl, ndarray=np.ndarray, sync=runtime_ops.sync,
                              no_autodiff=AutodiffMode.NONE)
     kernel.__call__ = _fast_kernel_call if on else orig
 

@@ -107,13 +107,13 @@ def taichi_calls(monkeypatch):
     from taichi_swarm import backend as BK
 
     calls: list[str] = []
-    slow = BK._launch_originals["__call__"]
+    slow = BK._launch_taichi["__call__"]
 
     def counted(self, *args, **kwargs):
         calls.append(self.func.__name__)
         return slow(self, *args, **kwargs)
 
-    monkeypatch.setitem(BK._launch_originals, "__call__", counted)
+    monkeypatch.setitem(BK._launch_taichi, "__call__", counted)
     return calls
 
 
