@@ -191,10 +191,10 @@ class CsvLog:
             self._write_line(self.columns)
 
     def _write_line(self, values: Iterable[Any]) -> None:
-        buf = io.StringIO()
-        csv.writer(buf, lineterminator="\n").writerow(values)
+        line = csv_line([v if isinstance(v, str) else "" if v is None else str(v)
+                         for v in values])
         try:
-            self._fh.write(buf.getvalue().encode())
+            self._fh.write(line.encode())
             self._fh.flush()
         except OSError:
             self._cut()
@@ -222,8 +222,13 @@ class CsvLog:
                              f"(missing {missing[:5]}, extra {extra[:5]})")
         self._write_line(_fmt(row[c]) for c in self.columns)
 
-    def write_values(self, values: Iterable[Any]) -> None:
-        self._write_line(_fmt(v) for v in values)
+    def write_numbers(self, head: list[Any], numbers: np.ndarray, missing: str = "") -> None:
+        """Write one row: the values ``head`` (any kind, as :meth:`write` formats them) and
+        then the numbers of the array ``numbers`` (as float64, ``repr``; a NaN as
+        ``missing``), without checking them against the declared columns."""
+        cells = [_fmt(v) for v in head]
+        cells += [repr(v) if v == v else missing for v in np.asarray(numbers, np.float64).tolist()]
+        self._write_line(cells)
 
     def flush(self) -> None:
         if not self._fh.closed:
@@ -242,6 +247,20 @@ class CsvLog:
             except OSError:
                 self._cut()
             self._fh.close()
+
+
+def csv_line(cells: list[str]) -> str:
+    """One CSV line of ``cells``, as ``csv.writer(f, lineterminator="\\n")`` writes it
+    (fields quoted only where they need it): joined with commas when no cell holds a comma,
+    a quote or a line break and there are at least two (a lone empty cell is written
+    quoted); the csv module otherwise."""
+    line = ",".join(cells)
+    if (len(cells) < 2 or '"' in line or "\n" in line or "\r" in line
+            or line.count(",") != len(cells) - 1):
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerow(cells)
+        return buf.getvalue()
+    return line + "\n"
 
 
 def _fmt(v: Any) -> str:

@@ -64,17 +64,36 @@ def hist_percentile(counts: np.ndarray, q: float) -> float:
     """q-quantile of a histogram of the kernels (kernels/metrics.py: 4 bins per
     octave): the geometric centre of the bin holding it (within a factor 1.12),
     0 for the lowest bin."""
-    from taichi_swarm.kernels.metrics import BIN_OFFSET, BIN_SHIFT
+    return hist_percentiles(counts, (q,))[0]
 
+
+def hist_percentiles(counts: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    """:func:`hist_percentile` of ``counts`` (a histogram's integer counts) for each
+    quantile of ``qs``, from one running sum."""
     total = int(counts.sum())
     if total == 0:
-        return 0.0
-    b = int(np.searchsorted(np.cumsum(counts), q * total))
-    if b == 0:
-        return 0.0
-    edges = (np.array([b, b + 1], np.uint32) + BIN_OFFSET) << BIN_SHIFT
-    lo, hi = edges.view(np.float32).astype(np.float64)
-    return float(np.sqrt(lo * hi))
+        return [0.0 for _ in qs]
+    cum = np.cumsum(counts)
+    centre = _bin_centres(counts.shape[0])
+    return [centre[int(np.searchsorted(cum, q * total))] for q in qs]
+
+
+_BIN_CENTRES: list[float] = []
+
+
+def _bin_centres(nbins: int) -> list[float]:
+    """The value :func:`hist_percentile` gives for each of the bins 0..nbins - 1: 0 for
+    bin 0, else sqrt(lower * upper) of the bin's float32 edges, in float64."""
+    global _BIN_CENTRES
+    if len(_BIN_CENTRES) < nbins:
+        from taichi_swarm.kernels.metrics import BIN_OFFSET, BIN_SHIFT
+
+        b = np.arange(nbins + 1, dtype=np.uint32)
+        edges = ((b + BIN_OFFSET) << BIN_SHIFT).view(np.float32).astype(np.float64)
+        centres = np.sqrt(edges[:-1] * edges[1:])
+        centres[0] = 0.0
+        _BIN_CENTRES = [float(c) for c in centres]
+    return _BIN_CENTRES
 
 
 # -- circular statistics -----------------------------------------------------
@@ -173,8 +192,7 @@ class MetricsRecorder:
         row["max_speed"] = float(np.sqrt(2.0 * part[:, KM.KEMAX].max()))
         row["vel_disagreement"] = float(part[:, KM.VDEV].max()) if act else 0.0
         row["yaw_spread_deg"] = float(np.degrees(part[:, KM.YDEV].max())) if act else 0.0
-        row["yaw_dev_p50_deg"] = hist_percentile(yh, 0.5)
-        row["yaw_dev_p95_deg"] = hist_percentile(yh, 0.95)
+        row["yaw_dev_p50_deg"], row["yaw_dev_p95_deg"] = hist_percentiles(yh, (0.5, 0.95))
         row["polarization"] = (float(np.hypot(part[:, KM.SIN].sum(), part[:, KM.COS].sum()) / act)
                                if act else 1.0)
         row["vel_mismatch"] = float(part[:, KM.VDEV2].sum() / max(act, 1.0))
@@ -239,18 +257,39 @@ def sibling_pairs(topo: Topology) -> list[np.ndarray]:
     return out
 
 
-def level_centroids(topo: Topology, x_slots: np.ndarray) -> list[np.ndarray]:
-    """Centroid of every node per level (level 0 = the UAVs), from slot-ordered x."""
-    cents = [x_slots]
+def level_spans(topo: Topology) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per level m = 1..L: (first, end, size) of every node's UAV slots, ``first``
+    and ``end`` (n_m,) int64, ``size`` (n_m, 1) int64: what :func:`level_centroids`
+    reads (a caller that asks often keeps them: they depend on the graph alone)."""
+    spans = []
     for m in range(1, topo.n_layers + 1):
         ptr = topo.uav_ptr(m)
+        spans.append((ptr[:-1], ptr[1:], np.diff(ptr)[:, None]))
+    return spans
+
+
+def level_centroids(topo: Topology, x_slots: np.ndarray,
+                    spans: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+                    ) -> list[np.ndarray]:
+    """Centroid of every node per level (level 0 = the UAVs), from slot-ordered x
+    (n, dim) [m]: the mean of its UAVs, from one running sum (float64). ``spans``:
+    :func:`level_spans` of ``topo``, if the caller has them."""
+    if spans is None:
+        spans = level_spans(topo)
+    cents = [x_slots]
+    if spans:
         csum = np.concatenate([np.zeros((1, x_slots.shape[1])), np.cumsum(x_slots, axis=0)])
-        cents.append((csum[ptr[1:]] - csum[ptr[:-1]]) / np.diff(ptr)[:, None])
+        for first, end, size in spans:
+            cents.append((csum[end] - csum[first]) / size)
     return cents
 
 
-def pair_distances(topo: Topology, x_slots: np.ndarray, pairs: list[np.ndarray]) -> np.ndarray:
-    cents = level_centroids(topo, x_slots)
+def pair_distances(topo: Topology, x_slots: np.ndarray, pairs: list[np.ndarray],
+                   spans: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+                   ) -> np.ndarray:
+    """(P,) float64: the distance of every sibling pair of :func:`sibling_pairs`, layer
+    after layer [m] (``spans``: as :func:`level_centroids`)."""
+    cents = level_centroids(topo, x_slots, spans)
     out = [np.linalg.norm(cents[m][p[:, 1]] - cents[m][p[:, 0]], axis=1)
            for m, p in enumerate(pairs)]
     return np.concatenate(out) if out else np.zeros(0)

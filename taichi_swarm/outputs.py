@@ -88,12 +88,12 @@ class RunOutputs:
                     and layer_of_column(c)[1] > engine.L}
             lg.write({**row, **gone})
         if "pairs" in self.logs:
-            self.logs["pairs"].write_values(
-                [k] + list(engine.controller.pair_distances(engine.slot_positions())))
+            self.logs["pairs"].write_numbers(
+                [k], engine.controller.pair_distances(engine.slot_positions()), missing="nan")
         if "yaws" in self.logs:
             psi = np.full(self.cfg.n, np.nan)
             psi[engine.ids] = engine.state_array("psi")
-            self.logs["yaws"].write_values([k] + ["" if np.isnan(p) else p for p in psi])
+            self.logs["yaws"].write_numbers([k], psi)       # a removed UAV's cell: empty
 
     def write_step(self, engine: Any, phase: str, k: int, final: bool,
                    state_by_id: Any) -> None:

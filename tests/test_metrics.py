@@ -216,3 +216,53 @@ def test_first_pass_partials_match_numpy(backend, block):
         ps = psi[:n][sl][a].astype(np.float64)     # the polynomials: error < 1e-6 each
         assert part[b, KM.SIN] == pytest.approx(np.sin(ps).sum(), abs=1e-6 * (a.sum() + 1)), b
         assert part[b, KM.COS] == pytest.approx(np.cos(ps).sum(), abs=1e-6 * (a.sum() + 1)), b
+
+
+def test_hist_percentiles_match_an_independent_count():
+    # bin b (b >= 1) holds values in [lo_b, hi_b) of the kernels' float32 bit pattern;
+    # the q-quantile is the first bin whose running count reaches q * total
+    from taichi_swarm import metrics as M
+    from taichi_swarm.kernels.metrics import BIN_OFFSET, BIN_SHIFT
+
+    rng = np.random.default_rng(8)
+    for nbins in (16, 272):
+        for _ in range(300):
+            counts = rng.integers(0, 4, nbins) * (rng.random(nbins) < 0.2)
+            qs = (0.5, 0.95, float(rng.random()))
+            got = M.hist_percentiles(counts, qs)
+            assert got == [M.hist_percentile(counts, q) for q in qs]
+            total = int(counts.sum())
+            for q, g in zip(qs, got):
+                if total == 0:
+                    assert g == 0.0
+                    continue
+                run, b = 0, 0
+                while run + counts[b] < q * total:
+                    run += counts[b]
+                    b += 1
+                if b == 0:
+                    assert g == 0.0
+                    continue
+                lo, hi = (np.array([b, b + 1], np.uint32) + BIN_OFFSET) << BIN_SHIFT
+                lo, hi = (float(np.array([v], np.uint32).view(np.float32)[0]) for v in (lo, hi))
+                assert lo < g < hi and g == pytest.approx(np.sqrt(lo * hi), rel=1e-15)
+
+
+def test_level_centroids_with_kept_spans_are_the_same_bits():
+    from taichi_swarm import metrics as M
+    from taichi_swarm.topology import build_topology
+
+    x = scatter(300, 60.0, 2)
+    topo = build_topology(x, 3)
+    xs = x[topo.order]                 # slot order
+    spans = M.level_spans(topo)
+    again = M.level_centroids(topo, xs, spans)
+    for m, c in enumerate(M.level_centroids(topo, xs)):
+        assert np.array_equal(c, again[m])
+        if m:                        # each node's centroid is the mean of its UAVs' slots
+            ptr = topo.uav_ptr(m)
+            want = np.array([xs[a:b].mean(axis=0) for a, b in zip(ptr[:-1], ptr[1:])])
+            assert np.allclose(c, want, rtol=0, atol=1e-12)
+    pairs = M.sibling_pairs(topo)
+    assert np.array_equal(M.pair_distances(topo, xs, pairs),
+                          M.pair_distances(topo, xs, pairs, spans))

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from ..metrics import LAYER_STATS, hist_percentile, layer_column, pair_distances, pair_names, \
-    sibling_pairs
+from ..metrics import LAYER_STATS, hist_percentiles, layer_column, level_spans, pair_distances, \
+    pair_names, sibling_pairs
 from ..topology import Topology, build_topology
 
 
@@ -130,6 +130,8 @@ class MultiLayerController:
                                 for cp in topology.child_ptr]
         self._upload_graph()
         self._pair_lists: list[np.ndarray] | None = None
+        self._level_spans: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+        self._comm_counts: np.ndarray | None = None
         sizes1 = np.diff(topology.child_ptr[0]) if L else np.zeros(0, np.int64)
         self.compact_groups, self.triangle_groups, self.chunked_groups = formation_paths(
             sizes1)
@@ -162,13 +164,17 @@ class MultiLayerController:
 
     def comm_counts(self) -> np.ndarray:
         """(n_active,) values each slot receives per step: at every level, one per sibling
-        (a UAV's at layer 1, a sibling group's centroid above)."""
-        topo = self.topology
-        out = np.zeros(topo.n, np.int64)
-        for m in range(1, self.n_layers + 1):
-            kids = np.diff(topo.child_ptr[m - 1])
-            out += kids[topo.ancestor_of_slots(m)] - 1
-        return out
+        (a UAV's at layer 1, a sibling group's centroid above). The graph's alone: worked
+        out once (read-only)."""
+        if self._comm_counts is None:
+            topo = self.topology
+            out = np.zeros(topo.n, np.int64)
+            for m in range(1, self.n_layers + 1):
+                kids = np.diff(topo.child_ptr[m - 1])
+                out += kids[topo.ancestor_of_slots(m)] - 1
+            out.flags.writeable = False
+            self._comm_counts = out
+        return self._comm_counts
 
     def proximity(self) -> tuple[float, float]:
         """(d, r) of the proximity-graph metrics: the flocking lattice's (d = r_1 unless
@@ -251,8 +257,8 @@ class MultiLayerController:
             row[layer_column("max", m)] = float(blk[:, KM.EMAX].max())
             row[layer_column("mean", m)] = float(blk[:, KM.ESUM].sum()
                                                  / max(self.pairs_per_level[m - 1], 1))
-            row[layer_column("p50", m)] = hist_percentile(hist, 0.5)
-            row[layer_column("p95", m)] = hist_percentile(hist, 0.95)
+            row[layer_column("p50", m)], row[layer_column("p95", m)] = hist_percentiles(
+                hist, (0.5, 0.95))
             pot += float(blk[:, KM.ENERGY].sum())
         row["potential"] = pot
         return row
@@ -264,7 +270,9 @@ class MultiLayerController:
     def pair_distances(self, x_slots: np.ndarray) -> np.ndarray:
         """Distance of every sibling pair of every layer [m], in :meth:`pair_names` order;
         x_slots (n_active, 2) [m] in slot order."""
-        return pair_distances(self.topology, x_slots, self._pairs())
+        if self._level_spans is None:
+            self._level_spans = level_spans(self.topology)
+        return pair_distances(self.topology, x_slots, self._pairs(), self._level_spans)
 
     def pair_names(self) -> list[str]:
         return pair_names(self.topology, self._pairs())
