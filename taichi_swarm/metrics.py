@@ -85,15 +85,18 @@ def _bin_centres(nbins: int) -> list[float]:
     """The value :func:`hist_percentile` gives for each of the bins 0..nbins - 1: 0 for
     bin 0, else sqrt(lower * upper) of the bin's float32 edges, in float64."""
     global _BIN_CENTRES
-    if len(_BIN_CENTRES) < nbins:
+    table = _BIN_CENTRES
+    if len(table) < nbins:
         from taichi_swarm.kernels.metrics import BIN_OFFSET, BIN_SHIFT
 
         b = np.arange(nbins + 1, dtype=np.uint32)
         edges = ((b + BIN_OFFSET) << BIN_SHIFT).view(np.float32).astype(np.float64)
         centres = np.sqrt(edges[:-1] * edges[1:])
         centres[0] = 0.0
-        _BIN_CENTRES = [float(c) for c in centres]
-    return _BIN_CENTRES
+        table = [float(c) for c in centres]
+        if len(table) > len(_BIN_CENTRES):     # (a caller's longer table is kept)
+            _BIN_CENTRES = table
+    return table
 
 
 # -- circular statistics -----------------------------------------------------

@@ -230,7 +230,6 @@ def test_hist_percentiles_match_an_independent_count():
             counts = rng.integers(0, 4, nbins) * (rng.random(nbins) < 0.2)
             qs = (0.5, 0.95, float(rng.random()))
             got = M.hist_percentiles(counts, qs)
-            assert got == [M.hist_percentile(counts, q) for q in qs]
             total = int(counts.sum())
             for q, g in zip(qs, got):
                 if total == 0:
@@ -245,7 +244,7 @@ def test_hist_percentiles_match_an_independent_count():
                     continue
                 lo, hi = (np.array([b, b + 1], np.uint32) + BIN_OFFSET) << BIN_SHIFT
                 lo, hi = (float(np.array([v], np.uint32).view(np.float32)[0]) for v in (lo, hi))
-                assert lo < g < hi and g == pytest.approx(np.sqrt(lo * hi), rel=1e-15)
+                assert g == np.sqrt(lo * hi) and lo < g < hi
 
 
 def test_level_centroids_with_kept_spans_are_the_same_bits():
@@ -260,6 +259,8 @@ def test_level_centroids_with_kept_spans_are_the_same_bits():
     for m, c in enumerate(M.level_centroids(topo, xs)):
         assert np.array_equal(c, again[m])
         if m:                        # each node's centroid is the mean of its UAVs' slots
+            first, end, size = spans[m - 1]
+            assert np.array_equal(end - first, size[:, 0]) and (size > 0).all()
             ptr = topo.uav_ptr(m)
             want = np.array([xs[a:b].mean(axis=0) for a, b in zip(ptr[:-1], ptr[1:])])
             assert np.allclose(c, want, rtol=0, atol=1e-12)

@@ -149,7 +149,7 @@ def test_csv_line_writes_what_the_csv_module_writes():
     from taichi_swarm.io import csv_line
 
     rng = np.random.default_rng(5)
-    alphabet = ["a", "1", ".", "-", ",", '"', "\n", "\r", " ", "e"]
+    alphabet = ["a", "1", ".", "-", ",", '"', "\n", "\r", " ", "e", "\t", "\0", "\u2028"]
     cases = [[], [""], ["x"], ["", ""], ['"'], [","], ["a,b", "c"], ["1.5", "nan", ""]]
     for _ in range(3000):
         width = int(rng.integers(1, 6))
@@ -166,11 +166,10 @@ def test_write_numbers_formats_floats_and_missing_cells(tmp_path):
 
     log = CsvLog(tmp_path / "t.csv", ["step", "a", "b", "c"])
     log.write_numbers([3], np.array([0.1, np.nan, -0.0]))
-    log.write_numbers([4], np.array([np.float32(0.1), np.inf, 2.0]), missing="nan")
+    log.write_numbers([4], np.array([0.1, np.inf, 2.0], np.float32), missing="nan")
     log.write_numbers([5], np.array([np.nan, 1e-300, 7.0]), missing="nan")
     log.close()
     rows = list(csv.reader((tmp_path / "t.csv").open()))
     assert rows[1] == ["3", "0.1", "", "-0.0"]
     assert rows[2] == ["4", repr(float(np.float32(0.1))), "inf", "2.0"]
     assert rows[3] == ["5", "nan", "1e-300", "7.0"]
-    assert [float(v) for v in rows[1][1:2]] == [0.1]          # repr round-trips
