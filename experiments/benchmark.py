@@ -17,7 +17,9 @@ first step; the numpy reference runs in a third. A row reports:
 - ``ms_step``: one full step (grid rebuild, every layer, obstacles,
   integration, yaw consensus at the top layer) plus the metrics of a logged
   step amortised over ``--log-every`` steps, after warm-up (without the
-  proximity-graph columns, ``output.proximity = "no"``);
+  proximity-graph columns, ``output.proximity = "no"``): the mean of ``--reps``
+  steps rounded up to whole logging periods, so that one in ``--log-every`` of
+  them is logged (``--reps 5`` times 10 steps);
 - ``grid_builds``: the share of those steps that built the neighbour grid (with
   ``--grid-slack`` > 0 the others kept the last one: the config's ``grid_slack``);
 - ``ms_plain_step`` and ``ms_metrics``: a step without metrics, and what a
@@ -112,6 +114,12 @@ def start_state(cfg, start: str):
     return st
 
 
+def timed_steps(reps: int, log_every: int) -> int:
+    """Steps the main figure times: ``reps`` rounded up to whole logging periods, so
+    that exactly one in ``log_every`` of them is a logged step."""
+    return -(-reps // log_every) * log_every
+
+
 def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: bool,
            N0: int = 2, start: str = "paper", dense_factor: float = 100.0,
            dense_warmup: int = 10, dim: int = 2, topology_only: bool = False,
@@ -173,13 +181,14 @@ def worker(n: int, arch: str, threads: int, log_every: int, reps: int, greedy: b
 
     before = compiled()
     builds = sim.grid_builds
+    steps = timed_steps(reps, log_every)
     t = time.perf_counter()
-    for k in range(reps):
+    for k in range(steps):
         step(k % log_every == 0)
     ti.sync()
-    ms = (time.perf_counter() - t) / reps * 1e3
+    ms = (time.perf_counter() - t) / steps * 1e3
     row["ms_step"] = round(ms, 3)
-    row["grid_builds"] = round((sim.grid_builds - builds) / reps, 3)
+    row["grid_builds"] = round((sim.grid_builds - builds) / steps, 3)
     row["uav_steps_per_s"] = round(n / ms * 1e3)
     plain, metrics, kept = [], [], []   # per step, on the same state: the forces alone,
     grid = sim.fields.grid              # again with the metrics (their cost: the
@@ -355,7 +364,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--log-every", type=int, default=10,
                     help="a logged step (metrics) every this many steps, >= 1 (default: 10)")
     ap.add_argument("--reps", type=int, default=20,
-                    help="timed steps per figure, >= 1 (default: 20)")
+                    help="timed steps per figure, >= 1 (default: 20; the main figure's "
+                         "rounded up to a multiple of --log-every)")
     ap.add_argument("--no-reference", action="store_true",
                     help="skip the numpy + cKDTree step (it takes about a second per step "
                          "at 10^6 UAVs)")

@@ -262,6 +262,14 @@ def test_benchmark_keeps_the_rows_measured_before_a_worker_fails(tmp_path, monke
     assert len(err) == 1 and "n=100 failed: MemoryError" in err[0] and "keeps the 1 row measured" in err[0]
 
 
+def test_benchmark_times_whole_logging_periods():
+    # one in log_every timed steps is logged: a shorter --reps would weigh the metrics more
+    timed_steps = load_benchmark().timed_steps
+    for reps, log_every, want in ((5, 10, 10), (20, 10, 20), (21, 10, 30), (1, 1, 1),
+                                  (7, 3, 9)):
+        assert timed_steps(reps, log_every) == want
+
+
 def test_benchmark_worker_commands_and_failures(monkeypatch):
     # the cold worker is told to stop after the first step (and to skip the greedy
     # grouping); a failed worker's message names the row, its exit status and its last
