@@ -145,9 +145,28 @@ def check_realism(tmp_path):
     assert (out / "realism_p_loss.png").stat().st_size > 1000
 
 
+def check_run_loop(tmp_path):
+    # both loops timed, the runner's run directory kept, a used --out refused
+    out = tmp_path / "rl"
+    p = script("run_loop.py", "--n", 27, "--steps", 20, "--pairs", 1, "--threads", 1,
+               "--out", out, cwd=tmp_path)
+    got = rows(out / "run_loop.csv")
+    assert [r["mode"] for r in got] == ["runner", "engine"]
+    assert all(float(r["ms_step"]) > 0 and r["steps"] == "20" for r in got)
+    assert completed(out / "run-0")                    # the runner's run directory
+    cfg = tomllib.loads((out / "run-0" / "config.toml").read_text())
+    assert cfg["n"] == 27 and cfg["formation"]["max_steps"] == 30
+    assert "runner:" in p.stdout and "engine:" in p.stdout
+    again = subprocess.run([sys.executable, str(EXPERIMENTS / "run_loop.py"), "--out", str(out)],
+                           capture_output=True, text=True)
+    assert again.returncode == 2 and "already holds a run_loop.csv" in again.stderr
+    assert len(rows(out / "run_loop.csv")) == 2
+
+
 SMOKE = {"realism.py": check_realism, "fault_recovery.py": check_fault_recovery, "baselines.py": check_baselines, "layer_rules.py": check_layer_rules,
          "scaling.py": check_scaling, "paper_figures.py": check_paper_figures,
-         "benchmark.py": check_benchmark, "sweep_n0.py": check_sweep_n0}
+         "benchmark.py": check_benchmark, "sweep_n0.py": check_sweep_n0,
+         "run_loop.py": check_run_loop}
 
 
 def test_every_experiment_script_has_a_smoke_test():
@@ -323,19 +342,3 @@ def test_benchmark_stops_in_one_line_when_its_csv_cannot_be_written(tmp_path, mo
     assert len(err) == 1 and "No space left on device" in err[0]
     assert "keeps the 1 row measured" in err[0]
 
-
-def test_run_loop_times_both_loops_and_refuses_a_used_out(tmp_path):
-    out = tmp_path / "rl"
-    p = script("run_loop.py", "--n", 27, "--steps", 20, "--pairs", 1, "--threads", 1,
-               "--out", out, cwd=tmp_path)
-    got = rows(out / "run_loop.csv")
-    assert [r["mode"] for r in got] == ["runner", "engine"]
-    assert all(float(r["ms_step"]) > 0 and r["steps"] == "20" for r in got)
-    assert completed(out / "run-0")                    # the runner's run directory
-    cfg = tomllib.loads((out / "run-0" / "config.toml").read_text())
-    assert cfg["n"] == 27 and cfg["formation"]["max_steps"] == 30
-    assert "runner:" in p.stdout and "engine:" in p.stdout
-    again = subprocess.run([sys.executable, str(EXPERIMENTS / "run_loop.py"), "--out", str(out)],
-                           capture_output=True, text=True)
-    assert again.returncode == 2 and "already holds a run_loop.csv" in again.stderr
-    assert len(rows(out / "run_loop.csv")) == 2
