@@ -16,7 +16,8 @@ every 10 steps and no checkpoints:
 
 Each measurement runs in a process of its own, the two kinds alternating ``--pairs``
 times. Prints ms per step of each and writes ``run_loop.csv`` under ``--out`` (a row as
-soon as it is measured; an ``--out`` that already holds one is refused).
+soon as it is measured; an ``--out`` that already holds one, or run directories, is
+refused). The runner is timed as ``taichi-swarm run --quiet`` runs (no progress bar).
 """
 
 from __future__ import annotations
@@ -93,6 +94,17 @@ def measure(mode: str, n: int, steps: int, threads: int, run_dir: Path) -> float
     return dt / steps * 1e3
 
 
+def swarm_size(text: str) -> int:
+    """--n: a whole number of UAVs, '1e6' read as 1000000."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if not (v == v and abs(v) < 1e18) or v != int(v):
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}")
+    return int(v)
+
+
 def bad_arguments(args: argparse.Namespace) -> str | None:
     for name, low in (("n", 1), ("steps", 1), ("pairs", 1), ("threads", 0)):
         v = getattr(args, name)
@@ -105,17 +117,21 @@ def bad_arguments(args: argparse.Namespace) -> str | None:
         return f"--out: {out} is a file, not a folder"
     if (out / "run_loop.csv").exists():
         return f"--out: {out} already holds a run_loop.csv (choose another folder)"
+    used = sorted(p.name for p in out.glob("run-*")) if out.is_dir() else []
+    if used:
+        return f"--out: {out} already holds run directories ({used[0]}; choose another folder)"
     return None
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="what taichi-swarm's run loop adds to a step")
-    ap.add_argument("--n", type=lambda s: int(float(s)), default=1048576,
+    ap.add_argument("--n", type=swarm_size, default=1048576,
                     help="swarm size (1e6 is read as 1000000; default 1048576)")
     ap.add_argument("--steps", type=int, default=400, help="timed steps, >= 1 (default 400)")
     ap.add_argument("--pairs", type=int, default=4,
                     help="runner/engine pairs of processes, >= 1 (default 4)")
-    ap.add_argument("--threads", type=int, default=2, help="CPU threads, >= 0 (0: every core)")
+    ap.add_argument("--threads", type=int, default=2,
+                    help="CPU threads, >= 0 (0: the Runner's choice; the csv keeps the value given)")
     ap.add_argument("--out", default="runs/run_loop", help="folder for run_loop.csv")
     ap.add_argument("--worker", choices=["runner", "engine"], help=argparse.SUPPRESS)
     ap.add_argument("--run-dir", default=None, help=argparse.SUPPRESS)
@@ -131,8 +147,13 @@ def main(argv: list[str] | None = None) -> int:
     from taichi_swarm.io import CsvLog
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    log = CsvLog(out / "run_loop.csv", COLUMNS)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        log = CsvLog(out / "run_loop.csv", COLUMNS)
+    except OSError as exc:
+        print(f"run_loop.py: --out: cannot write into {out}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return 2
     got: dict[str, list[float]] = {"runner": [], "engine": []}
     try:
         for pair in range(args.pairs):
@@ -144,8 +165,8 @@ def main(argv: list[str] | None = None) -> int:
                 p = subprocess.run(cmd, capture_output=True, text=True)
                 if p.returncode != 0:
                     tail = (p.stderr.strip().splitlines() or ["no output"])[-1]
-                    print(f"run_loop.py: the {mode} measurement {pair} failed: {tail}",
-                          file=sys.stderr)
+                    print(f"run_loop.py: the {mode} measurement {pair} failed (the rows "
+                          f"before it are kept): {tail}", file=sys.stderr)
                     return 1
                 ms = json.loads(p.stdout.strip().splitlines()[-1])["ms_step"]
                 got[mode].append(ms)
