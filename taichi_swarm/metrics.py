@@ -12,6 +12,7 @@ distance from the circular mean, in degrees.
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -78,25 +79,17 @@ def hist_percentiles(counts: np.ndarray, qs: tuple[float, ...]) -> list[float]:
     return [centre[int(np.searchsorted(cum, q * total))] for q in qs]
 
 
-_BIN_CENTRES: list[float] = []
-
-
-def _bin_centres(nbins: int) -> list[float]:
+@functools.lru_cache(maxsize=None)
+def _bin_centres(nbins: int) -> tuple[float, ...]:
     """The value :func:`hist_percentile` gives for each of the bins 0..nbins - 1: 0 for
     bin 0, else sqrt(lower * upper) of the bin's float32 edges, in float64."""
-    global _BIN_CENTRES
-    table = _BIN_CENTRES
-    if len(table) < nbins:
-        from taichi_swarm.kernels.metrics import BIN_OFFSET, BIN_SHIFT
+    from taichi_swarm.kernels.metrics import BIN_OFFSET, BIN_SHIFT
 
-        b = np.arange(nbins + 1, dtype=np.uint32)
-        edges = ((b + BIN_OFFSET) << BIN_SHIFT).view(np.float32).astype(np.float64)
-        centres = np.sqrt(edges[:-1] * edges[1:])
-        centres[0] = 0.0
-        table = [float(c) for c in centres]
-        if len(table) > len(_BIN_CENTRES):     # (a caller's longer table is kept)
-            _BIN_CENTRES = table
-    return table
+    b = np.arange(nbins + 1, dtype=np.uint32)
+    edges = ((b + BIN_OFFSET) << BIN_SHIFT).view(np.float32).astype(np.float64)
+    centres = np.sqrt(edges[:-1] * edges[1:])
+    centres[0] = 0.0
+    return tuple(float(c) for c in centres)
 
 
 # -- circular statistics -----------------------------------------------------
