@@ -327,3 +327,7 @@ class FieldPool:
     @staticmethod
     def release(fs: FieldSet) -> None:
         fs.in_use = False
+
+    def in_use(self) -> int:
+        """How many of the pool's FieldSets an open run holds."""
+        return sum(fs.in_use for sets in self._sets.values() for fs in sets)

@@ -10,9 +10,10 @@
 
 It drives the same loop as ``taichi_swarm.run`` (which is this, run to the
 end), so stepping a run gives the same bytes as running it in one call.
-With ``out_dir`` it writes the run directory as the CLI does. One
-Simulation at a time per process (Taichi has one backend); ``close()`` (or
-the end of the run, or a ``with`` block) releases it.
+With ``out_dir`` it writes the run directory as the CLI does. Simulations open at
+once share the process's one Taichi backend (one that needs another is refused:
+:func:`taichi_swarm.backend.init_backend`); ``close()`` (or the end of the run, or a
+``with`` block) releases a Simulation's fields.
 """
 
 from __future__ import annotations

@@ -447,9 +447,15 @@ def run_threads(threads: int, n: int, arch: str = "cpu") -> int:
     where given (>= 1); else (0) every core (0) for more than ``SERIAL_MAX_UAVS`` UAVs, and
     for at most that many 1 on the CPU, unless this process already runs a CPU backend
     of several threads, which is kept (a small run does not reset the backend, and
-    the fields on it, that a script or a test set up). The results do not depend on
-    it."""
-    if threads or arch != "cpu" or n > SERIAL_MAX_UAVS:
+    the fields on it, that a script or a test set up). With 0, a backend of the same
+    arch that an open run holds fields on is kept at any size (a second Simulation in
+    a process does not reset the first's). The results do not depend on it."""
+    if threads:
+        return threads
+    if _current is not None and _current.arch == arch and _current.pool is not None \
+            and _current.pool.in_use():
+        return _current.threads       # another run is open on it: keep it (same results)
+    if arch != "cpu" or n > SERIAL_MAX_UAVS:
         return threads
     if _current is not None and _current.arch == "cpu" and _current.threads > 1:
         return _current.threads
@@ -469,7 +475,8 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
         seed here: Taichi's offline cache keys every kernel by this seed, so runs of
         other seeds would compile every kernel again.
     Re-initialising with other arguments resets Taichi: fields allocated
-    before are invalid afterwards.
+    before are invalid afterwards, so it is refused (ValueError, one line) while a run
+    holds fields of the current backend's pool (an open Simulation or Runner).
     """
     global _current
     check_arch(arch)
@@ -479,6 +486,15 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
     want = Backend(arch, threads, precision, debug)
     if _current == want:
         return _current
+    held = _current.pool.in_use() if _current is not None and _current.pool is not None else 0
+    if held:
+        def says(b: Backend) -> str:
+            return (f"{b.arch}, {b.threads} thread{'s' if b.threads != 1 else ''}, "
+                    f"{b.precision}{', debug' if b.debug else ''}")
+        raise ValueError(
+            f"backend: {held} open run(s) hold fields on the backend ({says(_current)}); "
+            f"close them before one on ({says(want)}), or give both the same arch, threads "
+            f"and precision (re-initialising Taichi would invalidate their fields)")
     import taichi as ti
 
     from taichi_swarm.kernels.fields import FieldPool

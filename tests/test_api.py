@@ -72,6 +72,33 @@ def test_state_set_state_metrics_callback(backend):
     assert res.status == "stopped" and res.summary["steps"] == 500
 
 
+def test_two_open_simulations_share_the_backend(backend):
+    """A second Simulation while one is open keeps the backend its fields live on (with
+    threads=0, whatever its size asks for), so the first runs on unchanged; one that needs
+    another backend is refused in one line instead of invalidating the first's fields."""
+    from taichi_swarm.backend import current_backend, init_backend
+
+    cfg = paper("formation.max_steps=40", "consensus.enabled=false", "migration.enabled=false")
+    alone = ts.Simulation(cfg, threads=1)
+    alone.step(30)
+    want = alone.state().x
+    alone.close()
+    first = ts.Simulation(cfg, threads=1)
+    first.step(10)
+    second = ts.Simulation(paper("n=5000", "formation.max_steps=5"))   # would take every core
+    assert current_backend().threads == 1
+    second.step(2)
+    with pytest.raises(ValueError, match=r"2 open run\(s\) hold fields .*2 threads"):
+        ts.Simulation(cfg, threads=2)
+    second.close()
+    first.step(20)
+    assert np.array_equal(first.state().x, want)
+    with pytest.raises(ValueError, match="1 open run.*hold fields .*f64"):
+        init_backend("cpu", 1, precision="f64")
+    first.close()
+    assert current_backend().pool.in_use() == 0
+
+
 def test_init_from_arrays(backend):
     x = np.random.default_rng(0).uniform(0, 25, (27, 2))
     cfg = paper("formation.max_steps=5", "consensus.enabled=false", "migration.enabled=false")
