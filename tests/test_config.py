@@ -53,6 +53,24 @@ def test_toml_round_trip_gives_the_same_config(tmp_path):
         assert (key.split(".")[-1] + " = " in text) or (key == "faults" and "[[faults]]" in text), key
 
 
+def test_config_toml_says_what_the_automatic_fields_resolve_to(tmp_path):
+    """config.toml keeps 0 for an automatic field (so the file reads back to the same
+    config) and says beside it what the run used."""
+    cfg = load_config(PAPER, ["n=2700"])
+    text = config_to_toml(cfg)
+    assert "side = 0.0    # auto: 250 m (from the density)" in text     # 25 m * sqrt(100)
+    assert "d_min = 0.0    # auto: 0.002 m (1e-3 r_1)" in text
+    assert "safety_distance = 0.0    # auto: 0.5 m (r_1 / 4)" in text
+    assert f"max_steps = 0    # auto: {cfg.formation_max_steps} steps" in text
+    path = tmp_path / "config.toml"
+    path.write_text(text)
+    assert load_config(path) == cfg
+    set_ = config_to_toml(load_config(PAPER, ["side=30", "model.d_min=0.01",
+                                              "formation.max_steps=50"]))
+    assert "density = 0.0    # unused: side is set" in set_
+    assert "d_min = 0.01\n" in set_ and "max_steps = 50\n" in set_ and "side = 30.0\n" in set_
+
+
 def test_replace_validates_like_construction():
     cfg = small_config(n=81)
     assert cfg.replace(N0=3).N0 == 3 and cfg.N0 == 2          # frozen: a copy

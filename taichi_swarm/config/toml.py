@@ -114,22 +114,51 @@ def set_value(data: dict[str, Any], key: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
+def auto_values(cfg: Config) -> dict[str, str]:
+    """What the fields left at 0 ("automatic") resolve to, by dotted key: the values a
+    run uses (the start's square from the density, the distance clamp, the safety
+    distance, the formation's step budget). Written as comments beside those fields in
+    config.toml, so the file says what ran and still reads back to the same config."""
+    out: dict[str, str] = {}
+    if not cfg.init:
+        if cfg.side == 0:
+            out["side"] = f"auto: {cfg.scatter_side:.6g} m (from the density)"
+        if cfg.density == 0:
+            unit = "m^3" if cfg.dim == 3 else "m^2"
+            out["density"] = (f"auto: the paper's, {cfg.scatter_density:.6g} UAVs per {unit}"
+                              if cfg.side == 0 else "unused: side is set")
+    if cfg.model.d_min == 0:
+        out["model.d_min"] = f"auto: {cfg.model.d_clamp:.6g} m (1e-3 r_1)"
+    if cfg.output.safety_distance == 0:
+        out["output.safety_distance"] = f"auto: {cfg.safety:.6g} m (r_1 / 4)"
+    if cfg.formation.max_steps == 0:
+        out["formation.max_steps"] = f"auto: {cfg.formation_max_steps} steps"
+    return out
+
+
 def config_to_toml(cfg: Config) -> str:
-    """The resolved config as TOML text (every field written)."""
+    """The resolved config as TOML text (every field written; the automatic ones with
+    what they resolve to as a comment, :func:`auto_values`)."""
     plain = cfg.to_dict()
+    notes = auto_values(cfg)
     lines: list[str] = []
     tables: list[tuple[str, dict[str, Any]]] = []
     faults = plain.pop("faults", [])
+
+    def line(key: str, value: Any, dotted: str) -> str:
+        text = f"{key} = {_toml_value(value)}"
+        return f"{text}    # {notes[dotted]}" if dotted in notes else text
+
     for key, value in plain.items():
         if isinstance(value, dict):
             tables.append((key, value))
         else:
-            lines.append(f"{key} = {_toml_value(value)}")
+            lines.append(line(key, value, key))
     for name, table in tables:
         lines.append("")
         lines.append(f"[{name}]")
         for key, value in table.items():
-            lines.append(f"{key} = {_toml_value(value)}")
+            lines.append(line(key, value, f"{name}.{key}"))
     for fault in faults:
         lines.append("")
         lines.append("[[faults]]")
