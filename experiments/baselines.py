@@ -204,4 +204,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from taichi_swarm.cli import script_main
+
+    raise SystemExit(script_main(main))

@@ -215,4 +215,6 @@ def _plot(rows: list[dict], fit: list[dict], path: Path) -> None:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from taichi_swarm.cli import script_main
+
+    raise SystemExit(script_main(main))

@@ -82,4 +82,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from taichi_swarm.cli import script_main
+
+    raise SystemExit(script_main(main))

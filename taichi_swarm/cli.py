@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Callable
 
 from .config import ConfigError, load_config
 
@@ -27,8 +28,8 @@ def _warn(cfg, start_only: bool = False) -> None:
         print(f"{PROG}: warning: {w}", file=sys.stderr)
 
 
-def _fail(msg: str, code: int = 2) -> int:
-    print(f"{PROG}: error: {msg}", file=sys.stderr)
+def _fail(msg: str, code: int = 2, prog: str = PROG) -> int:
+    print(f"{prog}: error: {msg}", file=sys.stderr)
     return code
 
 
@@ -44,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--threads", type=int, default=0,
                    help="CPU threads (default: 1 for at most 4096 UAVs, else all cores)")
     r.add_argument("--seed", type=int, default=None, help="overrides the config's seed")
-    r.add_argument("--out", default=None, help="run directory (default: runs/<config>-<time>)")
+    r.add_argument("--out", default=None,
+                   help="run directory (default: runs/<config>-<time>-<random suffix>)")
     r.add_argument("--init", default=None, help="start from this state file (.npz)")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set n=1000 --set model.k1=3")
@@ -299,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: warning: {message}", file=sys.stderr)
 
     warnings.showwarning = one_line_warning
-    try:
+
+    def body() -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
         if args.cmd is None:                    # a bare call: the usage, exit 2
@@ -308,10 +311,21 @@ def main(argv: list[str] | None = None) -> int:
         cmds = {"run": cmd_run, "resume": cmd_resume, "validate": cmd_validate, "plot": cmd_plot,
                 "video": cmd_video, "sweep": cmd_sweep}
         return cmds[args.cmd](args)
+
+    return guarded(body, debug, PROG, "--debug shows the traceback")
+
+
+def guarded(body: Callable[[], int], debug: bool, prog: str, hint: str) -> int:
+    """``body()``'s exit status, every failure turned into one line on stderr: 2 for bad
+    input (a config error, a bad value, a missing or unwritable path), 1 for anything
+    else (with ``hint``: how to see the traceback, which ``debug`` prints), 130 on an
+    interrupt."""
+    try:
+        return body()
     except SystemExit:
         raise
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
+        print(f"{prog}: interrupted", file=sys.stderr)
         return 130
     except (ConfigError, ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError,
             PermissionError, FileExistsError) as exc:
@@ -319,15 +333,31 @@ def main(argv: list[str] | None = None) -> int:
             import traceback
 
             traceback.print_exc()
-        return _fail(_line(exc))
+        return _fail(_line(exc), prog=prog)
     except MemoryError:
-        return _fail("out of memory (a smaller n, or fewer parallel runs)", 1)
+        return _fail("out of memory (a smaller n, or fewer parallel runs)", 1, prog)
     except Exception as exc:              # a bug or an environment failure: named, not hidden
         if debug:
             import traceback
 
             traceback.print_exc()
-        return _fail(f"{_line(exc)} (--debug shows the traceback)", 1)
+        return _fail(f"{_line(exc)} ({hint})", 1, prog)
+
+
+#: set to 1 to have an experiment script print a failure's traceback after its line
+SCRIPT_DEBUG_ENV = "TAICHI_SWARM_DEBUG"
+
+
+def script_main(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
+    """An experiment script's entry point: ``main(argv)`` with its failures as one line
+    named after the script (as the CLI's, :func:`guarded`); the traceback too where the
+    environment sets TAICHI_SWARM_DEBUG=1."""
+    import os
+
+    prog = Path(sys.argv[0]).name or "script"
+    debug = os.environ.get(SCRIPT_DEBUG_ENV, "") not in ("", "0")
+    return guarded(lambda: main(argv), debug, prog,
+                   f"{SCRIPT_DEBUG_ENV}=1 shows the traceback")
 
 
 def _line(exc: BaseException) -> str:

@@ -342,3 +342,25 @@ def test_benchmark_stops_in_one_line_when_its_csv_cannot_be_written(tmp_path, mo
     assert len(err) == 1 and "No space left on device" in err[0]
     assert "keeps the 1 row measured" in err[0]
 
+
+
+def test_a_script_names_a_failure_in_one_line(tmp_path):
+    """A failure inside an experiment script (here a sweep whose out holds a run of another
+    config) is one line named after the script, exit 2 for bad input, no traceback; with
+    TAICHI_SWARM_DEBUG=1 the traceback follows."""
+    import os
+
+    sweep = tmp_path / "s.toml"
+    body = ('base = "{}"\nout = "o"\nseeds = [0]\n[set]\n"formation.max_steps" = {}\n'
+            '"consensus.enabled" = false\n"migration.enabled" = false\n[grid]\nN0 = [2]\nn = [27]\n')
+    sweep.write_text(body.format((EXPERIMENTS / "paper_n27.toml").as_posix(), 5))
+    script("sweep_n0.py", "--sweep", sweep, cwd=tmp_path)
+    sweep.write_text(body.format((EXPERIMENTS / "paper_n27.toml").as_posix(), 6))
+    for debug in ("", "1"):
+        p = subprocess.run([sys.executable, str(EXPERIMENTS / "sweep_n0.py"), "--sweep",
+                            str(sweep)], capture_output=True, text=True, cwd=tmp_path,
+                           timeout=600, env={**os.environ, "TAICHI_SWARM_DEBUG": debug})
+        assert p.returncode == 2
+        err = [ln for ln in p.stderr.splitlines() if not ln.startswith("[Taichi]")]
+        assert err[-1].startswith("sweep_n0.py: error: sweep: ") and "another config" in err[-1]
+        assert ("Traceback" in p.stderr) == (debug == "1")
