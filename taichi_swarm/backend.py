@@ -442,6 +442,29 @@ def serial_cpu_loops(on: bool) -> None:
             setattr(ASTTransformer, b, staticmethod(orig))
 
 
+#: CPU threads above this many per core are refused (the system may not create them);
+#: the environment variable TAICHI_SWARM_MAX_THREADS sets the bound instead
+THREADS_PER_CORE = 8
+MAX_THREADS_ENV = "TAICHI_SWARM_MAX_THREADS"
+THREAD_LIMIT_NOTE = f"{MAX_THREADS_ENV} raises the bound"
+
+
+def thread_limit() -> int:
+    """The most CPU threads a run (or a sweep's worker) may ask for: THREADS_PER_CORE per
+    core, or TAICHI_SWARM_MAX_THREADS where set (a whole number >= 1; ValueError, one
+    line, otherwise)."""
+    text = os.environ.get(MAX_THREADS_ENV, "").strip()
+    if not text:
+        return THREADS_PER_CORE * (os.cpu_count() or 1)
+    try:
+        limit = int(text)
+    except ValueError:
+        limit = 0
+    if limit < 1:
+        raise ValueError(f"{MAX_THREADS_ENV}: must be a whole number >= 1, got {text!r}")
+    return limit
+
+
 def run_threads(threads: int, n: int, arch: str = "cpu") -> int:
     """The CPU threads a run of ``n`` UAVs asks :func:`init_backend` for: ``threads``
     where given (>= 1); else (0) every core (0) for more than ``SERIAL_MAX_UAVS`` UAVs, and
@@ -482,6 +505,9 @@ def init_backend(arch: str = "cpu", threads: int = 0, precision: str = "f32",
     check_arch(arch)
     if precision not in ("f32", "f64"):
         raise ValueError(f"precision: must be 'f32' or 'f64', got {precision!r}")
+    if int(threads) > thread_limit():
+        raise ValueError(f"threads: must be at most {thread_limit()} ({THREAD_LIMIT_NOTE}), "
+                         f"got {threads}")
     threads = int(threads) if threads else (os.cpu_count() or 1)
     want = Backend(arch, threads, precision, debug)
     if _current == want:

@@ -120,7 +120,6 @@ def _read_checkpoint(path: Path, cfg: Config, run_dir: Path | None) -> dict[str,
     if str(d["config_sha256"]) != file_digest(cfg_file):
         raise ValueError(f"resume: {path} was written by a run with another config "
                          f"than {path.parent / 'config.toml'}")
-    LoopState.from_json(str(d["loop"]))          # parses, or raises
     n = d["x"].shape[0] if d["x"].ndim == 2 else -1
     if n < 1 or n > cfg.n or d["x"].shape != (n, cfg.dim) or d["v"].shape != (n, cfg.dim) \
             or d["psi"].shape != (n,) or d["id"].shape != (n,) or d["frozen"].shape != (n,):
@@ -136,6 +135,10 @@ def _read_checkpoint(path: Path, cfg: Config, run_dir: Path | None) -> dict[str,
     if not 0 <= step <= cfg.max_total_steps:
         raise ValueError(f"resume: {path} holds step {step}, outside this run's "
                          f"[0, {cfg.max_total_steps}]")
+    loop = LoopState.from_json(str(d["loop"]))   # parses, or raises
+    bad = loop.problem(step, max(cfg.n_layers, int(d["n_levels"])), len(cfg.faults))
+    if bad:
+        raise ValueError(f"resume: {path} holds a damaged loop state ({bad})")
     _check_log_sizes(path, d, run_dir)
     if "controller_state" in d:
         state = json.loads(str(d["controller_state"]))

@@ -98,22 +98,17 @@ def _load(args: argparse.Namespace):
     return load_config(args.config, list(args.overrides), values)
 
 
-#: --threads above this many per core is refused (the system may not create them);
-#: TAICHI_SWARM_MAX_THREADS overrides the bound
-THREADS_PER_CORE = 8
-
-
-def check_threads(threads: int | None) -> None:
-    """ConfigError unless --threads is in [0, THREADS_PER_CORE * cores]."""
-    import os
+def check_threads(threads: int | None, name: str = "--threads", low: int = 0) -> None:
+    """ConfigError unless ``threads`` is in [low, :func:`backend.thread_limit`]."""
+    from .backend import THREAD_LIMIT_NOTE, thread_limit
 
     if threads is None:
         return
-    limit = int(os.environ.get("TAICHI_SWARM_MAX_THREADS", 0) or
-                THREADS_PER_CORE * (os.cpu_count() or 1))
-    if not 0 <= threads <= limit:
-        raise ConfigError(f"--threads: must be in [0, {limit}] (0 = automatic; "
-                          f"TAICHI_SWARM_MAX_THREADS raises the bound), got {threads}")
+    limit = thread_limit()
+    if not low <= threads <= limit:
+        auto = "0 = automatic; " if low == 0 else ""
+        raise ConfigError(f"{name}: must be in [{low}, {limit}] ({auto}{THREAD_LIMIT_NOTE}), "
+                          f"got {threads}")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -245,12 +240,13 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    from .backend import thread_limit
     from .sweep import run_sweep
 
-    if args.workers < 0:
-        raise ConfigError(f"--workers: must be >= 0, got {args.workers}")
-    if args.threads_per_worker is not None and args.threads_per_worker < 1:
-        raise ConfigError(f"--threads-per-worker: must be >= 1, got {args.threads_per_worker}")
+    if not 0 <= args.workers <= thread_limit():     # each a process (a local cluster's too)
+        raise ConfigError(f"--workers: must be in [0, {thread_limit()}] (0 = cores / threads "
+                          f"per worker), got {args.workers}")
+    check_threads(args.threads_per_worker, "--threads-per-worker", 1)
 
     def show(row: dict) -> None:
         what = "skipped (done)" if row.get("skipped") else row.get("status")

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Callable
 
 from . import settling
@@ -68,6 +68,10 @@ class LoopState:
         data = json.loads(text)
         if not isinstance(data, dict):
             raise ValueError("loop state is not a JSON object")
+        names = {f.name for f in fields(cls)}
+        if set(data) != names:      # a missing entry would silently take its default
+            raise ValueError("loop state lacks or adds entries: "
+                             + ", ".join(sorted(names ^ set(data))))
         ls = cls(**data)
         ints = (ls.layer, ls.in_phase, ls.faults_applied)
         if ls.phase not in ORDER or not all(
@@ -75,6 +79,40 @@ class LoopState:
                 or not isinstance(ls.phase_start, dict) or not isinstance(ls.settled, dict):
             raise ValueError("loop state holds values of the wrong kind")
         return ls
+
+    def problem(self, step: int, max_layer: int, n_faults: int) -> str | None:
+        """What is inconsistent in a checkpoint's loop state at ``step`` (the checkpoint's;
+        ``max_layer``: the most layers the run's graph has, ``n_faults`` its planned
+        faults), or None: every step it records within [0, step], the consensus stage
+        within [0, max_layer], the criteria and phases among the known ones."""
+        def a_step(v: Any, none: bool = False) -> bool:
+            return (none and v is None) or (isinstance(v, int) and not isinstance(v, bool)
+                                            and 0 <= v <= step)
+
+        if not 0 <= self.layer <= max_layer:
+            return f"consensus stage {self.layer} outside [0, {max_layer}]"
+        if not a_step(self.in_phase):
+            return f"steps in its phase {self.in_phase} outside [0, {step}]"
+        if not set(self.phase_start) <= set(ORDER) or not all(
+                a_step(v) for v in self.phase_start.values()):
+            return "phase starts of unknown phases or outside the steps run"
+        if not set(self.settled) <= set(CRITERIA) or not all(
+                a_step(v, True) for v in self.settled.values()):
+            return "settling steps of unknown criteria or outside the steps run"
+        if not isinstance(self.settled_layers, list) or not all(
+                a_step(v, True) for v in self.settled_layers):
+            return "layer settling steps outside the steps run"
+        if not isinstance(self.resumed_at, list) or not all(a_step(v) for v in self.resumed_at):
+            return "resume steps outside the steps run"
+        if not 0 <= self.faults_applied <= n_faults:
+            return f"{self.faults_applied} faults applied of the {n_faults} planned"
+        md = self.min_dist
+        if md is not None and not (isinstance(md, (int, float)) and not isinstance(md, bool)
+                                   and math.isfinite(md) and md >= 0):
+            return f"closest approach {md!r}"
+        if not isinstance(self.start, dict) or not isinstance(self.recovery, list):
+            return "start or recovery records of the wrong kind"
+        return None
 
 
 def layers_ok(row: dict[str, Any], r: list[float], frac: float = 0.02) -> list[bool]:

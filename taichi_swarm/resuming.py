@@ -74,6 +74,10 @@ def reopen(run_dir: str | Path, arch: str | None, threads: int | None) -> Reopen
         man = read_json(man_path, "resume")
         if man.get("status") == "completed":
             raise ValueError(f"resume: {run_dir} is already completed")
+        if man.get("status") == "diverged":     # its last checkpoint leads there again
+            why = str(man.get("message") or "see its manifest.json").splitlines()[0]
+            raise ValueError(f"resume: {run_dir} diverged ({why}); resumed, it would diverge "
+                             "again the same way")
         if not ck_path.is_file():
             raise ValueError(f"resume: {run_dir} has no {CHECKPOINT} to resume from")
         # the state comes from the checkpoint: the init file need not exist any more

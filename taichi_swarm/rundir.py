@@ -12,9 +12,11 @@
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import os
 import secrets
+import stat
 from datetime import datetime
 from pathlib import Path
 
@@ -28,7 +30,19 @@ class RunLock:
 
     def __init__(self, run_dir: Path, what: str):
         self.path = Path(run_dir) / LOCK_NAME
-        self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        not_a_file = ConfigError(f"{what}: {self.path} is not a regular file (a link, a "
+                                 f"folder or a device); a run's lock must be one: move it away")
+        try:     # never through a link: the lock is truncated and written below
+            self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW
+                                           | os.O_NONBLOCK, 0o666)
+        except OSError as exc:
+            if exc.errno in (errno.ELOOP, errno.EISDIR, errno.ENXIO, errno.EINVAL):
+                raise not_a_file from None
+            raise
+        if not stat.S_ISREG(os.fstat(self._fd).st_mode):
+            os.close(self._fd)
+            self._fd = None
+            raise not_a_file
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

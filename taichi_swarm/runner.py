@@ -39,6 +39,10 @@ EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 1, 2, 3, 
 __all__ = ["RunResult", "Runner", "run", "resume", "load_run", "initial_state", "plan_faults"]
 
 
+#: the manifest's fields of how a run was started (the CLI's), kept when it is resumed
+PROVENANCE = ("command_line", "config_file", "overrides")
+
+
 class Runner:
     """Runs one simulation through its phases; see :func:`run` and :func:`resume`.
 
@@ -119,6 +123,7 @@ class Runner:
             self = cls(r.cfg, r.run_dir, r.arch, r.threads, progress)
             self.lock, self.config_sha = r.lock, r.config_sha
             self.start_iso = r.manifest.get("start", "")
+            self.provenance = {k: r.manifest[k] for k in PROVENANCE if k in r.manifest}
             self._old_handlers = install_signal_handlers(self._on_signal)
             self.fault_plan = plan_faults(r.cfg)
             self.backend = init_backend(self.arch, run_threads(self.threads, r.cfg.n, self.arch),

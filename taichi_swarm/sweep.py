@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+from .backend import THREAD_LIMIT_NOTE, thread_limit
 from .config import ConfigError, config_from_dict, load_config, set_value
 from .io import atomic_write_text
 from .metrics import layer_column, layer_of_column
@@ -90,6 +91,9 @@ def load_sweep(path: str | Path, out: str | Path | None = None) -> Sweep:
     for k, vals in grid.items():
         if not isinstance(vals, list) or not vals:
             raise ConfigError(f"sweep.grid.{k}: must be a non-empty list of values")
+    if "seed" in fixed:          # the seeds list (or the base's seed) would replace it
+        raise ConfigError("sweep.set.seed: a sweep's seeds are seeds = [...] (or a grid key "
+                          "seed = [...]), not a [set] entry")
     if "seed" in grid and "seeds" in data:
         raise ConfigError("sweep.grid.seed: give the seeds either as seeds = [...] or in the "
                           "grid, not both")
@@ -98,8 +102,9 @@ def load_sweep(path: str | Path, out: str | Path | None = None) -> Sweep:
             isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
         raise ConfigError(f"sweep.seeds: must be a non-empty list of integers >= 0, got {seeds!r}")
     tpw = data.get("threads_per_worker", 1)
-    if not isinstance(tpw, int) or isinstance(tpw, bool) or tpw < 1:
-        raise ConfigError(f"sweep.threads_per_worker: must be an integer >= 1, got {tpw!r}")
+    if not isinstance(tpw, int) or isinstance(tpw, bool) or not 1 <= tpw <= thread_limit():
+        raise ConfigError(f"sweep.threads_per_worker: must be an integer in [1, "
+                          f"{thread_limit()}] ({THREAD_LIMIT_NOTE}), got {tpw!r}")
     out_text = out if out is not None else data.get("out", f"runs/{path.stem}")
     if not isinstance(out_text, (str, Path)) or not str(out_text).strip():
         raise ConfigError(f"sweep.out: must be a folder name, got {out_text!r}")
@@ -296,18 +301,55 @@ def _ray(tasks: list[dict], workers: int, address: str | None, threads: int) -> 
         yield ray.get(done[0])
 
 
+def foreign_rows(csv_path: Path, names: list[str]) -> None:
+    """ConfigError when ``csv_path`` (an out folder's sweep.csv) lists runs that are not
+    among ``names`` (another sweep's, or a wider grid's): this sweep would write its own
+    rows over them."""
+    if not csv_path.is_file():
+        return
+    try:
+        with open(csv_path, newline="") as fh:
+            listed = [r.get("run") for r in csv.DictReader(fh)]
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ConfigError(f"sweep: {csv_path} cannot be read ({exc}); choose another out, "
+                          "or move it away") from None
+    other = [r for r in listed if r not in set(names)]
+    if other:
+        raise ConfigError(f"sweep: {csv_path} lists {len(other)} runs this sweep does not have "
+                          f"(first: {other[0]}), another sweep's or a wider grid's: it would "
+                          "be written over; choose another out, or move it away")
+
+
+def check_executor(executor: str, address: str | None) -> None:
+    """ValueError (one line) unless ``executor`` can run here: its library is installed, and
+    ``address`` (a cluster's) is given only to dask or ray."""
+    import importlib.util
+
+    if executor not in ("local", "dask", "ray"):
+        raise ValueError(f"--executor: must be local, dask or ray, got {executor!r}")
+    if executor == "local" and address:
+        raise ValueError(f"--address: only with --executor dask or ray, got {address!r} "
+                         "with the local executor")
+    if executor == "dask" and (importlib.util.find_spec("dask") is None
+                               or importlib.util.find_spec("distributed") is None):
+        raise ValueError("--executor dask: needs dask[distributed]: "
+                         "pip install 'taichi_swarm[dask]'")
+    if executor == "ray" and importlib.util.find_spec("ray") is None:
+        raise ValueError("--executor ray: needs ray: pip install 'taichi_swarm[ray]'")
+
+
 def run_sweep(path: str | Path, executor: str = "local", address: str | None = None,
               workers: int = 0, threads_per_worker: int | None = None,
               out: str | Path | None = None, arch: str = "cpu",
               on_row: Callable[[dict], None] | None = None) -> Path:
     """Run (or resume) a sweep; returns the path of its sweep.csv."""
     sweep = load_sweep(path, out)
-    if executor not in ("local", "dask", "ray"):
-        raise ValueError(f"--executor: must be local, dask or ray, got {executor!r}")
+    check_executor(executor, address)
     threads = threads_per_worker or sweep.threads_per_worker
     workers = workers or max(1, (os.cpu_count() or 1) // threads)
     for name, _, cfg in sweep.runs:          # a conflict stops the sweep before any run
         existing_run(sweep.out / name, config_from_dict(cfg))
+    foreign_rows(sweep.out / "sweep.csv", [name for name, _, _ in sweep.runs])
     sweep.out.mkdir(parents=True, exist_ok=True)
     tasks = [{"name": name, "out": str((sweep.out / name).resolve()), "config": cfg,
               "threads": threads, "arch": arch} for name, _, cfg in sweep.runs]

@@ -3,6 +3,7 @@ process, and the tolerances of kernels against float64 references."""
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -139,9 +140,11 @@ SHORT = ["--set", "formation.max_steps=40", "--set", "consensus.enabled=false",
 LONG = ["--set", "migration.duration=40", "--set", "output.checkpoint_every=100", "--quiet"]
 
 
-def cli(*args, cwd=None):
+def cli(*args, cwd=None, env=None):
+    """``taichi-swarm ARGS`` in a child process (``env``: variables added to this one's)."""
     return subprocess.run([sys.executable, "-m", "taichi_swarm", *map(str, args)],
-                          capture_output=True, text=True, cwd=cwd, timeout=600)
+                          capture_output=True, text=True, cwd=cwd, timeout=600,
+                          env=None if env is None else {**os.environ, **env})
 
 
 def _default_sigint():

@@ -30,6 +30,7 @@ def test_a_checkpoint_holds_the_state_graph_and_loop(backend, tmp_path):
     frozen[[2, 11, 30]] = True
     eng = simmod.Engine(cfg, initial_state(cfg), ids=np.arange(40), frozen=frozen)
     try:
+        eng.step_count = 40                # (the loop state's steps are among those run)
         (tmp_path / "config.toml").write_text(config_to_toml(cfg))
         ls = LoopState(phase="consensus", layer=2, in_phase=9,
                        phase_start={"formation": 0, "consensus": 31}, faults_applied=0)
@@ -71,6 +72,11 @@ def _loop_with(**fields):
     return _set("loop", lambda a: np.asarray(json.dumps({**json.loads(str(a["loop"])), **fields})))
 
 
+def _loop_without(name):
+    return _set("loop", lambda a: np.asarray(json.dumps(
+        {k: v for k, v in json.loads(str(a["loop"])).items() if k != name})))
+
+
 def _log_size(name, size):
     return _set("log_sizes", lambda a: np.asarray(
         json.dumps({**json.loads(str(a["log_sizes"])), name: size})))
@@ -97,6 +103,18 @@ DAMAGE = {   # name: (change of the arrays (or bytes), words of the one-line mes
     "other_n": (_set("n_uavs", np.int64(30)), "n=30"),
     "other_config": (_set("config_sha256", np.asarray("0" * 64)), "another config"),
     "unknown_loop_field": (_loop_with(altitude=3), "damaged"),
+    # a loop state with entries missing would resume with their defaults (the settling
+    # steps, the steps in the phase), one with steps the run has not reached is invented
+    "empty_loop": (_set("loop", np.asarray("{}")), "lacks or adds entries"),
+    "loop_without_in_phase": (_loop_without("in_phase"), "lacks or adds entries: in_phase"),
+    "loop_without_settled": (_loop_without("settled"), "lacks or adds entries: settled"),
+    "negative_settling_step": (_loop_with(settled={"at_rest": -5}), "settling steps"),
+    "future_settling_step": (_loop_with(settled={"at_rest": 10 ** 5}), "settling steps"),
+    "unknown_criterion": (_loop_with(settled={"at_peace": 3}), "unknown criteria"),
+    "stage_beyond_the_layers": (_loop_with(layer=99), "consensus stage 99"),
+    "in_phase_beyond_the_step": (_loop_with(in_phase=10 ** 5), "steps in its phase"),
+    "faults_never_planned": (_loop_with(faults_applied=2), "faults applied"),
+    "nan_closest_approach": (_loop_with(min_dist="nan"), "damaged"),
     "x_shape": (_set("x", lambda a: a["x"][:, :1]), "inconsistent array shapes"),
     "frozen_shape": (_set("frozen", lambda a: a["frozen"][:5]), "inconsistent array shapes"),
     "nan_psi": (_edit_array("psi", lambda v: v.__setitem__(3, np.nan)), "non-finite"),

@@ -255,3 +255,73 @@ def test_sweep_paths_are_relative_to_the_sweep_file(tmp_path):
     (d / "s.toml").write_text(f'base = "{PAPER}"\nout = "results/a"\n[grid]\nN0 = [2]\n')
     assert load_sweep(d / "s.toml").out == d / "results" / "a"
     assert load_sweep(d / "s.toml", "elsewhere").out == Path("elsewhere")   # --out: the cwd's
+
+
+# -- found by a second attack on the CLI -------------------------------------------
+
+def test_a_lock_that_is_not_a_file_is_refused_and_never_written_through(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me\n")
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / ".lock").symlink_to(victim)
+    line = one_line(cli("run", PAPER, "--out", tmp_path / "d", *SHORT))
+    assert "not a regular file" in line and ".lock" in line
+    assert victim.read_text() == "keep me\n"                     # not truncated to a pid
+    os.mkfifo(tmp_path / "fifo")
+    (tmp_path / "e").mkdir()
+    (tmp_path / "e" / ".lock").symlink_to(tmp_path / "fifo")
+    assert "not a regular file" in one_line(cli("run", PAPER, "--out", tmp_path / "e", *SHORT))
+
+
+def test_a_sweep_never_writes_over_another_sweeps_rows(tmp_path):
+    a, b, out = tmp_path / "a.toml", tmp_path / "b.toml", tmp_path / "sw"
+    a.write_text(SWEEP.format(base=PAPER, every=10, grid="N0 = [2]"))
+    b.write_text(SWEEP.format(base=PAPER, every=10, grid="N0 = [1]"))
+    assert cli("sweep", a, "--out", out).returncode == 0
+    rows = (out / "sweep.csv").read_text()
+    line = one_line(cli("sweep", b, "--out", out))
+    assert "lists 1 runs this sweep does not have" in line and "N0=2" in line
+    assert (out / "sweep.csv").read_text() == rows
+    assert cli("sweep", a, "--out", out).returncode == 0          # the same sweep resumes
+    assert (out / "sweep.csv").read_text() == rows
+
+
+def test_sweep_bounds_and_entries_it_would_ignore(tmp_path):
+    sf = tmp_path / "s.toml"
+    sf.write_text(SWEEP.format(base=PAPER, every=10, grid="N0 = [2]")
+                  .replace("threads_per_worker = 1", "threads_per_worker = 100000"))
+    assert "sweep.threads_per_worker: must be an integer in [1," in one_line(cli("sweep", sf))
+    sf.write_text(SWEEP.format(base=PAPER, every=10, grid="N0 = [2]"))
+    for args, words in ((["--threads-per-worker", 10 ** 5], "--threads-per-worker: must be in"),
+                        (["--workers", 10 ** 5], "--workers: must be in"),
+                        (["--address", "tcp://nowhere:1"], "--address: only with")):
+        assert words in one_line(cli("sweep", sf, "--out", tmp_path / "o", *args))
+        assert not (tmp_path / "o").exists()
+    sf.write_text(SWEEP.format(base=PAPER, every=10, grid="N0 = [2]")
+                  .replace("[set]\n", "[set]\nseed = 5\n"))
+    assert "sweep.set.seed" in one_line(cli("sweep", sf))
+    p = cli("run", PAPER, *SHORT, "--threads", 2, env={"TAICHI_SWARM_MAX_THREADS": "abc"})
+    assert "TAICHI_SWARM_MAX_THREADS: must be a whole number" in one_line(p)
+
+
+def test_resume_keeps_the_provenance_and_refuses_a_diverged_run(tmp_path):
+    out = tmp_path / "int"
+    proc = popen("run", PAPER, "--out", out, *LONG)
+    assert wait_for_rows(out / "metrics.csv", 300, proc)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=120)
+    before = json.loads((out / "manifest.json").read_text())
+    assert before["status"] == "interrupted" and before["overrides"]
+    assert cli("resume", out, "--quiet").returncode == 0
+    after = json.loads((out / "manifest.json").read_text())
+    assert after["status"] == "completed" and after["resumed_at"]
+    for key in ("command_line", "config_file", "overrides"):
+        assert after[key] == before[key], key
+    div = tmp_path / "div"
+    p = cli("run", PAPER, "--out", div, "--set", "model.dt=3.0", "--set",
+            "output.checkpoint_every=1", "--quiet")
+    assert p.returncode == 3 and (div / "checkpoint.npz").exists()
+    man = (div / "manifest.json").read_bytes()
+    line = one_line(cli("resume", div))
+    assert "diverged" in line and "would diverge again" in line
+    assert (div / "manifest.json").read_bytes() == man
