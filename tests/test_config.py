@@ -150,3 +150,20 @@ def test_every_shipped_config_loads():
         assert cfg.n >= 1
     q = load_config(ROOT / "experiments" / "quadrotor_n27.toml")
     assert q.model.a_max > 0 and q.model.v_max > 0 and not q.realism.active
+
+
+@pytest.mark.parametrize("override,field", [
+    # found by an attack on the CLI: these crashed (ZeroDivisionError, OverflowError) or
+    # were read by float32 as 0 ("off") or as a step that moves nothing
+    ("side=1e-200", "side"), ("side=1e-160", "side"), ("model.r=[1e308]", "model.r[0]"),
+    ("model.r=[2, 1e308]", "model.r[1]"), ("model.r=[1e-300]", "model.r[0]"),
+    ("model.zeta=5e-324", "model.zeta"), ("model.dt=1e-50", "model.dt"),
+    ("model.v_max=1e-46", "model.v_max"), ("model.a_max=1e-300", "model.a_max"),
+    ("density=1e30", "density"), ("dim=3;height=1e-200", "height"),
+])
+def test_values_beyond_what_the_kernels_resolve_are_refused(override, field):
+    with pytest.raises(ConfigError) as exc:
+        load_config(PAPER, override.split(";"))
+    msg = str(exc.value)
+    assert msg.startswith(field + ":") and "\n" not in msg, msg
+    load_config(PAPER, ["side=0.001", "model.r=[0.001]", "model.v_max=1e-6", "model.dt=1e-6"])

@@ -11,7 +11,7 @@ from typing import Any
 
 from .flocking import FlockingConfig
 from .realism import MAX_DELAY_STEPS, RealismConfig
-from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_N0, MAX_STEPS, PAPER_N,
+from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MIN_LENGTH, MAX_N0, MAX_STEPS, PAPER_N,
                        PAPER_SIDE, ConsensusConfig, FaultConfig, FormationConfig,
                        MigrationConfig, ModelConfig, ObstacleConfig, OutputConfig, _check,
                        _coerce, _to_plain, expected_layers, overlapping_layers,
@@ -115,8 +115,8 @@ class Config:
                self.grid_slack)
         _check(0 <= self.seed < 2**63, "seed", "an integer in [0, 2^63)", self.seed)
         _check(self.dim in (2, 3), "dim", "2 or 3", self.dim)
-        _check(0 <= self.height <= MAX_COORD, "height", f"in [0, {MAX_COORD:g}] m (0 = a cube)",
-               self.height)
+        _check(self.height == 0 or MIN_LENGTH <= self.height <= MAX_COORD, "height",
+               f"0 (a cube) or in [{MIN_LENGTH:g}, {MAX_COORD:g}] m", self.height)
         _check(math.isfinite(self.altitude) and abs(self.altitude) <= MAX_COORD, "altitude",
                f"a number within +-{MAX_COORD:g} m", self.altitude)
         ref = self.flocking.reference
@@ -144,13 +144,16 @@ class Config:
                 _check(self.altitude >= ob.floor_z, "altitude",
                        f">= obstacles.floor_z = {ob.floor_z:g} m (the starting box above the "
                        "floor)", self.altitude)
-        _check(0 <= self.side <= MAX_COORD, "side", f"in [0, {MAX_COORD:g}] m (0 = from density)",
-               self.side)
+        _check(self.side == 0 or MIN_LENGTH <= self.side <= MAX_COORD, "side",
+               f"0 (from the density) or in [{MIN_LENGTH:g}, {MAX_COORD:g}] m", self.side)
         unit = "m^2" if self.dim == 2 else "m^3"
         _check(self.density >= 0 and math.isfinite(self.density), "density",
                f">= 0 UAVs per {unit} (0 = the paper's)", self.density)
         _check(not (self.side > 0 and self.density > 0), "density",
                f"0 when side is set (side = {self.side:g} m fixes the density)", self.density)
+        _check(self.density == 0 or self.scatter_side >= MIN_LENGTH, "density",
+               f"at most what puts the n UAVs in a square or cube of side {MIN_LENGTH:g} m",
+               self.density)
         _check(self.scatter_side <= MAX_COORD, "density",
                f">= n / {MAX_COORD:g}^{self.dim} = {self.n / MAX_COORD ** self.dim:.3g} per {unit} "
                f"(the scatter's side at most {MAX_COORD:g} m)", self.density)
@@ -179,7 +182,7 @@ class Config:
                f"<= formation.max_steps = {self.formation_max_steps}", self.formation.min_steps)
         _check(self.formation_max_steps <= MAX_STEPS, "formation.max_steps",
                f"(auto: {self.closing_times} closing times of {self.closing_steps} steps + 1000) at most "
-               f"{MAX_STEPS:g}; set it, or a larger model.dt", self.formation_max_steps)
+               f"{MAX_STEPS:g}; set it, or a larger model.dt or model.zeta", self.formation_max_steps)
         _check(self.migration.duration / self.model.dt <= MAX_STEPS, "migration.duration",
                f"<= {MAX_STEPS:g} steps of model.dt = {self.model.dt:g} s "
                f"({MAX_STEPS * self.model.dt:.3g} s)", self.migration.duration)

@@ -17,6 +17,9 @@ MAX_STEPS = 10**9          # any phase's step count
 MAX_COORD = 1e7            # |position| [m]: squared distances stay finite in float32
 MAX_N0 = 1024
 MAX_GAIN = 1e9             # gains and dt: a collision term eta r0 / d_min stays finite
+MIN_LENGTH = 1e-3          # [m] the shortest distance, side or height a config may set
+MIN_RATE = 1e-6            # the smallest positive gain, step [s] or limit (float32 keeps
+                           # it, and step budgets from it stay countable)
 R_RULES = ("separated", "geometric")
 CONTROLLERS = ("multilayer", "olfati_saber")
 SCHEDULES = ("sequential", "concurrent", "vicsek", "auto")
@@ -99,7 +102,8 @@ class ModelConfig:
     def validate(self) -> None:
         _check(len(self.r) >= 1, "model.r", "a non-empty list of distances", list(self.r))
         for k, rk in enumerate(self.r):
-            _check(rk > 0 and math.isfinite(rk), f"model.r[{k}]", "> 0", rk)
+            _check(MIN_LENGTH <= rk <= MAX_COORD, f"model.r[{k}]",
+                   f"in [{MIN_LENGTH:g}, {MAX_COORD:g}] m", rk)
         _check(self.r_rule in R_RULES, "model.r_rule", " or ".join(map(repr, R_RULES)),
                self.r_rule)
         _check(0 <= self.r_margin <= 100, "model.r_margin", "in [0, 100]", self.r_margin)
@@ -107,11 +111,16 @@ class ModelConfig:
                " or ".join(map(repr, COLLISION_LAWS)), self.collision)
         for name in ("zeta", "eta", "dt"):
             val = getattr(self, name)
-            _check(0 < val <= MAX_GAIN, f"model.{name}", f"in (0, {MAX_GAIN:g}]", val)
+            _check(MIN_RATE <= val <= MAX_GAIN, f"model.{name}",
+                   f"in [{MIN_RATE:g}, {MAX_GAIN:g}]", val)
         _check(0 <= self.k1 <= MAX_GAIN, "model.k1", f"in [0, {MAX_GAIN:g}]", self.k1)
         for name in ("d_min", "a_max", "v_max"):
             val = getattr(self, name)
             _check(val >= 0 and math.isfinite(val), f"model.{name}", ">= 0 (0 = default/off)", val)
+        for name in ("a_max", "v_max"):     # (a float32 would read a tinier one as 0: off)
+            val = getattr(self, name)
+            _check(val == 0 or MIN_RATE <= val <= MAX_GAIN, f"model.{name}",
+                   f"0 (off) or in [{MIN_RATE:g}, {MAX_GAIN:g}]", val)
         if self.d_min:
             _check(1e-6 * self.r[0] <= self.d_min < self.r[0], "model.d_min",
                    f"in [1e-6 r[0], r[0]) = [{1e-6 * self.r[0]:g}, {self.r[0]:g}) (0: default)",
