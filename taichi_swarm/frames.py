@@ -166,6 +166,10 @@ def list_frames(run_dir: str | Path) -> list[Path]:
 def make_video(run_dir: str | Path, fps: float = 30.0, out: str | Path | None = None) -> Path:
     """Encode ``run_dir/frames/*.png`` into an H.264 MP4; returns its path."""
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ValueError(f"video: {run_dir} is not a directory (a run directory with frames/)")
+    if out is not None and not str(out).strip():
+        raise ValueError("--out: must be a file name (empty: give none for RUN_DIR/video.mp4)")
     frames = list_frames(run_dir)
     if not frames:
         raise ValueError(f"video: {run_dir} has no frames (run with output.frame_every > 0)")
@@ -180,12 +184,20 @@ def make_video(run_dir: str | Path, fps: float = 30.0, out: str | Path | None = 
     out = Path(out) if out else run_dir / "video.mp4"
     if out.exists() and out.is_dir():
         raise ValueError(f"video: --out {out} is a directory")
+    where = out.parent if str(out.parent) else Path(".")
+    if not where.is_dir() or not os.access(where, os.W_OK | os.X_OK):
+        raise ValueError(f"--out: {out} cannot be written (its folder {where} is not a "
+                         "writable directory)")
     tmp = out.with_name(f".{out.stem}.tmp.mp4")
     try:
-        with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=8, macro_block_size=16,
-                                ffmpeg_log_level="error") as w:
-            for f in frames:
-                w.append_data(imageio.imread(f))
+        try:
+            with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=8,
+                                    macro_block_size=16, ffmpeg_log_level="quiet") as w:
+                for f in frames:
+                    w.append_data(imageio.imread(f))
+        except (OSError, RuntimeError) as exc:      # the encoder could not write it
+            raise ValueError(f"--out: {out} cannot be written (the encoder stopped: "
+                             f"{type(exc).__name__})") from None
         os.replace(tmp, out)
     finally:                              # a failed encoding leaves nothing behind
         if tmp.exists():

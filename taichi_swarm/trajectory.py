@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from .io import file_mode
 from .state import SwarmState
 
 FILE_NAME = "trajectory.gsd"
@@ -59,8 +60,12 @@ class TrajectoryWriter:
                     with hoomd.open(tmp, mode="w") as new:
                         for k in range(keep_frames):
                             new.append(old[k])
+                    os.chmod(tmp, file_mode())
                     os.replace(tmp, self.path)
+        new_file = not self.path.exists()
         self._f = hoomd.open(self.path, mode="a")
+        if new_file:                  # gsd creates its files 0640, whatever the umask
+            os.chmod(self.path, file_mode())
         self.frames = len(self._f)
 
     def append(self, state: SwarmState, subgroup: np.ndarray) -> None:

@@ -205,8 +205,9 @@ def test_sigint_at_once_and_to_a_sweep(tmp_path):
 
 def test_files_follow_the_umask(tmp_path):
     out = tmp_path / "r"
-    assert cli("run", PAPER, "--out", out, *QUICK, "--set", "output.checkpoint_every=10"
-               ).returncode == 0
+    assert cli("run", PAPER, "--out", out, *QUICK, "--set", "output.checkpoint_every=10",
+               "--set", "output.trajectory_every=10").returncode == 0    # (gsd's own: 0640)
+    assert (out / "trajectory.gsd").is_file()
     old = os.umask(0o022)
     os.umask(old)
     want = 0o666 & ~old
@@ -325,3 +326,14 @@ def test_resume_keeps_the_provenance_and_refuses_a_diverged_run(tmp_path):
     line = one_line(cli("resume", div))
     assert "diverged" in line and "would diverge again" in line
     assert (div / "manifest.json").read_bytes() == man
+
+
+def test_video_refuses_what_it_cannot_write(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    run = tmp_path / "r"
+    assert cli("run", PAPER, "--out", run, *SHORT, "--set", "output.frame_every=20"
+               ).returncode == 0
+    assert "not a directory" in one_line(cli("video", tmp_path / "nowhere"))
+    assert "--out: must be a file name" in one_line(cli("video", run, "--out", ""))
+    assert "cannot be written" in one_line(cli("video", run, "--out", tmp_path / "no" / "v.mp4"))
+    assert not (run / "video.mp4").exists()
