@@ -68,6 +68,7 @@ def claim_run_dir(run_dir: Path) -> RunLock:
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise ConfigError(f"--out: {run_dir} exists and is not a directory")
+    enclosing_run(run_dir, "--out")
     created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
     had_lock = (run_dir / LOCK_NAME).exists()
@@ -81,9 +82,19 @@ def claim_run_dir(run_dir: Path) -> RunLock:
     return lock
 
 
+def enclosing_run(path: Path, what: str) -> None:
+    """ConfigError when ``path`` lies inside a run directory (a folder holding a run's
+    manifest.json and config.toml): a run's directory holds that run's files alone."""
+    for p in Path(path).absolute().parents:
+        if (p / "manifest.json").is_file() and (p / "config.toml").is_file():
+            raise ConfigError(f"{what}: {path} is inside the run directory {p}; choose a "
+                              "folder outside it")
+
+
 def new_run_dir(root: Path, stem: str) -> Path:
     """A fresh, empty directory ``root/<stem>-<YYYYmmdd-HHMMSS>-<6 hex>`` (made here)."""
     root = Path(root)
+    enclosing_run(root / stem, "--out")
     root.mkdir(parents=True, exist_ok=True)
     for _ in range(100):
         name = f"{stem}-{datetime.now().strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"

@@ -350,6 +350,9 @@ def run_sweep(path: str | Path, executor: str = "local", address: str | None = N
     for name, _, cfg in sweep.runs:          # a conflict stops the sweep before any run
         existing_run(sweep.out / name, config_from_dict(cfg))
     foreign_rows(sweep.out / "sweep.csv", [name for name, _, _ in sweep.runs])
+    from .rundir import enclosing_run
+
+    enclosing_run(sweep.out / "sweep.csv", "sweep.out")
     sweep.out.mkdir(parents=True, exist_ok=True)
     tasks = [{"name": name, "out": str((sweep.out / name).resolve()), "config": cfg,
               "threads": threads, "arch": arch} for name, _, cfg in sweep.runs]

@@ -167,3 +167,13 @@ def test_values_beyond_what_the_kernels_resolve_are_refused(override, field):
     msg = str(exc.value)
     assert msg.startswith(field + ":") and "\n" not in msg, msg
     load_config(PAPER, ["side=0.001", "model.r=[0.001]", "model.v_max=1e-6", "model.dt=1e-6"])
+
+
+def test_values_the_run_cannot_use_are_named_in_a_warning():
+    cfg = load_config(PAPER, ["model.r=[2, 5, 12, 30, 70]", "output.frame_every=5",
+                              "output.frame_color_level=9"])
+    ws = cfg.warnings()
+    assert any(w.startswith("model.r: 5 distances given") and "3 layers: 30, 70 unused" in w
+               for w in ws), ws
+    assert any(w.startswith("output.frame_color_level: 9") for w in ws), ws
+    assert not any("unused" in w or "frame_color" in w for w in load_config(PAPER).warnings())

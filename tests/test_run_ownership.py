@@ -337,3 +337,16 @@ def test_video_refuses_what_it_cannot_write(tmp_path):
     assert "--out: must be a file name" in one_line(cli("video", run, "--out", ""))
     assert "cannot be written" in one_line(cli("video", run, "--out", tmp_path / "no" / "v.mp4"))
     assert not (run / "video.mp4").exists()
+
+
+def test_no_run_or_sweep_inside_a_run_directory(tmp_path):
+    done = tmp_path / "done"
+    assert cli("run", PAPER, "--out", done, *SHORT).returncode == 0
+    before = sorted(p.name for p in done.iterdir())
+    assert "inside the run directory" in one_line(cli("run", PAPER, "--out", done / "sub",
+                                                      *SHORT))
+    assert "inside the run directory" in one_line(cli("run", PAPER, *SHORT, cwd=done))
+    sf = tmp_path / "s.toml"
+    sf.write_text(SWEEP.format(base=PAPER, every=10, grid="N0 = [2]"))
+    assert "sweep.out" in one_line(cli("sweep", sf, "--out", done / "sw"))
+    assert sorted(p.name for p in done.iterdir()) == before

@@ -369,6 +369,15 @@ class Config:
             more = f" (and {len(bad) - 4} more)" if len(bad) > 4 else ""
             out.append(f"model.r: {which}{more}, below the no-overlap bound 2 R_(m-1) + r_1: "
                        "neighbouring settled groups can overlap and fight collision avoidance")
+        L = len(r)
+        if len(self.model.r) > L:
+            out.append(f"model.r: {len(self.model.r)} distances given, the graph of n = "
+                       f"{self.n} with N0 = {self.N0} has {L} layers: "
+                       f"{', '.join(f'{v:g}' for v in self.model.r[L:][:4])}"
+                       f"{' ...' if len(self.model.r) > L + 4 else ''} unused")
+        if self.output.frame_every > 0 and self.output.frame_color_level > L:
+            out.append(f"output.frame_color_level: {self.output.frame_color_level} is above the "
+                       f"graph's {L} layers: frames are coloured by layer {L}")
         return out
 
     def start_warnings(self) -> list[str]:
