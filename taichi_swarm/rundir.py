@@ -70,7 +70,7 @@ def claim_run_dir(run_dir: Path) -> RunLock:
         raise ConfigError(f"--out: {run_dir} exists and is not a directory")
     enclosing_run(run_dir, "--out")
     created = not run_dir.exists()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    make_dir(run_dir, "--out")
     had_lock = (run_dir / LOCK_NAME).exists()
     lock = RunLock(run_dir, "--out")
     if any(p.name != LOCK_NAME for p in run_dir.iterdir()):
@@ -80,6 +80,17 @@ def claim_run_dir(run_dir: Path) -> RunLock:
         raise ConfigError(f"--out: {run_dir} exists and is not empty (choose a new run directory)")
     lock.created = created
     return lock
+
+
+def make_dir(path: Path, what: str) -> None:
+    """``path.mkdir(parents=True, exist_ok=True)``, its failure one line naming ``what``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{what}: {path} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{what}: {path} cannot be made ({exc.strerror or exc})") from None
 
 
 def enclosing_run(path: Path, what: str) -> None:
@@ -95,7 +106,7 @@ def new_run_dir(root: Path, stem: str) -> Path:
     """A fresh, empty directory ``root/<stem>-<YYYYmmdd-HHMMSS>-<6 hex>`` (made here)."""
     root = Path(root)
     enclosing_run(root / stem, "--out")
-    root.mkdir(parents=True, exist_ok=True)
+    make_dir(root, "--out (the default run directories' folder)")
     for _ in range(100):
         name = f"{stem}-{datetime.now().strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
         try:

@@ -350,10 +350,10 @@ def run_sweep(path: str | Path, executor: str = "local", address: str | None = N
     for name, _, cfg in sweep.runs:          # a conflict stops the sweep before any run
         existing_run(sweep.out / name, config_from_dict(cfg))
     foreign_rows(sweep.out / "sweep.csv", [name for name, _, _ in sweep.runs])
-    from .rundir import enclosing_run
+    from .rundir import enclosing_run, make_dir
 
     enclosing_run(sweep.out / "sweep.csv", "sweep.out")
-    sweep.out.mkdir(parents=True, exist_ok=True)
+    make_dir(sweep.out, "sweep.out")
     tasks = [{"name": name, "out": str((sweep.out / name).resolve()), "config": cfg,
               "threads": threads, "arch": arch} for name, _, cfg in sweep.runs]
     csv_path = sweep.out / "sweep.csv"

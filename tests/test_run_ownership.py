@@ -350,3 +350,19 @@ def test_no_run_or_sweep_inside_a_run_directory(tmp_path):
     sf.write_text(SWEEP.format(base=PAPER, every=10, grid="N0 = [2]"))
     assert "sweep.out" in one_line(cli("sweep", sf, "--out", done / "sw"))
     assert sorted(p.name for p in done.iterdir()) == before
+
+
+def test_path_failures_name_the_option(tmp_path):
+    (tmp_path / "runs").write_text("a file where the default run folder goes")
+    assert "--out (the default run directories' folder): runs exists and is not a directory" \
+        in one_line(cli("run", PAPER, *SHORT, cwd=tmp_path))
+    assert one_line(cli("run", PAPER, *SHORT, "--out", tmp_path / "runs" / "x")).startswith(
+        "taichi-swarm: error: --out: ")
+    sf = tmp_path / "s.toml"
+    sf.write_text(SWEEP.format(base=PAPER, every=10, grid="N0 = [2]"))
+    assert "sweep.out: " in one_line(cli("sweep", sf, "--out", tmp_path / "runs"))
+    (tmp_path / "d.toml").mkdir()
+    assert "'" + str(tmp_path / "d.toml") + "' is a directory" in one_line(
+        cli("validate", tmp_path / "d.toml"))
+    assert "must be false with dim = 2" in one_line(
+        cli("validate", PAPER, "--set", "obstacles.floor=true"))

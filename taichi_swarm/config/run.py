@@ -11,11 +11,11 @@ from typing import Any
 
 from .flocking import FlockingConfig
 from .realism import MAX_DELAY_STEPS, RealismConfig
-from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MIN_LENGTH, MAX_N0, MAX_STEPS, PAPER_N,
-                       PAPER_SIDE, ConsensusConfig, FaultConfig, FormationConfig,
+from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_N0, MAX_STEPS,
+                       MIN_LENGTH, PAPER_N, PAPER_SIDE, ConsensusConfig, FaultConfig, FormationConfig,
                        MigrationConfig, ModelConfig, ObstacleConfig, OutputConfig, _check,
                        _coerce, _to_plain, expected_layers, overlapping_layers,
-                       precision_warnings)
+                       precision_warnings, toml_text)
 
 
 SECTIONS = ("model", "formation", "consensus", "flocking", "migration", "obstacles", "output",
@@ -130,7 +130,7 @@ class Config:
                                    ("obstacles.floor_z", ob.floor_z, 0.0),
                                    ("output.frame_color", self.output.frame_color, "group"),
                                    ("output.frame_view", self.output.frame_view, "top")):
-                _check(val == off, name, f"{off!r} with dim = 2 (it is a 3-D setting)", val)
+                _check(val == off, name, f"{toml_text(off)} with dim = 2 (it is a 3-D setting)", val)
             _check(not ob.spheres, "obstacles.spheres",
                    "empty with dim = 2 (use obstacles.discs)", [list(b) for b in ob.spheres])
         else:

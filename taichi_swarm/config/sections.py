@@ -33,9 +33,16 @@ class ConfigError(ValueError):
     """A config value is invalid. ``str(err)`` is one line naming the field."""
 
 
+def toml_text(value: Any) -> str:
+    """A value as a config file spells it (true / false for booleans), else its repr."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value)
+
+
 def _check(ok: bool, name: str, allowed: str, value: Any) -> None:
     if not ok:
-        shown = repr(value)
+        shown = toml_text(value)
         if len(shown) > 80:
             shown = shown[:60] + f"... ({len(shown)} characters)"
         raise ConfigError(f"{name}: must be {allowed}, got {shown}")
