@@ -119,7 +119,8 @@ def _read_checkpoint(path: Path, cfg: Config, run_dir: Path | None) -> dict[str,
     cfg_file = path.parent / "config.toml"
     if str(d["config_sha256"]) != file_digest(cfg_file):
         raise ValueError(f"resume: {path} was written by a run with another config "
-                         f"than {path.parent / 'config.toml'}")
+                         f"than {path.parent / 'config.toml'} (the file's bytes differ from "
+                         "the run's: edited since, even by a comment?)")
     n = d["x"].shape[0] if d["x"].ndim == 2 else -1
     if n < 1 or n > cfg.n or d["x"].shape != (n, cfg.dim) or d["v"].shape != (n, cfg.dim) \
             or d["psi"].shape != (n,) or d["id"].shape != (n,) or d["frozen"].shape != (n,):

@@ -94,10 +94,20 @@ def make_dir(path: Path, what: str) -> None:
 
 
 def enclosing_run(path: Path, what: str) -> None:
-    """ConfigError when ``path`` lies inside a run directory (a folder holding a run's
-    manifest.json and config.toml): a run's directory holds that run's files alone."""
+    """ConfigError when ``path`` lies inside a run directory (a folder with a config.toml
+    and a manifest.json this package wrote): a run's directory holds that run's files
+    alone."""
+    import json
+
     for p in Path(path).absolute().parents:
-        if (p / "manifest.json").is_file() and (p / "config.toml").is_file():
+        man = p / "manifest.json"
+        if not (man.is_file() and (p / "config.toml").is_file()):
+            continue
+        try:
+            ours = json.loads(man.read_text()).get("package") == "taichi_swarm"
+        except (OSError, ValueError, AttributeError):
+            ours = False
+        if ours:
             raise ConfigError(f"{what}: {path} is inside the run directory {p}; choose a "
                               "folder outside it")
 

@@ -366,3 +366,9 @@ def test_path_failures_name_the_option(tmp_path):
         cli("validate", tmp_path / "d.toml"))
     assert "must be false with dim = 2" in one_line(
         cli("validate", PAPER, "--set", "obstacles.floor=true"))
+
+
+def test_a_folder_that_only_looks_like_a_run_is_not_one(tmp_path):
+    (tmp_path / "manifest.json").write_text('{"name": "a web app"}')
+    (tmp_path / "config.toml").write_text("[tool]\n")
+    assert cli("run", PAPER, *SHORT, "--out", tmp_path / "r").returncode == 0
