@@ -13,6 +13,9 @@ For a level-1 node, children ``clo:chi`` are UAV slots; for a level-m node
 
 from __future__ import annotations
 
+import weakref
+from typing import Any
+
 import taichi as ti
 
 from .limits import HIST_BINS, MAX_DISCS, MAX_LEVELS, SCAN_CHUNK  # noqa: F401  (re-exported)
@@ -249,6 +252,7 @@ class FieldSet:
         self.obstacles = ObstacleFields(dim)
         self.metrics = MetricFields(cap, metric_block(cap))
         self.in_use = False
+        self.owner: Any = None       # a weak reference to the engine holding it (or None)
         self._extra: dict[str, object] = {}
         self._graphs: dict[int, GraphFields] = {}    # layer graph containers by capacity
         self._graph_cap = cap
@@ -310,24 +314,40 @@ class FieldPool:
     def __init__(self) -> None:
         self._sets: dict[tuple[int, int], list[FieldSet]] = {}
 
-    def acquire(self, n: int, dim: int = 2) -> FieldSet:
+    def acquire(self, n: int, dim: int = 2, owner: Any = None) -> FieldSet:
         """A free FieldSet of capacity class ``capacity_for(n)`` in ``dim`` dimensions (new
-        if none is free)."""
+        if none is free), held for ``owner`` (weakly: a set whose owner is gone, such as an
+        engine a script dropped without releasing it, is free again)."""
         cap = capacity_for(n)
-        for fs in self._sets.setdefault((cap, dim), []):
-            if not fs.in_use:
-                fs.in_use = True
-                fs.grid.folded, fs.grid.may_fold = True, False     # (a new run's builds say)
-                return fs
-        fs = FieldSet(cap, dim)
+        fs = next((f for f in self._sets.setdefault((cap, dim), []) if not _held(f)), None)
+        if fs is None:
+            fs = FieldSet(cap, dim)
+            self._sets[(cap, dim)].append(fs)
+        else:
+            fs.grid.folded, fs.grid.may_fold = True, False     # (a new run's builds say)
         fs.in_use = True
-        self._sets[(cap, dim)].append(fs)
+        fs.owner = None if owner is None else weakref.ref(owner)
         return fs
 
     @staticmethod
     def release(fs: FieldSet) -> None:
         fs.in_use = False
+        fs.owner = None
 
     def in_use(self) -> int:
-        """How many of the pool's FieldSets an open run holds."""
-        return sum(fs.in_use for sets in self._sets.values() for fs in sets)
+        """How many of the pool's FieldSets a live run holds (after a garbage collection,
+        so an engine dropped in a reference cycle does not count)."""
+        def count() -> int:
+            return sum(_held(fs) for sets in self._sets.values() for fs in sets)
+        if count() == 0:
+            return 0
+        import gc
+
+        gc.collect()
+        return count()
+
+
+def _held(fs: FieldSet) -> bool:
+    """Whether an open run holds ``fs``: acquired, not released, and its owner (if it was
+    given one) still alive."""
+    return fs.in_use and (fs.owner is None or fs.owner() is not None)

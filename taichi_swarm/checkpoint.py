@@ -137,7 +137,7 @@ def _read_checkpoint(path: Path, cfg: Config, run_dir: Path | None) -> dict[str,
         raise ValueError(f"resume: {path} holds step {step}, outside this run's "
                          f"[0, {cfg.max_total_steps}]")
     loop = LoopState.from_json(str(d["loop"]))   # parses, or raises
-    bad = loop.problem(step, max(cfg.n_layers, int(d["n_levels"])), len(cfg.faults))
+    bad = loop.problem(step, max(1, cfg.n_layers, int(d["n_levels"])), len(cfg.faults))
     if bad:
         raise ValueError(f"resume: {path} holds a damaged loop state ({bad})")
     _check_log_sizes(path, d, run_dir)

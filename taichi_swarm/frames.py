@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -189,15 +189,23 @@ def make_video(run_dir: str | Path, fps: float = 30.0, out: str | Path | None = 
         raise ValueError(f"--out: {out} cannot be written (its folder {where} is not a "
                          "writable directory)")
     tmp = out.with_name(f".{out.stem}.tmp.mp4")
+    def frame(f: Path) -> Any:
+        try:
+            return imageio.imread(f)
+        except (OSError, ValueError, SyntaxError) as exc:
+            why = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise ValueError(f"video: frame {f} cannot be read ({why})") from None
+
     try:
         try:
             with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=8,
                                     macro_block_size=16, ffmpeg_log_level="quiet") as w:
                 for f in frames:
-                    w.append_data(imageio.imread(f))
-        except (OSError, RuntimeError) as exc:      # the encoder could not write it
-            raise ValueError(f"--out: {out} cannot be written (the encoder stopped: "
-                             f"{type(exc).__name__})") from None
+                    w.append_data(frame(f))      # (a bad frame: its own ValueError)
+        except (OSError, RuntimeError) as exc:  # the encoder could not write it
+            why = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise ValueError(f"--out: {out} cannot be written (the encoder stopped: {why})"
+                             ) from None
         os.replace(tmp, out)
     finally:                              # a failed encoding leaves nothing behind
         if tmp.exists():

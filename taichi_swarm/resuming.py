@@ -92,6 +92,10 @@ def reopen(run_dir: str | Path, arch: str | None, threads: int | None) -> Reopen
         if threads is None and _int_or(m_threads, -1) < 0:
             raise ValueError(f"resume: {man_path} is damaged (threads {m_threads!r}); "
                              "give --threads")
+        if threads is None:         # the count the run had, where this machine allows it
+            from .backend import thread_limit   # (the results do not depend on it)
+
+            m_threads = min(int(m_threads), thread_limit())
         ck = load_checkpoint(ck_path, cfg, run_dir)
         return Reopened(run_dir, cfg, man, ck, lock, arch or m_arch,
                         threads if threads is not None else m_threads,
@@ -118,15 +122,19 @@ def restore(r: Reopened) -> Restored:
     topo = Topology(order=ck["order"], child_ptr=tuple(ck["child_ptr"]), g=cfg.g)
     state = InitialState(ck["x"], ck["v"], ck["psi"], int(ck["step"]))
     eng = Engine(cfg, state, ids=ck["id"], topology=topo, frozen=ck["frozen"])
-    if "controller_state" in ck:
-        eng.controller.load_state_dict(json.loads(str(ck["controller_state"])))
-    if "grid_folded_side" in ck:
-        eng.fields.grid.fmeta[1] = float(ck["grid_folded_side"])
-    eng.load_grid_state(ck)
-    if eng.conditions is not None:
-        if "realism_ring_x" not in ck:
-            raise ValueError(f"resume: {run_dir / CHECKPOINT} holds no [realism] state")
-        eng.conditions.load_state_arrays(ck)
+    try:
+        if "controller_state" in ck:
+            eng.controller.load_state_dict(json.loads(str(ck["controller_state"])))
+        if "grid_folded_side" in ck:
+            eng.fields.grid.fmeta[1] = float(ck["grid_folded_side"])
+        eng.load_grid_state(ck)
+        if eng.conditions is not None:
+            if "realism_ring_x" not in ck:
+                raise ValueError(f"resume: {run_dir / CHECKPOINT} holds no [realism] state")
+            eng.conditions.load_state_arrays(ck)
+    except BaseException:
+        eng.release()                    # (a failed resume holds no fields)
+        raise
     ls = LoopState.from_json(str(ck["loop"]))
     ls.resumed_at.append(int(ck["step"]))
     for name, size in json.loads(str(ck["log_sizes"])).items():   # rows after the

@@ -30,8 +30,9 @@ class RunLock:
 
     def __init__(self, run_dir: Path, what: str):
         self.path = Path(run_dir) / LOCK_NAME
-        not_a_file = ConfigError(f"{what}: {self.path} is not a regular file (a link, a "
-                                 f"folder or a device); a run's lock must be one: move it away")
+        not_a_file = ConfigError(f"{what}: {self.path} is not a plain file of its own (a "
+                                 "link, a folder or a device); a run's lock must be one: move "
+                                 "it away")
         try:     # never through a link: the lock is truncated and written below
             self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW
                                            | os.O_NONBLOCK, 0o666)
@@ -39,7 +40,8 @@ class RunLock:
             if exc.errno in (errno.ELOOP, errno.EISDIR, errno.ENXIO, errno.EINVAL):
                 raise not_a_file from None
             raise
-        if not stat.S_ISREG(os.fstat(self._fd).st_mode):
+        st = os.fstat(self._fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink > 1:     # (a hard link: another file)
             os.close(self._fd)
             self._fd = None
             raise not_a_file
@@ -99,7 +101,7 @@ def enclosing_run(path: Path, what: str) -> None:
     alone."""
     import json
 
-    for p in Path(path).absolute().parents:
+    for p in Path(path).resolve().parents:     # (.. and links resolved)
         man = p / "manifest.json"
         if not (man.is_file() and (p / "config.toml").is_file()):
             continue

@@ -109,6 +109,7 @@ class Runner:
             self._begin(PhaseMachine.new_state(cfg, eng.headings), wall0=0.0)
         except BaseException as exc:
             restore_signal_handlers(self._old_handlers)
+            self._drop_engine()
             abandon(self.out, self.lock, exc)
             raise
 
@@ -142,10 +143,18 @@ class Runner:
             self._begin(rs.loop, rs.wall0)
         except BaseException as exc:
             restore_signal_handlers(self._old_handlers)
+            self._drop_engine()
             abandon(self.out, self.lock, exc)
             raise
         self.drive()
         return self.finish()
+
+    def _drop_engine(self) -> None:
+        """Give a run's fields back when it fails before its loop (a later run in this
+        process may need the backend)."""
+        if self.engine is not None:
+            self.engine.release()
+            self.engine = None
 
     # -- the loop -----------------------------------------------------------------
     def _begin(self, ls: LoopState, wall0: float) -> None:

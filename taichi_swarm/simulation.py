@@ -61,28 +61,32 @@ class Engine:
         if topology is None:            # built before the fields: its temporaries go first
             topology = topology_for(cfg, x_active, keep)
             release_free_memory()
-        self.fields = self._pool.acquire(n, cfg.dim)
-        self.controller = make_controller(cfg, self.fields, x_active, topology=topology,
-                                          keep_subgroups=keep)
-        del x_active
-        order = np.asarray(self.controller.slot_order(), np.int64)
-        if self.n_active == n:          # nothing frozen: the rows are the slot order itself
-            self.slot_rows = order      # (shared, never written: 8 MB per 10^6 UAVs)
-        else:
-            self.slot_rows = np.concatenate([active[order], np.nonzero(self.frozen)[0]])
-        del order
-        self.headings = make_headings(cfg, self.fields, self.controller, self.n_active)
-        self.recorder = MetricsRecorder(self)
-        self._upload_slots()
-        self.fields.grid.fmeta[1] = 0.0   # a folded grid's first side: r_1 (none measured yet)
-        self.grid_builds = 0              # neighbour grids built (:meth:`neighbour_grid`)
-        self.conditions: Any = None       # [realism]: set after the state is uploaded
-        self.set_state(state.x, state.v, state.psi)
-        self.step_count = state.step
-        if cfg.realism.active:
-            from .realism import Conditions
+        self.fields = self._pool.acquire(n, cfg.dim, owner=self)
+        try:
+            self.controller = make_controller(cfg, self.fields, x_active, topology=topology,
+                                              keep_subgroups=keep)
+            del x_active
+            order = np.asarray(self.controller.slot_order(), np.int64)
+            if self.n_active == n:          # nothing frozen: the rows are the slot order itself
+                self.slot_rows = order      # (shared, never written: 8 MB per 10^6 UAVs)
+            else:
+                self.slot_rows = np.concatenate([active[order], np.nonzero(self.frozen)[0]])
+            del order
+            self.headings = make_headings(cfg, self.fields, self.controller, self.n_active)
+            self.recorder = MetricsRecorder(self)
+            self._upload_slots()
+            self.fields.grid.fmeta[1] = 0.0   # a folded grid's first side: r_1 (none measured yet)
+            self.grid_builds = 0              # neighbour grids built (:meth:`neighbour_grid`)
+            self.conditions: Any = None       # [realism]: set after the state is uploaded
+            self.set_state(state.x, state.v, state.psi)
+            self.step_count = state.step
+            if cfg.realism.active:
+                from .realism import Conditions
 
-            self.conditions = Conditions(self)
+                self.conditions = Conditions(self)
+        except BaseException:
+            self._pool.release(self.fields)     # (a failed build holds no fields)
+            raise
 
     @property
     def slot_ids(self) -> np.ndarray:

@@ -99,6 +99,29 @@ def test_two_open_simulations_share_the_backend(backend):
     assert current_backend().pool.in_use() == 0
 
 
+def test_a_dropped_or_failed_simulation_holds_no_backend(backend, monkeypatch):
+    """Fields held by a Simulation a script dropped without closing it, or by a run whose
+    setup failed after its engine was built, do not keep another backend from starting."""
+    from taichi_swarm.backend import current_backend
+    from taichi_swarm.outputs import RunOutputs
+
+    cfg = paper("formation.max_steps=5", "consensus.enabled=false", "migration.enabled=false")
+    sim = ts.Simulation(cfg, threads=1)
+    sim.step(2)
+    sim = ts.Simulation(cfg, threads=1)          # the first one is unreachable now
+    sim.close()
+    assert current_backend().pool.in_use() == 0
+
+    def fail(*a, **k):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(RunOutputs, "open", fail)
+    with pytest.raises(OSError):
+        ts.Simulation(cfg, threads=1)
+    monkeypatch.undo()
+    assert current_backend().pool.in_use() == 0
+    assert ts.run(cfg, threads=2).status == "completed"
+
+
 def test_init_from_arrays(backend):
     x = np.random.default_rng(0).uniform(0, 25, (27, 2))
     cfg = paper("formation.max_steps=5", "consensus.enabled=false", "migration.enabled=false")

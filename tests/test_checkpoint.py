@@ -114,7 +114,8 @@ DAMAGE = {   # name: (change of the arrays (or bytes), words of the one-line mes
     "stage_beyond_the_layers": (_loop_with(layer=99), "consensus stage 99"),
     "in_phase_beyond_the_step": (_loop_with(in_phase=10 ** 5), "steps in its phase"),
     "faults_never_planned": (_loop_with(faults_applied=2), "faults applied"),
-    "nan_closest_approach": (_loop_with(min_dist="nan"), "damaged"),
+    "text_closest_approach": (_loop_with(min_dist="0.5"), "closest approach"),
+    "nan_closest_approach": (_loop_with(min_dist=float("nan")), "closest approach nan"),
     "x_shape": (_set("x", lambda a: a["x"][:, :1]), "inconsistent array shapes"),
     "frozen_shape": (_set("frozen", lambda a: a["frozen"][:5]), "inconsistent array shapes"),
     "nan_psi": (_edit_array("psi", lambda v: v.__setitem__(3, np.nan)), "non-finite"),
@@ -396,3 +397,35 @@ def test_resume_with_a_kept_grid_is_exact(backend, tmp_path):
     assert res.status == "completed"
     assert (out / "metrics.csv").read_bytes() == ref_csv
     assert final_arrays(out) == ref
+
+
+def _stopped_at(out, step, *sets):
+    """A run of the paper config stopped as by a SIGINT arriving at ``step``."""
+    from taichi_swarm.runner import Runner
+
+    r = Runner(load_config(PAPER, list(sets)), out, progress=False)
+    r.setup()
+
+    def at(run):
+        if run.engine.step_count == step:
+            run.stop_signal = "SIGINT"
+    r.drive(callback=at)
+    assert r.finish().status == "interrupted"
+
+
+def test_borderline_runs_resume(backend, tmp_path):
+    """A run of one UAV (no layer, consensus stage 1) and a run whose manifest names more
+    threads than this machine allows (resumed on the most it allows) resume to the end."""
+    from taichi_swarm.backend import thread_limit
+    from taichi_swarm.runner import resume
+
+    _stopped_at(tmp_path / "one", 100, "n=1")
+    assert resume(tmp_path / "one").status == "completed"
+    _stopped_at(tmp_path / "big", 60, "formation.max_steps=100", "migration.duration=1")
+    man = json.loads((tmp_path / "big" / "manifest.json").read_text())
+    man["threads"] = 10 * thread_limit()                  # a larger machine's count
+    (tmp_path / "big" / "manifest.json").write_text(json.dumps(man))
+    res = resume(tmp_path / "big")
+    assert res.status == "completed"
+    assert json.loads((tmp_path / "big" / "manifest.json").read_text())["threads"] \
+        == thread_limit()

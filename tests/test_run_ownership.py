@@ -266,12 +266,16 @@ def test_a_lock_that_is_not_a_file_is_refused_and_never_written_through(tmp_path
     (tmp_path / "d").mkdir()
     (tmp_path / "d" / ".lock").symlink_to(victim)
     line = one_line(cli("run", PAPER, "--out", tmp_path / "d", *SHORT))
-    assert "not a regular file" in line and ".lock" in line
+    assert "not a plain file" in line and ".lock" in line
     assert victim.read_text() == "keep me\n"                     # not truncated to a pid
     os.mkfifo(tmp_path / "fifo")
     (tmp_path / "e").mkdir()
     (tmp_path / "e" / ".lock").symlink_to(tmp_path / "fifo")
-    assert "not a regular file" in one_line(cli("run", PAPER, "--out", tmp_path / "e", *SHORT))
+    assert "not a plain file" in one_line(cli("run", PAPER, "--out", tmp_path / "e", *SHORT))
+    (tmp_path / "h").mkdir()
+    os.link(victim, tmp_path / "h" / ".lock")               # a hard link: the same file
+    assert "not a plain file" in one_line(cli("run", PAPER, "--out", tmp_path / "h", *SHORT))
+    assert victim.read_text() == "keep me\n"
 
 
 def test_a_sweep_never_writes_over_another_sweeps_rows(tmp_path):
@@ -337,6 +341,10 @@ def test_video_refuses_what_it_cannot_write(tmp_path):
     assert "--out: must be a file name" in one_line(cli("video", run, "--out", ""))
     assert "cannot be written" in one_line(cli("video", run, "--out", tmp_path / "no" / "v.mp4"))
     assert not (run / "video.mp4").exists()
+    first = sorted((run / "frames").iterdir())[0]
+    first.write_bytes(first.read_bytes()[:200])           # a damaged frame is named as such
+    line = one_line(cli("video", run, "--out", tmp_path / "v.mp4"))
+    assert f"frame {first} cannot be read" in line and not (tmp_path / "v.mp4").exists()
 
 
 def test_no_run_or_sweep_inside_a_run_directory(tmp_path):
@@ -350,6 +358,10 @@ def test_no_run_or_sweep_inside_a_run_directory(tmp_path):
     sf.write_text(SWEEP.format(base=PAPER, every=10, grid="N0 = [2]"))
     assert "sweep.out" in one_line(cli("sweep", sf, "--out", done / "sw"))
     assert sorted(p.name for p in done.iterdir()) == before
+    # a path through the run's folder that ends outside it is not inside it
+    assert cli("run", PAPER, "--out", done / ".." / "next", *SHORT).returncode == 0
+    assert cli("run", PAPER, "--out", "../next2", *SHORT, cwd=done).returncode == 0
+    assert (tmp_path / "next2" / "manifest.json").is_file()
 
 
 def test_path_failures_name_the_option(tmp_path):

@@ -369,13 +369,21 @@ class Config:
             more = f" (and {len(bad) - 4} more)" if len(bad) > 4 else ""
             out.append(f"model.r: {which}{more}, below the no-overlap bound 2 R_(m-1) + r_1: "
                        "neighbouring settled groups can overlap and fight collision avoidance")
-        L = len(r)
+        return out + self.unused_warnings()
+
+    def unused_warnings(self) -> list[str]:
+        """Values given that the run cannot use: model.r entries beyond the graph's layers,
+        a frame colour level above them (both printed by ``run`` too)."""
+        out: list[str] = []
+        if self.controller != "multilayer":
+            return out
+        L = len(self.layer_distances())
         if len(self.model.r) > L:
             out.append(f"model.r: {len(self.model.r)} distances given, the graph of n = "
                        f"{self.n} with N0 = {self.N0} has {L} layers: "
                        f"{', '.join(f'{v:g}' for v in self.model.r[L:][:4])}"
                        f"{' ...' if len(self.model.r) > L + 4 else ''} unused")
-        if self.output.frame_every > 0 and self.output.frame_color_level > L:
+        if self.output.frame_every > 0 and self.output.frame_color_level > L >= 1:
             out.append(f"output.frame_color_level: {self.output.frame_color_level} is above the "
                        f"graph's {L} layers: frames are coloured by layer {L}")
         return out

@@ -130,6 +130,12 @@ def auto_values(cfg: Config) -> dict[str, str]:
             unit = "m^3" if cfg.dim == 3 else "m^2"
             out["density"] = (f"auto: the paper's, {cfg.scatter_density:.6g} UAVs per {unit}"
                               if cfg.side == 0 else "unused: side is set")
+        if cfg.dim == 3 and cfg.height == 0:
+            out["height"] = f"auto: {cfg.scatter_height:.6g} m (a cube)"
+    if cfg.consensus.radius == 0 and cfg.consensus.schedule == "vicsek":
+        out["consensus.radius"] = f"auto: {1.2 * cfg.model.r0:.6g} m (1.2 r_1)"
+    if cfg.controller == "olfati_saber" and cfg.flocking.d == 0:
+        out["flocking.d"] = f"auto: {cfg.model.r0:.6g} m (r_1)"
     if cfg.model.d_min == 0:
         out["model.d_min"] = f"auto: {cfg.model.d_clamp:.6g} m (1e-3 r_1)"
     if cfg.output.safety_distance == 0:
