@@ -207,6 +207,7 @@ def _print_summary(res) -> None:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
+    from .initial import check_run_memory
     from .runner import initial_state, plan_faults
 
     cfg = _load(args)
@@ -214,6 +215,11 @@ def cmd_validate(args: argparse.Namespace) -> int:
     if cfg.init:
         initial_state(cfg)
     _warn(cfg)
+    try:                       # the config is valid anywhere; this machine may be too small
+        check_run_memory(cfg)
+    except ConfigError as exc:
+        print(f"{PROG}: warning: {exc} here: run would refuse it on this machine",
+              file=sys.stderr)
     if args.print_config:
         from .config import config_to_toml
 

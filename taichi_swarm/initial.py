@@ -89,9 +89,7 @@ def starting_state(cfg: Config, given: InitialState | None = None) -> InitialSta
     """The state a new run starts from (``given``, or :func:`initial_state`), after the
     checks that must fail before any file exists: memory, the trajectory writer's
     library; a start far from the origin in float32 warns about the precision lost."""
-    check_memory(cfg.n, cfg.precision,
-                 (cfg.realism.bytes_per_slot(cfg.model.dt) if cfg.realism.active else 0)
-                 + (DIM3_BYTES_PER_SLOT if cfg.dim == 3 else 0))
+    check_run_memory(cfg)
     if cfg.output.trajectory_every:
         from .trajectory import require_gsd
 
@@ -105,6 +103,13 @@ def starting_state(cfg: Config, given: InitialState | None = None) -> InitialSta
         for w in precision_warnings(float(np.abs(state0.x).max()), cfg.model.r0):
             warnings.warn(w, RuntimeWarning, stacklevel=3)
     return state0
+
+
+def check_run_memory(cfg: Config) -> None:
+    """:func:`check_memory` for a run of ``cfg`` (its precision, 3-D and [realism] state)."""
+    check_memory(cfg.n, cfg.precision,
+                 (cfg.realism.bytes_per_slot(cfg.model.dt) if cfg.realism.active else 0)
+                 + (DIM3_BYTES_PER_SLOT if cfg.dim == 3 else 0))
 
 
 def check_memory(n: int, precision: str, extra_per_slot: int = 0) -> None:

@@ -160,6 +160,12 @@ def test_n_beyond_the_memory_limit(tmp_path):
     errors = [ln for ln in p.stderr.strip().splitlines() if "warning:" not in ln]
     assert p.returncode == 2 and len(errors) == 1 and "Traceback" not in p.stderr
     assert "n:" in errors[0] and "GiB" in errors[0]
+    # validate: the config is valid (exit 0), with a warning that this machine is too small
+    p = subprocess.run([sys.executable, "-m", "taichi_swarm", "validate", str(PAPER), "--set",
+                        "n=100000000"], capture_output=True, text=True, preexec_fn=limit,
+                       timeout=300)
+    assert p.returncode == 0 and "warning: n: 100000000 UAVs need about" in p.stderr
+    assert "run would refuse it on this machine" in p.stderr
 
 
 def test_video_fps_and_damaged_files(tmp_path):
