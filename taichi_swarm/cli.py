@@ -285,11 +285,6 @@ def cmd_video(args: argparse.Namespace) -> int:
 
     if not (math.isfinite(args.fps) and 0 < args.fps <= 1000):
         raise ConfigError(f"--fps: must be a number in (0, 1000], got {args.fps}")
-    if args.out is not None and not args.out.strip():
-        raise ConfigError("--out: must be a file name (empty: give none for RUN_DIR/video.mp4)")
-    target = Path(args.out) if args.out else Path(args.run_dir) / "video.mp4"
-    if target.exists():
-        raise ConfigError(f"--out: {target} exists (a video is never written over a file)")
     print(make_video(args.run_dir, args.fps, args.out))
     return 0
 

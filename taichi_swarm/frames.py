@@ -170,6 +170,9 @@ def make_video(run_dir: str | Path, fps: float = 30.0, out: str | Path | None = 
         raise ValueError(f"video: {run_dir} is not a directory (a run directory with frames/)")
     if out is not None and not str(out).strip():
         raise ValueError("--out: must be a file name (empty: give none for RUN_DIR/video.mp4)")
+    out = Path(out) if out else run_dir / "video.mp4"
+    if out.exists():
+        raise ValueError(f"--out: {out} exists (a video is never written over a file)")
     frames = list_frames(run_dir)
     if not frames:
         raise ValueError(f"video: {run_dir} has no frames (run with output.frame_every > 0)")
@@ -181,14 +184,12 @@ def make_video(run_dir: str | Path, fps: float = 30.0, out: str | Path | None = 
     except ImportError:
         raise ValueError("video: needs imageio and imageio-ffmpeg: "
                          "pip install 'taichi_swarm[video]'") from None
-    out = Path(out) if out else run_dir / "video.mp4"
-    if out.exists() and out.is_dir():
-        raise ValueError(f"video: --out {out} is a directory")
-    where = out.parent if str(out.parent) else Path(".")
+    where = out.parent
     if not where.is_dir() or not os.access(where, os.W_OK | os.X_OK):
         raise ValueError(f"--out: {out} cannot be written (its folder {where} is not a "
                          "writable directory)")
     tmp = out.with_name(f".{out.stem}.tmp.mp4")
+
     def frame(f: Path) -> Any:
         try:
             return imageio.imread(f)

@@ -63,10 +63,10 @@ def load_config(path: str | Path, overrides: list[str] | None = None,
     """
     path = Path(path)
     if not path.is_file():
-        what = ("is a directory" if path.is_dir() else
-                "is not a regular file" if path.exists() else "no such file")
-        raise ConfigError(f"config: {str(path)!r} {what}" if what != "no such file"
-                          else f"config: no such file {str(path)!r}")
+        if not path.exists():
+            raise ConfigError(f"config: no such file {str(path)!r}")
+        what = "a directory" if path.is_dir() else "not a regular file"
+        raise ConfigError(f"config: {str(path)!r} is {what}")
     try:
         data = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
