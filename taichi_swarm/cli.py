@@ -189,10 +189,13 @@ def _print_summary(res) -> None:
              f"{at(fs.get('lattice_1e-2'))}" if flat else
              f"layer-1 error < 2% r1: {at(fs['layer1_err_2pct'])}, every layer < 2%: "
              f"{at(fs['all_layers_err_2pct'])}")
-    print("settling step (below from then on): {}, at rest: {}, yaw spread < 3 deg: {} "
-          "(consensus step {}), < 0.1 deg: {} (consensus step {})".format(
-              shape, at(fs["at_rest"]), at(fs["yaw_spread_3deg"]), at(cs["yaw_spread_3deg"]),
-              at(fs["yaw_spread_0.1deg"]), at(cs["yaw_spread_0.1deg"])))
+    if "consensus" in s.get("phase_start", {}):
+        yaws = "yaw spread < 3 deg: {} (consensus step {}), < 0.1 deg: {} (consensus step {})".format(
+            at(fs["yaw_spread_3deg"]), at(cs["yaw_spread_3deg"]), at(fs["yaw_spread_0.1deg"]),
+            at(cs["yaw_spread_0.1deg"]))
+    else:        # (the yaw criteria count from the consensus phase on)
+        yaws = "yaw spread: no consensus phase"
+    print(f"settling step (below from then on): {shape}, at rest: {at(fs['at_rest'])}, {yaws}")
     for f in s.get("faults", []):
         print(f"fault at step {f['step']}: {f['action']} {f['uavs']} UAVs -> recovered after "
               f"{f['steps_to_recover']} steps, min distance {f['min_dist_during_recovery']}")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import PAPER, QUICK, TOL, cli
+from conftest import PAPER, QUICK, SHORT, TOL, cli
 
 
 def test_run_writes_a_complete_run_directory(tmp_path):
@@ -205,3 +205,18 @@ def test_float64_run_agrees_with_float32(tmp_path):
         tol = TOL["f32"]["run_metrics"]            # the f32 run against the f64 one
         np.testing.assert_allclose(b[col], a[col], rtol=tol, atol=tol)
     assert b["yaw_spread_deg"][-1] < 3.0 < b["yaw_spread_deg"][0]
+
+
+def test_summary_says_when_there_was_no_consensus_phase(tmp_path):
+    # the yaw criteria count from the consensus phase on: a run without one printed
+    # "not reached", as if its yaws had stayed apart
+    def settling_line(*args):
+        p = cli("run", PAPER, "--out", tmp_path / str(len(list(tmp_path.iterdir()))), *args)
+        assert p.returncode == 0, p.stderr
+        return next(ln for ln in p.stdout.splitlines() if ln.startswith("settling step"))
+
+    off = [a for a in SHORT if a != "--quiet"]
+    assert settling_line(*off).endswith(", yaw spread: no consensus phase")
+    on = settling_line("--set", "formation.max_steps=60", "--set", "consensus.max_steps=40",
+                       "--set", "migration.enabled=false")
+    assert "yaw spread < 3 deg: " in on and "(consensus step " in on

@@ -169,6 +169,14 @@ def test_values_beyond_what_the_kernels_resolve_are_refused(override, field):
     load_config(PAPER, ["side=0.001", "model.r=[0.001]", "model.v_max=1e-6", "model.dt=1e-6"])
 
 
+def test_a_phase_that_is_off_is_not_held_to_its_length_bound():
+    long_ = ["migration.duration=1e308", "model.dt=1e-6"]
+    with pytest.raises(ConfigError, match="^migration.duration:"):
+        load_config(PAPER, long_)
+    cfg = load_config(PAPER, [*long_, "migration.enabled=false"])
+    assert cfg.max_total_steps == cfg.formation_max_steps + cfg.consensus.max_steps
+
+
 def test_values_the_run_cannot_use_are_named_in_a_warning():
     cfg = load_config(PAPER, ["model.r=[2, 5, 12, 30, 70]", "output.frame_every=5",
                               "output.frame_color_level=9"])

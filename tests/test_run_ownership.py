@@ -137,13 +137,14 @@ def test_bad_starts_are_refused(tmp_path):
 
 @pytest.mark.parametrize("args,field", [
     (["--set", f"N0={2 ** 63 - 1}"], "N0"),
-    (["--set", "migration.duration=1e308", "--set", "model.dt=1e-6"], "migration.duration"),
+    (["--set", "migration.enabled=true", "--set", "migration.duration=1e308", "--set",
+      "model.dt=1e-6"], "migration.duration"),
     (["--threads", "100000"], "--threads"),
     (["--arch", "gpu"], "--arch gpu"),
     (["--set", "consensus.max_steps=1e12"], "consensus.max_steps"),
 ])
 def test_bounded_inputs_fail_in_one_line(tmp_path, args, field):
-    line = one_line(cli("run", PAPER, "--out", tmp_path / "r", *args, *SHORT))
+    line = one_line(cli("run", PAPER, "--out", tmp_path / "r", *SHORT, *args))
     assert field in line
     assert not (tmp_path / "r").exists()
 

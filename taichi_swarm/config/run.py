@@ -183,7 +183,8 @@ class Config:
         _check(self.formation_max_steps <= MAX_STEPS, "formation.max_steps",
                f"(auto: {self.closing_times} closing times of {self.closing_steps} steps + 1000) at most "
                f"{MAX_STEPS:g}; set it, or a larger model.dt or model.zeta", self.formation_max_steps)
-        _check(self.migration.duration / self.model.dt <= MAX_STEPS, "migration.duration",
+        _check(not self.migration.enabled or self.migration.duration / self.model.dt
+               <= MAX_STEPS, "migration.duration",
                f"<= {MAX_STEPS:g} steps of model.dt = {self.model.dt:g} s "
                f"({MAX_STEPS * self.model.dt:.3g} s)", self.migration.duration)
         rz = self.realism
