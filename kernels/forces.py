@@ -397,6 +397,45 @@ def layer1_forces(sw: ti.template(), lo: ti.i32, hi: ti.i32, r: float, zeta: flo
     return lacc
 
 
+@ti.func
+def compact_triangle(sw: ti.template(), od: ti.template(), gd: ti.template(), gm, inv,
+                     lo: ti.i32, r: float, zeta: float, r0: float, dmin: float, fup, c,
+                     with_metrics: ti.template(), mp: ti.template(), blk: ti.i32, lacc,
+                     fused: ti.template(), folded: ti.template()):
+    """The forces of the group of three UAVs lo..lo + 2 when its members lie within a few
+    cells: layer-1 forces in registers, one cell walk for the three. Returns (0, lacc)
+    (and does nothing) when the triangle is not compact, else (1, lacc with its pairs,
+    see :func:`pair_sink`)."""
+    done = 0
+    x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
+    c0, c1 = reach_box(gm, inv, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)),
+                       r0)
+    if within_cells(c0, c1, COMPACT_EXTENT) == 1:        # a compact triangle
+        done = 1
+        f01, e01, p01 = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
+        f02, e02, p02 = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
+        f12, e12, p12 = layer_pair(x1, x2, lo + 1, lo + 2, r, zeta, dmin)
+        lacc = pair_sink(mp, blk, e01, p01, lacc, fused)
+        lacc = pair_sink(mp, blk, e02, p02, lacc, fused)
+        lacc = pair_sink(mp, blk, e12, p12, lacc, fused)
+        acc = gather_within(gd, sw.x, gm, inv, c0, c1, chunk_pair,
+                     ti.Struct(c=c, lo=lo, hi=lo + 3, mb=lo, x0=x0, x1=x1, x2=x2),
+                     ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
+                               d=avoid_acc(c, sw.dim)),
+                     with_metrics, folded)
+        if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
+            acc.a.dmn, acc.b.dmn, acc.a.near = sibling_metrics(
+                x0, x1, c, acc.a.dmn, acc.b.dmn, acc.a.near)
+            acc.a.dmn, acc.d.dmn, acc.a.near = sibling_metrics(
+                x0, x2, c, acc.a.dmn, acc.d.dmn, acc.a.near)
+            acc.b.dmn, acc.d.dmn, acc.b.near = sibling_metrics(
+                x1, x2, c, acc.b.dmn, acc.d.dmn, acc.b.near)
+        finish_uav(sw, od, lo, (f01 + f02) + fup, acc.a, c, with_metrics)
+        finish_uav(sw, od, lo + 1, (f12 - f01) + fup, acc.b, c, with_metrics)
+        finish_uav(sw, od, lo + 2, (-f02 - f12) + fup, acc.d, c, with_metrics)
+    return done, lacc
+
+
 @ti.kernel
 def formation_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(),
                      od: ti.template(), mp: ti.template(), n_sub: ti.i32, n_layers: ti.i32,
@@ -476,32 +515,8 @@ def subgroup_forces(sw: ti.template(), gr: ti.template(), gd: ti.template(), od:
     done = 0
     if ti.static(triangles):
         if hi - lo == 3:
-            x0, x1, x2 = sw.x[lo], sw.x[lo + 1], sw.x[lo + 2]
-            c0, c1 = reach_box(gm, inv, ti.min(x0, ti.min(x1, x2)), ti.max(x0, ti.max(x1, x2)),
-                               r0)
-            if within_cells(c0, c1, COMPACT_EXTENT) == 1:        # a compact triangle
-                done = 1
-                f01, e01, p01 = layer_pair(x0, x1, lo, lo + 1, r, zeta, dmin)
-                f02, e02, p02 = layer_pair(x0, x2, lo, lo + 2, r, zeta, dmin)
-                f12, e12, p12 = layer_pair(x1, x2, lo + 1, lo + 2, r, zeta, dmin)
-                lacc = pair_sink(mp, blk, e01, p01, lacc, fused)
-                lacc = pair_sink(mp, blk, e02, p02, lacc, fused)
-                lacc = pair_sink(mp, blk, e12, p12, lacc, fused)
-                acc = gather_within(gd, sw.x, gm, inv, c0, c1, chunk_pair,
-                             ti.Struct(c=c, lo=lo, hi=lo + 3, mb=lo, x0=x0, x1=x1, x2=x2),
-                             ti.Struct(a=avoid_acc(c, sw.dim), b=avoid_acc(c, sw.dim),
-                                       d=avoid_acc(c, sw.dim)),
-                             with_metrics, folded)
-                if ti.static(with_metrics):     # sibling pairs count for min_dist, near misses
-                    acc.a.dmn, acc.b.dmn, acc.a.near = sibling_metrics(
-                        x0, x1, c, acc.a.dmn, acc.b.dmn, acc.a.near)
-                    acc.a.dmn, acc.d.dmn, acc.a.near = sibling_metrics(
-                        x0, x2, c, acc.a.dmn, acc.d.dmn, acc.a.near)
-                    acc.b.dmn, acc.d.dmn, acc.b.near = sibling_metrics(
-                        x1, x2, c, acc.b.dmn, acc.d.dmn, acc.b.near)
-                finish_uav(sw, od, lo, (f01 + f02) + fup, acc.a, c, with_metrics)
-                finish_uav(sw, od, lo + 1, (f12 - f01) + fup, acc.b, c, with_metrics)
-                finish_uav(sw, od, lo + 2, (-f02 - f12) + fup, acc.d, c, with_metrics)
+            done, lacc = compact_triangle(sw, od, gd, gm, inv, lo, r, zeta, r0, dmin, fup, c,
+                                          with_metrics, mp, blk, lacc, fused, folded)
     if ti.static(compact >= 2):    # groups of 2..compact (compiled only for graphs with
         size = hi - lo                 # many of them: N0 = 1, 3, 4; triangles too where
         fits = 2 <= size and size <= compact           # they have no path of their own)

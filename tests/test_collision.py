@@ -52,6 +52,18 @@ def test_coincident_uavs_give_finite_antisymmetric_forces(backend):
         assert np.all(np.isfinite(st.x)) and np.all(np.isfinite(st.v))
     finally:
         sim.release()
+    # antisymmetric: with the layer forces all but off (zeta at its floor) only the
+    # collision terms are left, each pair's two terms opposite (coincident pairs too,
+    # along the pair's own direction), so the forces sum to zero
+    sim = make_sim(x, model__zeta=1e-6, formation__max_steps=100)
+    try:
+        sim.compute_forces()
+        f = slots(sim, sim.fields.swarm.f).astype(np.float64)
+        big = np.abs(f).max()
+        assert big > 1.0                                 # the collision terms are there
+        np.testing.assert_allclose(f.sum(axis=0), 0.0, atol=1e-5 * big * len(f))
+    finally:
+        sim.release()
 
 
 @pytest.mark.parametrize("eta,r0,dmin", [(5.0, 2.0, 2e-3), (3.0, 2.0, 2e-6), (0.5, 1e3, 1.0),

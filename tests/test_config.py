@@ -47,10 +47,15 @@ def test_toml_round_trip_gives_the_same_config(tmp_path):
     assert again == cfg and same_config(path, cfg)
     assert not same_config(path, cfg.replace(seed=4))
     assert again.faults[0].count == 2 and again.obstacles.discs == cfg.obstacles.discs
-    # every settable key is written ([[faults]] as tables)
-    text = config_to_toml(cfg)
+    # every settable key is written, at its place ([[faults]] as tables)
+    import tomllib
+
+    doc = tomllib.loads(config_to_toml(cfg))
     for key in config_fields():
-        assert (key.split(".")[-1] + " = " in text) or (key == "faults" and "[[faults]]" in text), key
+        node = doc
+        for part in key.split("."):
+            assert isinstance(node, dict) and part in node, key
+            node = node[part]
 
 
 def test_config_toml_says_what_the_automatic_fields_resolve_to(tmp_path):

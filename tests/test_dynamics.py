@@ -42,16 +42,58 @@ def test_integrator_matches_semi_implicit_euler(precise_backend):
         sim.release()
 
 
-def test_actuator_limits(backend):
+def _clip(w, limit):
+    """Rows of w scaled down to norm <= limit (limit 0: off), float64."""
+    if limit <= 0:
+        return w
+    norm = np.linalg.norm(w, axis=1, keepdims=True)
+    return np.where(norm > limit, w * (limit / np.maximum(norm, 1e-300)), w)
+
+
+@pytest.mark.parametrize("which", ["a_max", "v_max", "both"])
+def test_actuator_limits_against_the_float64_step(backend, which):
+    """The kernel's |u| <= a_max and |v| <= v_max (kernels/dynamics.py) against a float64
+    step with the same clips, at limits that bind for about half the UAVs, so a clip
+    that is skipped, scales wrongly or binds for all would each fail."""
     n = 27
     x = scatter(n, 25.0, 4)
-    sim = make_sim(x, model__a_max=1.0, model__v_max=0.01)
+    v = np.random.default_rng(5).normal(0, 1, (n, 2))
+    psi = np.random.default_rng(6).uniform(-3, 3, n)
+    free = make_sim(x, v=v, psi=psi)                  # no limits: |u| and |v| to set them
     try:
-        for _ in range(5):
-            sim.compute_forces()
-            sim.integrate()
-        speed = np.linalg.norm(slots(sim, sim.fields.swarm.v), axis=1)
-        assert speed.max() <= 0.01 * (1 + 1e-5)
+        m = free.cfg.model
+        free.compute_forces()
+        f = slots(free, free.fields.swarm.f)
+        vs = slots(free, free.fields.swarm.v)
+    finally:
+        free.release()
+    u = f - m.k1 * vs
+    a_max = float(np.median(np.linalg.norm(u, axis=1))) if which != "v_max" else 0.0
+    v_max = float(np.median(np.linalg.norm(vs + m.dt * _clip(u, a_max), axis=1))) \
+        if which != "a_max" else 0.0
+    sim = make_sim(x, v=v, psi=psi, model__a_max=a_max, model__v_max=v_max)
+    try:
+        xs = slots(sim, sim.fields.swarm.x)
+        sim.compute_forces()
+        np.testing.assert_array_equal(slots(sim, sim.fields.swarm.f), f)   # the same forces
+        sim.integrate()
+        v1 = _clip(vs + m.dt * _clip(u, a_max), v_max)
+        x1 = xs + m.dt * v1
+        tol = TOL[sim.cfg.precision]
+        got_v = slots(sim, sim.fields.swarm.v)
+        np.testing.assert_allclose(got_v, v1, rtol=tol["velocities"], atol=tol["velocities"])
+        np.testing.assert_allclose(slots(sim, sim.fields.swarm.x), x1, rtol=tol["positions"],
+                                   atol=tol["positions_abs"])
+        unclipped = vs + m.dt * u
+        for limit, w in ((a_max, u), (v_max, vs + m.dt * _clip(u, a_max))):
+            if limit > 0:                             # the clip binds for some, not all
+                binds = np.linalg.norm(w, axis=1) > limit
+                assert 5 <= binds.sum() <= n - 5
+        if which == "both":
+            assert not np.allclose(got_v, unclipped, rtol=1e-3)
+        speed = np.linalg.norm(got_v, axis=1)
+        if v_max > 0:
+            assert speed.max() <= v_max * (1 + 1e-5)
     finally:
         sim.release()
 

@@ -80,7 +80,7 @@ def test_upper_paths_follow_the_common_group_sizes(sizes, paths):
     assert upper_paths(np.asarray(sizes, np.int64)) == paths
 
 
-@pytest.mark.parametrize("N0", [2, 3])
+@pytest.mark.parametrize("N0", [2, pytest.param(3, marks=pytest.mark.slow)])     # 3: 8 s
 def test_every_upper_path_choice_gives_the_reference_forces(backend, N0):
     # groups of three and four above level 1 in registers or through the general loop
     n = 1001
@@ -107,9 +107,11 @@ def test_every_upper_path_choice_gives_the_reference_forces(backend, N0):
         sim.release()
 
 
-@pytest.mark.parametrize("N0,n,paths", [(1, 263, (2, False, False)),
-                                        (3, 1205, (4, False, False)),
-                                        (4, 1207, (5, False, False))])
+@pytest.mark.parametrize("N0,n,paths", [(1, 263, (2, False, False)),      # N0 = 3, 4: 6 s each
+                                        pytest.param(3, 1205, (4, False, False),
+                                                     marks=pytest.mark.slow),
+                                        pytest.param(4, 1207, (5, False, False),
+                                                     marks=pytest.mark.slow)])
 def test_compact_paths_match_reference(backend, N0, n, paths):
     # graphs large enough for the one-walk paths of groups other than triangles, with
     # groups of other sizes: a triangle walking each member's cells (N0 = 1) or taking
@@ -139,7 +141,7 @@ def compact_reach_groups(sim) -> int:
     return int(np.count_nonzero(np.all(span <= COMPACT_EXTENT, axis=1)))
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dim", [2, pytest.param(3, marks=pytest.mark.slow)])    # 3: 25 s
 @pytest.mark.parametrize("N0,choices", [
     (1, [(0, False, False), (2, False, False), (2, True, False)]),
     (3, [(0, False, False), (4, False, False), (4, True, False), (5, False, False),
@@ -219,8 +221,75 @@ def test_the_chunked_path_takes_most_groups_of_six_and_gives_their_forces(backen
         chunked(sim.fields.swarm, sim.fields.graph, sim.fields.grid, sim.fields.obstacles,
                 sim.fields.metrics, ctl.n_sub, m.zeta, taken=taken, **c)
         assert np.count_nonzero(taken[sizes == 6]) > np.count_nonzero(sizes == 6) // 2
-        assert not taken[sizes <= K.CHUNK].any()
         got = sim.fields.swarm.f.to_numpy()[: n]    # rewritten for the groups it took
+        tol = TOL[sim.cfg.precision]["forces"]
+        np.testing.assert_allclose(got, want, rtol=tol, atol=tol * np.abs(want).max())
+    finally:
+        sim.release()
+
+
+@pytest.mark.parametrize("N0,slots", [(1, 2), (2, 3), (3, 4), (4, 5)])
+def test_the_one_walk_paths_take_the_compact_groups_and_give_their_forces(backend, N0, slots):
+    # as the chunked path's test above, for the triangle path (N0 = 2) and the compact
+    # path with 2, 4 and 5 member slots: their acceptance, called from a kernel of the
+    # test for every group of the path's sizes, against the groups whose reach spans at
+    # most COMPACT_EXTENT + 1 cells (computed here in float64), and their forces against
+    # the per-member path's
+    import taichi as ti
+
+    from taichi_swarm.controllers.multilayer import CollisionParams
+    from taichi_swarm.kernels import forces as K
+    from taichi_swarm.kernels.collision import params
+    from taichi_swarm.kernels.grid import grid_view
+
+    @ti.kernel
+    def one_walk(sw: ti.template(), gr: ti.template(), gd: ti.template(), od: ti.template(),
+                 mp: ti.template(), n_sub: ti.i32, zeta: float, n_active: ti.i32,
+                 n_discs: ti.i32, eta: float, eta_lin: float, r0: float, dmin: float,
+                 safety: float, fx: float, wx: float, taken: ti.types.ndarray(),
+                 slots: ti.template()):
+        for k in range(n_sub):
+            gm, inv = grid_view(gd)
+            c = params(n_active, n_discs, eta, eta_lin, r0, dmin, safety, fx, wx)
+            lo, hi = gr.clo[k], gr.chi[k]
+            ok = -1                                  # not a size of this path
+            lacc = ti.Vector([0.0, 0.0, 0.0], ti.f64)
+            if ti.static(slots == 3):
+                if hi - lo == 3:
+                    ok, _ = K.compact_triangle(sw, od, gd, gm, inv, lo, gr.r[k], zeta, r0,
+                                               dmin, gr.Facc[k], c, False, mp, 0, lacc,
+                                               False, True)
+            else:
+                if 2 <= hi - lo and hi - lo <= slots:
+                    ok, _ = K.compact_group(sw, od, gd, gm, inv, lo, hi, gr.r[k], zeta,
+                                            gr.Facc[k], c, False, mp, 0, lacc, False, slots,
+                                            True)
+            taken[k] = ok
+
+    n = 601
+    sim = make_sim(scatter(n, 16.0, 70 + N0), N0)  # dense: most groups within a few cells
+    try:
+        ctl, m = sim.controller, sim.cfg.model
+        assert sim.L >= 2
+        ctl.compact_groups, ctl.triangle_groups, ctl.chunked_groups = 0, False, False
+        sim.compute_forces()                         # every member walking its own cells
+        want = sim.fields.swarm.f.to_numpy()[: n]
+        x = sim.fields.swarm.x.to_numpy()[: n].astype(np.float64)
+        cp = sim.topology.child_ptr[0]
+        sizes = np.diff(cp)
+        inv = float(sim.fields.grid.fmeta[0])
+        span = (np.floor((np.maximum.reduceat(x, cp[:-1], axis=0) + m.r0) * inv)
+                - np.floor((np.minimum.reduceat(x, cp[:-1], axis=0) - m.r0) * inv))
+        compact = np.all(span <= K.COMPACT_EXTENT, axis=1)
+        taken = np.zeros(ctl.n_sub, np.int32)
+        c = CollisionParams.of(sim.cfg, sim.n_active, ctl.n_discs).kwargs()
+        one_walk(sim.fields.swarm, sim.fields.graph, sim.fields.grid, sim.fields.obstacles,
+                 sim.fields.metrics, ctl.n_sub, m.zeta, taken=taken, slots=slots, **c)
+        sized = (sizes == 3) if slots == 3 else (sizes >= 2) & (sizes <= slots)
+        assert np.all(taken[~sized] == -1) and np.all(taken[sized] >= 0)
+        assert np.count_nonzero(taken[sized] == 1) > sized.sum() // 2       # most of them
+        np.testing.assert_array_equal(taken[sized] == 1, compact[sized])     # these ones
+        got = sim.fields.swarm.f.to_numpy()[: n]     # rewritten for the groups it took
         tol = TOL[sim.cfg.precision]["forces"]
         np.testing.assert_allclose(got, want, rtol=tol, atol=tol * np.abs(want).max())
     finally:

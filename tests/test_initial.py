@@ -54,7 +54,11 @@ def test_summary_and_manifest_state_the_start(backend, tmp_path):
     st = res.summary["start"]
     assert st["kind"] == "uniform" and st["side_m"] == pytest.approx(25 * math.sqrt(100 / 27))
     assert st["density_per_m2"] == pytest.approx(27 / 625)
-    assert 0 < st["min_dist_m"] <= 2.0 and st["near_miss"] >= 0
+    with np.load(out / "state_initial.npz") as z:          # brute force, float64
+        x0 = z["x"].astype(np.float64)
+    d = np.linalg.norm(x0[:, None] - x0[None], axis=-1)[np.triu_indices(100, 1)]
+    assert st["min_dist_m"] == pytest.approx(min(d.min(), 2.0), rel=1e-5)
+    assert st["near_miss"] == int(np.count_nonzero(d < small_config(n=100).safety)) > 0
     man = json.loads((out / "manifest.json").read_text())
     assert man["start_state"] == st
     assert man["layer_distances"] == pytest.approx(small_config(n=100).layer_distances())

@@ -26,8 +26,6 @@ def test_every_uav_in_exactly_one_group_per_level(n, N0):
             assert sizes.min() >= 2 and sizes.max() <= 3
         else:
             assert sizes.min() >= 2 and sizes.max() <= g
-            if g == 3:
-                assert sizes.min() >= 2          # pairs and triangles: all realizable
         assert sizes.max() - sizes.min() <= 1
         below = sizes.size
     assert below == 1
@@ -113,8 +111,7 @@ def test_repair_keeps_intact_subgroups(lost):
             preserved += 1
     n_free = int(np.sum(keep < 0))
     # every intact subgroup survives, except the one a single leftover UAV is regrouped with
-    assert preserved >= kept.size - (1 if n_free == 1 else 0)
-    assert preserved < kept.size + 1
+    assert preserved == kept.size - (1 if n_free == 1 else 0)
     sizes = np.bincount(new_sub)
     assert sizes.min() >= 2 and sizes.max() <= 3
 
