@@ -153,6 +153,7 @@ def test_trajectory_frames_and_last_frame(backend, tmp_path):
     assert set(np.unique(tr["subgroup"][0])) == set(range(9))
 
 
+@pytest.mark.slow     # 9 s
 def test_trajectory_after_interrupt_and_resume_has_each_step_once(tmp_path):
     pytest.importorskip("gsd")
     out = tmp_path / "r"

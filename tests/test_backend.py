@@ -379,7 +379,7 @@ ti.profiler.print_kernel_profiler_info("count")
 """
 
 
-@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("threads", [1, pytest.param(2, marks=pytest.mark.slow)])   # 2: 6 s
 def test_the_engines_kernels_run_no_parallel_loop_on_one_thread(tmp_path, threads):
     """Through init_backend: on one thread, no task of a logged step's kernels (forces,
     metrics with the proximity columns, integration, the yaw update, a state read-back)

@@ -157,7 +157,8 @@ def test_load_checkpoint_refuses_a_damaged_file(finished_run, tmp_path, case):
     load_checkpoint(base / FILE_NAME, cfg, base)                        # the original loads
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("sig", [signal.SIGINT,
+                                 pytest.param(signal.SIGTERM, marks=pytest.mark.slow)])
 def test_signal_then_resume_equals_uninterrupted(tmp_path, sig):
     ref = tmp_path / "ref"
     assert cli("run", PAPER, "--out", ref, *LONG).returncode == 0
@@ -310,6 +311,7 @@ def test_resume_needs_no_init_file(tmp_path):
     assert json.loads((out / "manifest.json").read_text())["status"] == "completed"
 
 
+@pytest.mark.slow     # 8 s; SIGINT's path in the main pass
 def test_sighup_checkpoints_like_sigint(tmp_path):
     out = tmp_path / "r"
     proc = popen("run", PAPER, "--out", out, *LONG)

@@ -174,7 +174,9 @@ def test_every_experiment_script_has_a_smoke_test():
     assert scripts == set(SMOKE)
 
 
-SLOW = {"paper_figures.py"}         # about 10-20 s: the whole paper case twice, and plots
+SLOW = {"paper_figures.py",        # about 10-20 s: the whole paper case twice, and plots
+        "realism.py", "benchmark.py",                      # 10-13 s each
+        "run_loop.py", "scaling.py"}                       # 5 s each
 
 
 @pytest.mark.parametrize("name", [pytest.param(k, marks=pytest.mark.slow) if k in SLOW else k

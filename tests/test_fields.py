@@ -45,7 +45,8 @@ FINE_CASES = {     # name: (positions, the dense grid's cells)
 }
 
 
-@pytest.mark.parametrize("case", list(FINE_CASES))
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c == "space" else c
+                                  for c in FINE_CASES])      # space: 13 s
 def test_a_fine_class_grid_and_forces(backend, monkeypatch, case):
     # fine classes from 1024 slots on, so that a small swarm gets one: 1500 UAVs in 1536
     # slots, 2048 buckets (2 blocks), a dense grid sized for 1536 cells and a layer graph

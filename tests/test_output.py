@@ -119,6 +119,7 @@ def test_local_sweep_rows_equal_single_runs_and_resume_skips(tmp_path, sweep_fil
     assert rows_of(out / "sweep.csv") == rows
 
 
+@pytest.mark.slow     # 20 s; the local executor's rows: test_local_sweep_rows_equal_single_runs...
 @pytest.mark.parametrize("executor,module", [("dask", "distributed"), ("ray", "ray")])
 def test_cluster_sweep_gives_the_same_rows(tmp_path, sweep_file, executor, module):
     pytest.importorskip(module, reason=f"the '{executor}' extra is not installed")

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from conftest import ROOT
 
@@ -53,6 +54,7 @@ def run_steps(tmp_path, name, parallel, *args):
         return {k: z[k].tobytes() for k in z.files}
 
 
+@pytest.mark.slow     # 30 s; the GPU backends' forms, which a CPU run never takes
 def test_parallel_forms_give_the_same_bytes(tmp_path):
     # 20000 UAVs: levels above and below PAR_MIN nodes, more than PAR_LEVELS levels, a
     # scan over more than one chunk; 1% far away: a folded grid

@@ -17,6 +17,7 @@ from conftest import LONG, PAPER, QUICK, SHORT, cli, one_line, popen, wait_for_r
 
 # -- a run owns its directory ------------------------------------------------
 
+@pytest.mark.slow     # 9 s
 def test_two_runs_never_share_a_directory(tmp_path):
     # no --out: two runs started together get their own directories
     procs = [popen("run", PAPER, *SHORT, "--seed", s, cwd=tmp_path) for s in (0, 1)]
@@ -65,6 +66,7 @@ threads_per_worker = 1
 """
 
 
+@pytest.mark.slow     # 7 s; a sweep's own rows: test_a_sweep_never_writes_over_another_sweeps_rows
 def test_a_second_sweep_never_replaces_the_first(tmp_path):
     sf, out = tmp_path / "s.toml", tmp_path / "sw"
     sf.write_text(SWEEP.format(base=PAPER, every=10, grid="seed = [0, 1]"))
@@ -180,6 +182,7 @@ def test_video_fps_and_damaged_files(tmp_path):
     assert "manifest.json" in line
 
 
+@pytest.mark.slow     # 5 s
 def test_plot_of_a_run_that_removed_uavs(tmp_path):
     cfgf = tmp_path / "c.toml"
     cfgf.write_text(PAPER.read_text() + "\n[[faults]]\nstep = 20\ncount = 3\n")
@@ -189,6 +192,7 @@ def test_plot_of_a_run_that_removed_uavs(tmp_path):
     assert p.returncode == 0, p.stderr
 
 
+@pytest.mark.slow     # 13 s
 def test_sigint_at_once_and_to_a_sweep(tmp_path):
     proc = popen("run", PAPER, "--out", tmp_path / "r", *LONG)
     time.sleep(0.6)         # past the interpreter's own start-up (site import), into ours
@@ -223,6 +227,7 @@ def test_files_follow_the_umask(tmp_path):
             assert stat.S_IMODE(p.stat().st_mode) == want, p.name
 
 
+@pytest.mark.slow     # 7 s
 def test_debug_mode_has_no_false_overflow_reports(tmp_path):
     # the grid hash wraps on purpose; debug mode must not report it
     p = cli("run", PAPER, "--out", tmp_path / "r", "--set", "n=300", "--debug", *SHORT)
@@ -316,6 +321,7 @@ def test_sweep_bounds_and_entries_it_would_ignore(tmp_path):
     assert "TAICHI_SWARM_MAX_THREADS: must be a whole number" in one_line(p)
 
 
+@pytest.mark.slow     # 12 s
 def test_resume_keeps_the_provenance_and_refuses_a_diverged_run(tmp_path):
     out = tmp_path / "int"
     proc = popen("run", PAPER, "--out", out, *LONG)
@@ -354,6 +360,7 @@ def test_video_refuses_what_it_cannot_write(tmp_path):
     assert f"frame {first} cannot be read" in line and not (tmp_path / "v.mp4").exists()
 
 
+@pytest.mark.slow     # 8 s
 def test_no_run_or_sweep_inside_a_run_directory(tmp_path):
     done = tmp_path / "done"
     assert cli("run", PAPER, "--out", done, *SHORT).returncode == 0

@@ -337,7 +337,7 @@ class Config:
         the top layer's four nodes, centroids of symmetric parts of the box, start nearly
         coplanar and first settle as a square, a saddle in space; leaving it takes
         several closing times (measured at n = 4096, seeds 0-2: every layer under 2% at
-        steps 2203-4582, at rest at 3091-6338, with a closing time of 746 steps)."""
+        steps 2203-4582, at rest at 3091-6336, with a closing time of 746 steps)."""
         if self.dim == 3 and self.group_size == 4 and self.controller == "multilayer":
             return 12
         return 2
