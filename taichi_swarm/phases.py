@@ -177,8 +177,13 @@ class PhaseMachine:
     def limit(self, phase: str) -> int:
         """The step budget of a phase."""
         c = self.cfg
-        return {"formation": c.formation_max_steps, "consensus": c.consensus.max_steps,
-                "migration": int(round(c.migration.duration / c.model.dt))}.get(phase, 0)
+        if phase == "formation":
+            return c.formation_max_steps
+        if phase == "consensus":
+            return c.consensus.max_steps
+        if phase == "migration":        # (bounded by the config only where migration runs)
+            return int(round(c.migration.duration / c.model.dt))
+        return 0
 
     def enter(self, phase: str, step: int) -> None:
         ls = self.ls

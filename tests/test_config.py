@@ -182,6 +182,15 @@ def test_a_phase_that_is_off_is_not_held_to_its_length_bound():
     assert cfg.max_total_steps == cfg.formation_max_steps + cfg.consensus.max_steps
 
 
+def test_a_run_without_migration_ignores_its_duration(tmp_path):
+    # the phase budgets were computed all at once, the unbounded migration's too
+    # (OverflowError at step 0)
+    p = cli("run", PAPER, "--out", tmp_path / "r", "--set", "formation.max_steps=20", "--set",
+            "consensus.enabled=false", "--set", "migration.enabled=false", "--set",
+            "migration.duration=1e308", "--set", "model.dt=1e-6", "--quiet")
+    assert p.returncode == 0, p.stderr
+
+
 def test_values_the_run_cannot_use_are_named_in_a_warning():
     cfg = load_config(PAPER, ["model.r=[2, 5, 12, 30, 70]", "output.frame_every=5",
                               "output.frame_color_level=9"])
