@@ -61,7 +61,7 @@ def test_coincident_uavs_give_finite_antisymmetric_forces(backend):
         f = slots(sim, sim.fields.swarm.f).astype(np.float64)
         big = np.abs(f).max()
         assert big > 1.0                                 # the collision terms are there
-        np.testing.assert_allclose(f.sum(axis=0), 0.0, atol=1e-5 * big * len(f))
+        np.testing.assert_allclose(f.sum(axis=0), 0.0, atol=1e-7 * big * len(f))   # (6e-4 here)
     finally:
         sim.release()
 
