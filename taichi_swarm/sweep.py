@@ -313,7 +313,8 @@ def foreign_rows(csv_path: Path, names: list[str]) -> None:
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ConfigError(f"sweep: {csv_path} cannot be read ({exc}); choose another out, "
                           "or move it away") from None
-    other = [r for r in listed if r not in set(names)]
+    ours = set(names)
+    other = [r for r in listed if r not in ours]
     if other:
         raise ConfigError(f"sweep: {csv_path} lists {len(other)} runs this sweep does not have "
                           f"(first: {other[0]}), another sweep's or a wider grid's: it would "
