@@ -18,13 +18,14 @@ once share the process's one Taichi backend (one that needs another is refused:
 
 from __future__ import annotations
 
+import numbers
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
 from .config import Config
-from .runner import RunResult, Runner
+from .runner import RunResult, Runner, raise_signal_of
 from .state import SwarmState, state_from_arrays
 from .topology import Topology
 
@@ -93,9 +94,9 @@ class Simulation:
         """The current state by UAV id (x, v, psi, step, ids, frozen); after the end,
         the final state."""
         if self._result is not None:
-            st = self._result.final_state
-            st.ids = self._result.ids
-            return st
+            import copy
+
+            return copy.deepcopy(self._result.final_state)   # (the result's own stays as it is)
         return self._r.state_by_id()
 
     def metrics(self) -> dict[str, Any]:
@@ -104,7 +105,8 @@ class Simulation:
         r = self._r
         if r.last_row is not None and r.last_row["step"] == r.engine.step_count:
             return dict(r.last_row)
-        r.engine.compute_forces(with_metrics=True)   # recomputed before the next step anyway
+        with r.engine.grid_as_before():              # (no later step changes)
+            r.engine.compute_forces(with_metrics=True)   # recomputed before the next step anyway
         return r.current_row()
 
     # -- changing -------------------------------------------------------------
@@ -117,6 +119,9 @@ class Simulation:
         new = state_from_arrays({"x": cur.x if x is None else x, "v": cur.v if v is None else v,
                                  "psi": cur.psi if psi is None else psi}, cur.n, "set_state",
                                 self._r.cfg.dim)
+        from .initial import check_outside_obstacles
+
+        check_outside_obstacles(self._r.cfg, new.x, "set_state", cur.ids)
         self._r.engine.set_state(new.x, new.v, new.psi)
         self._r.last_row = None
 
@@ -125,9 +130,9 @@ class Simulation:
         """Advance ``k`` steps (through phase changes); returns the metrics row of the
         state reached (the final row once the run has ended)."""
         self._alive()
-        if not isinstance(k, int) or k < 0:
-            raise ValueError(f"step: k must be an integer >= 0, got {k!r}")
-        target = self.step_count + k
+        if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
+            raise ValueError(f"step: k must be a whole number >= 0, got {k!r}")
+        target = self.step_count + int(k)
         if k:
             self._r.drive(until=lambda: self._r.engine.step_count >= target)
         self._close_if_ended()
@@ -153,25 +158,35 @@ class Simulation:
             raise ValueError(f"run: every must be an integer >= 1, got {every!r}")
         cb = None if callback is None else (lambda _runner: callback(self))
         self._r.drive(callback=cb, every=every)
-        return self.close()
+        return raise_signal_of(self.close())
 
     def close(self) -> RunResult:
         """End the run here (status 'stopped' unless it had ended) and release the backend."""
-        if self._result is None:
-            self._result = self._r.finish()
-            self._raise_if_callback_failed()
-        return self._result
+        return self._close()
 
     def __enter__(self) -> "Simulation":
         return self
 
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        reason = ""
+        if exc is not None and self._result is None and self._r.status == "running":
+            from .outputs import one_line
+
+            reason = f" by {exc_type.__name__}: {one_line(exc)}"     # in the manifest
+        self._close(reason)
 
     # -- internals ------------------------------------------------------------
+    def _close(self, reason: str = "") -> RunResult:
+        if self._result is None:
+            self._result = self._r.finish(reason)
+            self._raise_if_callback_failed()
+        return self._result
+
     def _close_if_ended(self) -> None:
-        if self._r.status != "running":          # completed, diverged, failed, ...
-            self.close()
+        """Close a run that has ended (completed, diverged, failed, interrupted); a signal
+        that stopped it goes on to the caller (:func:`taichi_swarm.runner.raise_signal_of`)."""
+        if self._r.status != "running":
+            raise_signal_of(self.close())
 
     def _alive(self) -> None:
         if self._result is not None:

@@ -449,6 +449,26 @@ MAX_THREADS_ENV = "TAICHI_SWARM_MAX_THREADS"
 THREAD_LIMIT_NOTE = f"{MAX_THREADS_ENV} raises the bound"
 
 
+def checked_threads(threads: Any, name: str = "threads", low: int = 0,
+                    none_ok: bool = False) -> int | None:
+    """``threads`` as an int if it is a whole number in [low, :func:`thread_limit`]
+    (0 = automatic where ``low`` is 0; None where ``none_ok``); else ValueError, one
+    line, naming ``name``. Numpy integers are whole numbers; bools, floats and strings
+    are not."""
+    import numbers
+
+    if threads is None and none_ok:
+        return None
+    if isinstance(threads, bool) or not isinstance(threads, numbers.Integral):
+        raise ValueError(f"{name}: must be a whole number >= {low}, got {threads!r}")
+    threads, limit = int(threads), thread_limit()
+    if not low <= threads <= limit:
+        auto = "0 = automatic; " if low == 0 else ""
+        raise ValueError(f"{name}: must be in [{low}, {limit}] ({auto}{THREAD_LIMIT_NOTE}), "
+                         f"got {threads}")
+    return threads
+
+
 def thread_limit() -> int:
     """The most CPU threads a run (or a sweep's worker) may ask for: THREADS_PER_CORE per
     core, or TAICHI_SWARM_MAX_THREADS where set (a whole number >= 1; ValueError, one

@@ -127,7 +127,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     res = run(cfg, out, arch=args.arch, threads=args.threads,
               progress=False if args.quiet else None, debug=args.debug,
               provenance={"command_line": list(sys.argv), "config_file":
-                          str(Path(args.config).absolute()), "overrides": list(args.overrides)})
+                          str(Path(args.config).absolute()), "overrides": list(args.overrides)},
+              raise_signals=False)
     return _finish(res, args.quiet, args.debug)
 
 
@@ -136,7 +137,8 @@ def cmd_resume(args: argparse.Namespace) -> int:
 
     check_threads(args.threads)
     args._run_dir = Path(args.run_dir)
-    res = resume(args.run_dir, threads=args.threads, progress=False if args.quiet else None)
+    res = resume(args.run_dir, threads=args.threads, progress=False if args.quiet else None,
+                 raise_signals=False)
     return _finish(res, args.quiet, args.debug)
 
 

@@ -41,10 +41,10 @@ def ensure_run(cfg: Config, run_dir: str | Path, threads: int = 0) -> Path:
         if status == "completed":
             return run_dir
         if (run_dir / "checkpoint.npz").is_file() and status == "interrupted":
-            _stop_if_interrupted(resume(run_dir, threads=threads), run_dir)
+            _stop_if_interrupted(resume(run_dir, threads=threads, raise_signals=False), run_dir)
             return run_dir
         raise ValueError(f"{run_dir}: holds a {status} run; move it away to run it again")
-    _stop_if_interrupted(run(cfg, run_dir, threads=threads), run_dir)
+    _stop_if_interrupted(run(cfg, run_dir, threads=threads, raise_signals=False), run_dir)
     return run_dir
 
 

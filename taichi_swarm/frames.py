@@ -48,8 +48,10 @@ def palette_rgb(index: np.ndarray) -> np.ndarray:
 def scale_bar_length(view_m: float) -> float:
     """A round length (1, 2 or 5 x 10^k m) of about a fifth of ``view_m``."""
     target = max(view_m / 5.0, 1e-9)
-    k = 10.0 ** np.floor(np.log10(target))
-    return float(max(m * k for m in (1, 2, 5) if m * k <= target))
+    if not np.isfinite(target):
+        return 1.0
+    k = 10.0 ** np.floor(np.log10(target))       # (log10 may round up to the next power:
+    return float(max(m * k for m in (0.5, 1, 2, 5) if m * k <= target))   # then 0.5 k)
 
 
 class FrameWriter:

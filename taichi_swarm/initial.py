@@ -63,13 +63,17 @@ def initial_state(cfg: Config) -> InitialState:
     return InitialState(x, np.zeros_like(x), psi, 0)
 
 
-def check_outside_obstacles(cfg: Config, x: np.ndarray) -> None:
+def check_outside_obstacles(cfg: Config, x: np.ndarray, what: str = "init",
+                            ids: np.ndarray | None = None) -> None:
     """ConfigError naming the obstacle when a UAV of the start ``x`` (n, dim) lies inside a
-    disc (a vertical cylinder in 3-D), a sphere, or below the floor."""
-    def fail(inside: np.ndarray, what: str) -> None:
+    disc (a vertical cylinder in 3-D), a sphere, or below the floor (``what``: the input
+    named in the message; ``ids``: the UAV ids of x's rows, default 0..n-1)."""
+    def fail(inside: np.ndarray, obstacle: str) -> None:
         i0 = int(inside[0])
         at = ", ".join(f"{c:.4g}" for c in x[i0])
-        raise ConfigError(f"init: UAV {i0} at ({at}) starts inside {what} ({inside.size} UAVs do)")
+        uav = int(ids[i0]) if ids is not None else i0
+        raise ConfigError(f"{what}: UAV {uav} at ({at}) {'starts' if what == 'init' else 'is'} "
+                          f"inside {obstacle} ({inside.size} UAVs {'do' if what == 'init' else 'are'})")
 
     for k, (cx, cy, rad) in enumerate(cfg.obstacles.discs):
         inside = np.nonzero(np.hypot(x[:, 0] - cx, x[:, 1] - cy) < rad)[0]
@@ -94,6 +98,8 @@ def starting_state(cfg: Config, given: InitialState | None = None) -> InitialSta
         from .trajectory import require_gsd
 
         require_gsd()
+    if given is not None:
+        check_outside_obstacles(cfg, given.x)         # as of an init file
     state0 = given if given is not None else initial_state(cfg)
     if (cfg.init or given is not None) and cfg.precision == "f32":
         import warnings

@@ -96,15 +96,23 @@ class RunOutputs:
             self.logs["yaws"].write_numbers([k], psi)       # a removed UAV's cell: empty
 
     def write_step(self, engine: Any, phase: str, k: int, final: bool,
-                   state_by_id: Any) -> None:
+                   state_by_id: Any) -> str | None:
         """The frame (``frames/frame_<step>.png``) and trajectory frame of step k when due (every
         ``frame_every`` / ``trajectory_every`` steps, and the final step); state_by_id()
-        gives the trajectory's state in UAV-id order."""
+        gives the trajectory's state in UAV-id order. Only a finite state is drawn or
+        written: else nothing is, and the finding is returned (the run has diverged)."""
         o = self.cfg.output
-        if self.frames is not None and (k % o.frame_every == 0 or final):
+        frame = self.frames is not None and (k % o.frame_every == 0 or final)
+        traj = self.trajectory is not None and (k % o.trajectory_every == 0 or final)
+        if frame or traj:
+            nonfinite = engine.guard()[1]
+            if nonfinite:
+                return f"{nonfinite} UAVs with non-finite state"
+        if frame:
             self.frames.write(engine, phase, k * self.cfg.model.dt)
-        if self.trajectory is not None and (k % o.trajectory_every == 0 or final):
+        if traj:
             self.trajectory.append(state_by_id(), engine.group_by_row())
+        return None
 
     def flush(self) -> None:
         for lg in self.logs.values():

@@ -20,7 +20,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .backend import init_backend, run_threads
+from .backend import checked_threads, init_backend, run_threads
 from .checkpoint import FILE_NAME as CHECKPOINT, config_digest, guard_finding, write_checkpoint
 from .config import Config, config_to_toml
 from .faults import apply_due_faults, plan_faults, track_recovery
@@ -30,7 +30,7 @@ from .outputs import PhaseBar, RunOutputs, load_run, manifest_base, one_line, sm
 from .phases import LoopState, PhaseMachine
 from .resuming import reopen, restore
 from .rundir import RunLock, abandon, claim_run_dir
-from .signals import install_signal_handlers, restore_signal_handlers
+from .signals import driving, install_signal_handlers, restore_signal_handlers
 from .simulation import Engine
 from .state import RunResult, SwarmState
 
@@ -54,6 +54,10 @@ class Runner:
                  progress: bool | None = None, debug: bool = False,
                  provenance: dict[str, Any] | None = None,
                  given_state: SwarmState | None = None):
+        if not isinstance(cfg, Config):
+            raise TypeError(f"cfg: must be a taichi_swarm.Config (ts.load_config, "
+                            f"ts.config_from_dict), got {type(cfg).__name__}")
+        threads = checked_threads(threads)
         self.cfg, self.out = cfg, (Path(out_dir) if out_dir is not None else None)
         self.arch, self.threads, self.debug, self.progress = arch, threads, debug, progress
         self.provenance = dict(provenance or {})
@@ -71,7 +75,8 @@ class Runner:
         self.fault_plan: list[np.ndarray] = []
         self.n_layers0, self.r_layer0, self.start_iso = 0, [], ""
         self._bar: Any = None
-        self._old_handlers: dict[int, Any] = {}
+        self._old_handlers: Any = None           # the signal registration's token
+        self.hard_interrupt = False
         self._t0 = self._wall0 = 0.0
 
     # -- a new run --------------------------------------------------------------
@@ -118,6 +123,7 @@ class Runner:
     def resume(cls, run_dir: str | Path, arch: str | None = None, threads: int | None = None,
                progress: bool | None = None) -> RunResult:
         """Continue a stopped run from its checkpoint (same arch/threads unless given)."""
+        threads = checked_threads(threads, none_ok=True)
         r = reopen(run_dir, arch, threads)                  # checked and locked
         self = None
         try:
@@ -176,31 +182,37 @@ class Runner:
         raised again after the run directory is closed.
         """
         try:
-            while self.status == "running":
-                if not self._iterate():
-                    break
-                if callback is not None and self.engine.step_count % every == 0:
-                    try:
-                        stop = callback(self)
-                    except Exception as exc:
-                        self.callback_error = exc
-                        raise
-                    if stop is True:
-                        self.status = "stopped"
-                        self.message = f"stopped by the callback at step {self.engine.step_count}"
-                        break
-                if until is not None and until():
-                    break
+            with driving(self._old_handlers):
+                self._loop(until, callback, every)
         except KeyboardInterrupt:
             self.status = "interrupted"
             self.message = f"hard interrupt at step {self.engine.step_count}"
             self.stop_signal = self.stop_signal or "KeyboardInterrupt"
+            self.hard_interrupt = True
         except Exception as exc:          # disk full, out of memory, a bug: named, never lost
             import traceback
 
             self.traceback = traceback.format_exc()
             self.status = "failed"
             self.message = f"step {self.engine.step_count}: {one_line(exc)}"
+
+    def _loop(self, until: Callable[[], bool] | None,
+              callback: Callable[["Runner"], Any] | None, every: int) -> None:
+        while self.status == "running":
+            if not self._iterate():
+                break
+            if callback is not None and self.engine.step_count % every == 0:
+                try:
+                    stop = callback(self)
+                except Exception as exc:
+                    self.callback_error = exc
+                    raise
+                if stop is True or stop is np.True_:
+                    self.status = "stopped"
+                    self.message = f"stopped by the callback at step {self.engine.step_count}"
+                    break
+            if until is not None and until():
+                break
 
     def _iterate(self) -> bool:
         """One pass: faults, phase limits, forces (and the logged row), then the
@@ -227,7 +239,10 @@ class Runner:
                 self.status, self.message = "diverged", f"step {k}: {bad} is not finite"
                 return False
             self._record(row)
-        self.outputs.write_step(eng, ls.phase, k, final, self.state_by_id)
+        bad = self.outputs.write_step(eng, ls.phase, k, final, self.state_by_id)
+        if bad is not None:
+            self.status, self.message = "diverged", f"step {k}: {bad}"
+            return False
         if final:
             self.status = "completed"
             return False
@@ -282,19 +297,20 @@ class Runner:
                              self.n_layers0)
         return bad
 
-    def finish(self) -> RunResult:
-        """Close the loop: logs, final state, manifest, lock; the run's result."""
+    def finish(self, reason: str = "") -> RunResult:
+        """Close the loop: logs, final state, manifest, lock; the run's result. ``reason``:
+        why a run still running is closed (the API's close: 'stopped')."""
         cfg, ls, eng = self.cfg, self.ls, self.engine
         status, message = self.status, self.message
         if status == "running":                     # ended from outside (the API's close)
-            status, message = "stopped", f"closed at step {eng.step_count}"
+            status, message = "stopped", f"closed at step {eng.step_count}{reason}"
         restore_signal_handlers(self._old_handlers)
         if self._bar is not None:
             self._bar.close()
             self._bar = None
         close_err = self.outputs.close()            # the logs first: nothing written is lost
         wall = self._wall0 + time.perf_counter() - self._t0
-        final_state = eng.state()
+        final_state = self.state_by_id()
         summary = self.machine.summary(self.last_row, eng.step_count)
         skipped = [f.step for f in cfg.faults[ls.faults_applied:]]
         if skipped and status == "completed":
@@ -338,18 +354,39 @@ class Runner:
             raise KeyboardInterrupt
         self.stop_signal = signal.Signals(signum).name
 
+
+def raise_signal_of(res: RunResult) -> RunResult:
+    """``res``, unless a signal stopped its run: then the signal goes on to the caller,
+    as it would without a run (its run directory is closed by now, with a checkpoint if
+    the run could write one): SIGINT (or a KeyboardInterrupt) as KeyboardInterrupt,
+    SIGTERM and SIGHUP as SystemExit(128 + the signal's number)."""
+    sig = res.interrupted_by
+    if not sig:
+        return res
+    where = f" ({res.run_dir})" if res.run_dir is not None else ""
+    if sig in ("SIGINT", "KeyboardInterrupt"):
+        raise KeyboardInterrupt(f"{res.status}: {res.message}{where}")
+    raise SystemExit(128 + int(signal.Signals[sig]))
+
+
 def run(cfg: Config, out_dir: str | Path | None = None, *, arch: str = "cpu", threads: int = 0,
         progress: bool | None = False, debug: bool = False,
-        provenance: dict[str, Any] | None = None) -> RunResult:
+        provenance: dict[str, Any] | None = None, raise_signals: bool = True) -> RunResult:
     """Run ``cfg`` through its phases; write a run directory if ``out_dir`` is given.
 
     provenance: extra manifest fields (the CLI gives its command line and overrides).
+    A signal (Ctrl-C, SIGTERM, SIGHUP) stops the run at the end of its step, with a
+    checkpoint (a second one at once); then, with ``raise_signals`` (the default), it
+    reaches the caller (:func:`raise_signal_of`), else the result says so (status
+    'interrupted', ``interrupted_by``).
     """
-    return Runner(cfg, Path(out_dir) if out_dir is not None else None, arch, threads,
-                  progress, debug, provenance).start()
+    res = Runner(cfg, Path(out_dir) if out_dir is not None else None, arch, threads,
+                 progress, debug, provenance).start()
+    return raise_signal_of(res) if raise_signals else res
 
 
 def resume(run_dir: str | Path, *, arch: str | None = None, threads: int | None = None,
-           progress: bool | None = False) -> RunResult:
-    """Continue an interrupted run from its ``checkpoint.npz``."""
-    return Runner.resume(run_dir, arch, threads, progress)
+           progress: bool | None = False, raise_signals: bool = True) -> RunResult:
+    """Continue an interrupted run from its ``checkpoint.npz`` (signals as :func:`run`)."""
+    res = Runner.resume(run_dir, arch, threads, progress)
+    return raise_signal_of(res) if raise_signals else res

@@ -1,5 +1,14 @@
 """Signal handling of a run: SIGINT, SIGTERM and SIGHUP ask the loop to stop at the next
-step (with a checkpoint); a second one stops it at once."""
+step (with a checkpoint); a second one stops it at once.
+
+Several runs may be open in one process (the steppable API), opened and closed in any
+order. One relay is installed for the three signals while any run is registered, and
+the handlers found before the first one are put back when the last one leaves. A
+signal goes to the run whose loop is running (the innermost, if loops nest through a
+callback), else to the run opened last that is still open, else to the handler the
+relay replaced (a run a script dropped without closing it is held weakly: once
+collected, it no longer takes signals).
+"""
 
 from __future__ import annotations
 
@@ -8,37 +17,89 @@ import signal
 import weakref
 from typing import Any
 
+SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
-def install_signal_handlers(handler: Any) -> dict[int, Any]:
-    """Install ``handler`` for SIGINT, SIGTERM, SIGHUP; returns the old handlers (none
-    outside the main thread, where Python cannot set them). A bound method is held
-    weakly (a run a script dropped without closing it can be collected, and its fields
-    reused): once its object is gone, a signal goes to the handler it replaced."""
-    old: dict[int, Any] = {}
-    relay = handler
-    if inspect.ismethod(handler):
-        ref = weakref.WeakMethod(handler)
-
-        def relay(signum: int, frame: Any) -> None:
-            h = ref()
-            if h is not None:
-                return h(signum, frame)
-            prev = old.get(signum)
-            if callable(prev):
-                return prev(signum, frame)
-            if signum == signal.SIGINT and prev != signal.SIG_IGN:
-                raise KeyboardInterrupt
-            if prev == signal.SIG_DFL:          # as the default action would
-                signal.signal(signum, signal.SIG_DFL)
-                signal.raise_signal(signum)
-    try:
-        for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            old[s] = signal.signal(s, relay)
-    except ValueError:  # not in the main thread
-        pass
-    return old
+_registered: list[Any] = []     # the open runs' handlers (weak for bound methods), oldest first
+_driving: list[Any] = []        # those whose loop is running, outermost first
+_saved: dict[int, Any] = {}     # the handlers the relay replaced
+_installed = False
 
 
-def restore_signal_handlers(old: dict[int, Any]) -> None:
-    for s, h in old.items():
-        signal.signal(s, h)
+def _weak(handler: Any) -> Any:
+    return weakref.WeakMethod(handler) if inspect.ismethod(handler) else (lambda: handler)
+
+
+def _live(refs: list[Any]) -> Any:
+    for ref in reversed(refs):
+        h = ref()
+        if h is not None:
+            return h
+    return None
+
+
+def _relay(signum: int, frame: Any) -> None:
+    h = _live(_driving) or _live(_registered)
+    if h is not None:
+        return h(signum, frame)
+    prev = _saved.get(signum)
+    if callable(prev):
+        return prev(signum, frame)
+    if signum == signal.SIGINT and prev != signal.SIG_IGN:
+        raise KeyboardInterrupt
+    if prev == signal.SIG_DFL:              # as the default action would
+        signal.signal(signum, signal.SIG_DFL)
+        signal.raise_signal(signum)
+
+
+def install_signal_handlers(handler: Any) -> Any:
+    """Register ``handler`` (called as ``handler(signum, frame)``) for SIGINT, SIGTERM
+    and SIGHUP; returns the token :func:`restore_signal_handlers` takes. Outside the
+    main thread, where Python cannot set handlers, the relay is installed by the first
+    registration made in the main thread."""
+    global _installed
+    ref = _weak(handler)
+    _registered.append(ref)
+    if not _installed:
+        try:
+            old = {s: signal.signal(s, _relay) for s in SIGNALS}
+        except ValueError:                   # not in the main thread
+            pass
+        else:
+            _saved.clear()
+            _saved.update(old)
+            _installed = True
+    return ref
+
+
+def restore_signal_handlers(token: Any) -> None:
+    """Unregister the handler of ``token`` (again: nothing); once no open run is left,
+    put back the handlers the relay replaced."""
+    global _installed
+    _registered[:] = [r for r in _registered if r is not token and r() is not None]
+    _driving[:] = [r for r in _driving if r is not token]
+    if not _registered and _installed:
+        try:
+            for s, h in _saved.items():
+                signal.signal(s, h)
+        except ValueError:                   # not in the main thread: the relay stays, and
+            return                           # hands signals on to the saved handlers
+        _installed = False
+        _saved.clear()
+        _driving.clear()
+
+
+class driving:
+    """``with driving(token):`` while a run's loop runs, signals go to it first."""
+
+    def __init__(self, token: Any):
+        self.token = token
+
+    def __enter__(self) -> "driving":
+        _driving.append(self.token)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for i in range(len(_driving) - 1, -1, -1):
+            if _driving[i] is self.token:
+                del _driving[i]
+                break

@@ -10,7 +10,8 @@ no file I/O, printing or timing.
 
 from __future__ import annotations
 
-from typing import Any
+import contextlib
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -190,6 +191,22 @@ class Engine:
             ctl.forces(self.n, self.n_active, with_metrics)
         if cond is not None and cond.windy:
             cond.wind()
+
+    @contextlib.contextmanager
+    def grid_as_before(self) -> Iterator[None]:
+        """Forces computed inside leave the neighbour grid's carried state as it was (the
+        folded side the next build takes, the grid kept, the build count), so that an
+        extra evaluation between steps (the API's ``metrics()``) changes no later step:
+        the step's own build then makes the grid the run would have made."""
+        gd = self.fields.grid
+        side, builds = float(gd.fmeta[1]), self.grid_builds
+        try:
+            yield
+        finally:
+            if self.grid_builds != builds:
+                gd.fmeta[1] = side
+                gd.kept_for = None        # none kept, or an outdated one: the step rebuilds
+                self.grid_builds = builds
 
     def _grid_purpose(self) -> tuple[int, float, float]:
         """What the swarm's own grid is built for: (slots, smallest cell side [m], slack

@@ -52,14 +52,27 @@ def check_state_arrays(x: np.ndarray, v: np.ndarray, psi: np.ndarray, what: str,
             raise ValueError(f"{what}: {name} has non-finite values")
 
 
+STATE_KEYS = ("x", "v", "psi")
+
+
 def state_from_arrays(data: "SwarmState | dict", n: int, what: str = "init",
-                      dim: int = 2) -> SwarmState:
+                      dim: int = 2, max_abs: float | None = None) -> SwarmState:
     """A SwarmState from a SwarmState or a dict of arrays (x (n, dim) required; v, psi
-    default 0), checked: real numbers, shapes, finite, n rows."""
+    default 0), checked: only the keys x, v, psi; real numbers, shapes, finite, n rows,
+    and |x|, |v| at most ``max_abs`` (default: the config's bound on coordinates, that of
+    an init file)."""
+    if max_abs is None:
+        from .config import MAX_COORD
+
+        max_abs = MAX_COORD
     if isinstance(data, SwarmState):
         data = {"x": data.x, "v": data.v, "psi": data.psi}
     if not isinstance(data, dict) or "x" not in data:
         raise ValueError(f"{what}: must be a SwarmState or a dict with an array 'x' (n, {dim})")
+    unknown = [k for k in data if k not in STATE_KEYS]
+    if unknown:
+        raise ValueError(f"{what}: unknown key(s) {', '.join(map(repr, unknown))}; "
+                         f"allowed: {', '.join(STATE_KEYS)}")
     arrays = {}
     for name in ("x", "v", "psi"):
         if name in data and data[name] is not None:
@@ -71,9 +84,13 @@ def state_from_arrays(data: "SwarmState | dict", n: int, what: str = "init",
     x = arrays["x"]
     v = arrays.get("v", np.zeros_like(x))
     psi = arrays.get("psi", np.zeros(x.shape[0] if x.ndim else 0))
+    if x.ndim >= 1 and x.shape[0] != n:
+        raise ValueError(f"{what}: x has {x.shape[0]} rows (UAVs) but n = {n}")
     check_state_arrays(x, v, psi, what, dim)
-    if x.shape[0] != n:
-        raise ValueError(f"{what}: {x.shape[0]} UAVs but n = {n}")
+    for name, arr in (("x", x), ("v", v)):
+        if np.abs(arr).max() > max_abs:
+            raise ValueError(f"{what}: {name} has values beyond {max_abs:.3g} "
+                             f"(the run's float precision)")
     return SwarmState(x, v, psi, 0)
 
 

@@ -201,7 +201,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
             return {"name": task["name"], "skipped": True, **summary_row(man)}
         init_backend(task.get("arch", "cpu"), task["threads"])
         if man.get("status") == "interrupted" and (out / "checkpoint.npz").is_file():
-            resume(out, threads=task["threads"])
+            resume(out, threads=task["threads"], raise_signals=False)
             return {"name": task["name"], "skipped": False, **summary_row(read_json(man_path))}
         from .rundir import RunLock
 
@@ -213,7 +213,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
         lock.release()
     init_backend(task.get("arch", "cpu"), task["threads"])
     run(config_from_dict(task["config"]), out, arch=task.get("arch", "cpu"),
-        threads=task["threads"])
+        threads=task["threads"], raise_signals=False)
     return {"name": task["name"], "skipped": False, **summary_row(read_json(man_path))}
 
 
@@ -344,6 +344,12 @@ def run_sweep(path: str | Path, executor: str = "local", address: str | None = N
               out: str | Path | None = None, arch: str = "cpu",
               on_row: Callable[[dict], None] | None = None) -> Path:
     """Run (or resume) a sweep; returns the path of its sweep.csv."""
+    from .backend import checked_threads
+
+    checked_threads(threads_per_worker, "threads_per_worker", low=1, none_ok=True)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise ValueError(f"workers: must be a whole number >= 0 (0 = one per "
+                         f"threads_per_worker cores), got {workers!r}")
     sweep = load_sweep(path, out)
     check_executor(executor, address)
     threads = threads_per_worker or sweep.threads_per_worker

@@ -1,5 +1,6 @@
 """The steppable API, trajectories and provenance."""
 
+import dataclasses
 import json
 import signal
 import subprocess
@@ -128,8 +129,31 @@ def test_init_from_arrays(backend):
     sim = ts.Simulation(cfg, init={"x": x})
     np.testing.assert_allclose(sim.state().x, x, rtol=TOL[cfg.precision]["positions"])
     sim.close()
-    with pytest.raises(ValueError, match="init: 5 UAVs but n = 27"):
+    with pytest.raises(ValueError, match="init: x has 5 rows"):
         ts.Simulation(cfg, init={"x": x[:5]})
+    # the checks an init file gets: the bound on coordinates, the obstacles, the keys
+    with pytest.raises(ValueError, match="init: x has values beyond 1e"):
+        ts.Simulation(cfg, init={"x": x + 1e9})
+    with pytest.raises(ValueError, match="init: v has values beyond 1e"):
+        ts.Simulation(cfg, init={"x": x, "v": np.full_like(x, 1e30)})
+    with pytest.raises(ValueError, match="unknown key.*'vel'.*allowed: x, v, psi"):
+        ts.Simulation(cfg, init={"x": x, "vel": x})
+    disc = cfg.replace(obstacles=dataclasses.replace(cfg.obstacles,
+                                                    discs=((x[3, 0], x[3, 1], 0.5),)))
+    with pytest.raises(ts.ConfigError, match=r"init: UAV 3 at .* inside obstacles.discs\[0\]"):
+        ts.Simulation(disc, init={"x": x})
+    with ts.Simulation(disc, init={"x": x + [100.0, 0.0]}) as sim:
+        with pytest.raises(ts.ConfigError, match=r"set_state: UAV 3 at .* is inside"):
+            sim.set_state(x=x)
+        with pytest.raises(ValueError, match="set_state: x has values beyond"):
+            sim.set_state(x=x + 1e9)
+        with pytest.raises(ValueError, match="set_state: x has 26 rows"):
+            sim.set_state(x=x[1:])
+        for bad in (True, 2.0, -1):
+            with pytest.raises(ValueError, match="step: k must be a whole number"):
+                sim.step(bad)
+        sim.step(np.int64(2))
+        assert sim.step_count == 2
     with pytest.raises(ts.ConfigError, match="init"):
         ts.Config(init=x)                            # arrays go to Simulation(init=...)
 
@@ -181,3 +205,73 @@ def test_manifest_provenance(tmp_path):
     assert "run" in man["command_line"] and len(man["config_sha256"]) == 64
     assert man["config_file"] == str(PAPER)
     assert man["source_revision"] is None or len(man["source_revision"].split("+")[0]) == 40
+
+
+SIGNAL_SCRIPT = r'''
+import json, os, signal, sys
+from pathlib import Path
+import taichi_swarm as ts
+
+out = Path(sys.argv[2])
+cfg = ts.load_config(sys.argv[1], ["formation.max_steps=200", "consensus.enabled=false",
+                                   "migration.enabled=false", "output.checkpoint_every=0"])
+# closed in the order they were opened: the handlers found before are back
+s1, s2 = ts.Simulation(cfg), ts.Simulation(cfg.replace(seed=1))
+s1.close(); s2.close()
+print("restored", signal.getsignal(signal.SIGINT) is signal.default_int_handler,
+      signal.getsignal(signal.SIGTERM) is signal.SIG_DFL)
+
+def kill_at(step, sig):
+    return lambda s: os.kill(os.getpid(), sig) if s.step_count == step else None
+
+# one closed while the other runs on: a signal still stops the other one gracefully,
+# and then reaches the script
+for sig, name in ((signal.SIGINT, "a"), (signal.SIGTERM, "b")):
+    s1 = ts.Simulation(cfg)
+    s2 = ts.Simulation(cfg.replace(seed=2), out_dir=out / name)
+    s2.step(5)
+    s1.close()
+    try:
+        s2.run(callback=kill_at(20, sig))
+        print("not raised")
+    except KeyboardInterrupt as exc:
+        print("KeyboardInterrupt", str(exc).split(":")[0])
+    except SystemExit as exc:
+        print("SystemExit", exc.code)
+    man = json.loads((out / name / "manifest.json").read_text())
+    print(man["status"], (out / name / "checkpoint.npz").is_file(), s2.result.interrupted_by)
+res = ts.resume(out / "a")
+print("resumed", res.status)
+'''
+
+
+def test_signals_reach_the_run_then_the_script_whatever_order_runs_close(tmp_path):
+    """Simulations closed in any order leave the signal handlers as they were; a signal
+    stops the run that is stepping (with a checkpoint) and then reaches the script:
+    SIGINT as KeyboardInterrupt, SIGTERM as SystemExit(143)."""
+    p = subprocess.run([sys.executable, "-c", SIGNAL_SCRIPT, str(PAPER), str(tmp_path)],
+                       capture_output=True, text=True, timeout=600,
+                       preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert p.returncode == 0, p.stderr
+    assert [ln for ln in p.stdout.splitlines() if not ln.startswith("[Taichi]")] == [
+        "restored True True",
+        "KeyboardInterrupt interrupted", "interrupted True SIGINT",
+        "SystemExit 143", "interrupted True SIGTERM",
+        "resumed completed"], p.stdout + p.stderr
+
+
+def test_reading_the_metrics_between_steps_changes_no_later_step(backend):
+    """``sim.metrics()`` between logged steps evaluates the forces once more (it builds a
+    neighbour grid); the run's later steps are the same bytes as without it (with a
+    remove fault, whose grids come out folded: the build carries its side on)."""
+    from taichi_swarm.config import FaultConfig
+
+    cfg = paper("n=200", "formation.max_steps=100", "consensus.enabled=false",
+                "migration.enabled=false", "output.log_every=10").replace(
+        faults=(FaultConfig(step=50, count=20),))
+    a = ts.Simulation(cfg).run()
+    b = ts.Simulation(cfg).run(callback=lambda s: s.metrics() and False)
+    assert a.status == b.status == "completed"
+    for c in a.metrics:
+        assert list(map(str, a.metrics[c])) == list(map(str, b.metrics[c])), c
+    np.testing.assert_array_equal(a.final_state.v, b.final_state.v)

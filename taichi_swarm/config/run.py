@@ -18,6 +18,15 @@ from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_N0
                        precision_warnings, toml_text)
 
 
+def _canonical_section(name: str, sec: Any) -> Any:
+    """``sec`` (a section's dataclass) with its values canonical (:func:`_coerce`)."""
+    hints = typing.get_type_hints(type(sec))
+    canon = {f.name: _coerce(f"{name}.{f.name}", hints[f.name], getattr(sec, f.name))
+             for f in dataclasses.fields(sec)}
+    same = all(canon[k] is getattr(sec, k) for k in canon)
+    return sec if same else dataclasses.replace(sec, **canon)
+
+
 SECTIONS = ("model", "formation", "consensus", "flocking", "migration", "obstacles", "output",
             "realism")
 
@@ -77,6 +86,7 @@ class Config:
     """[[faults]] tables, in step order"""
 
     def __post_init__(self) -> None:
+        self._canonicalise()
         # consensus.schedule = "auto": the controller's own (resolved here, so config.toml
         # says what ran)
         if isinstance(self.consensus, ConsensusConfig) and self.consensus.schedule == "auto":
@@ -86,6 +96,32 @@ class Config:
         # built in Python, a config is checked like one read from TOML (the init file's
         # existence is checked where it is read)
         self.validate(check_files=False)
+
+    def _canonicalise(self) -> None:
+        """Every value in the form a TOML config gives it (checked as there: ConfigError
+        naming the field): lists as tuples, whole floats of integer fields as ints, numpy
+        scalars as Python's, a relative ``init`` path made absolute (against the working
+        directory), so that equal configs compare and hash equal and write the same
+        config.toml."""
+        hints = typing.get_type_hints(Config)
+        for f in dataclasses.fields(Config):
+            val, tp = getattr(self, f.name), hints[f.name]
+            if f.name in SECTIONS:
+                if isinstance(val, tp):
+                    object.__setattr__(self, f.name, _canonical_section(f.name, val))
+            elif f.name == "faults":
+                _check(isinstance(val, (list, tuple))
+                       and all(isinstance(x, FaultConfig) for x in val), "faults",
+                       "a list of FaultConfig", type(val).__name__)
+                object.__setattr__(self, f.name, tuple(_canonical_section(f"faults[{k}]", x)
+                                                       for k, x in enumerate(val)))
+            else:
+                if f.name == "init" and not isinstance(val, str):
+                    continue                      # refused below, with what to do instead
+                val = _coerce(f.name, tp, val)
+                if f.name == "init" and val and not Path(val).is_absolute():
+                    val = str(Path(val).absolute())
+                object.__setattr__(self, f.name, val)
 
     def validate(self, check_files: bool = True) -> None:
         """Raise ConfigError (one line naming the field) unless every value is allowed.

@@ -4,6 +4,8 @@ type checks every value goes through (docs: the package's :mod:`taichi_swarm.con
 from __future__ import annotations
 
 import math
+import numbers
+import sys
 import typing
 from dataclasses import dataclass
 from typing import Any
@@ -390,6 +392,12 @@ def _to_plain(obj: Any) -> Any:
     return obj
 
 
+def _bool_types() -> tuple[type, ...]:
+    """bool, and numpy's bool where numpy is loaded (a config module does not load it)."""
+    np = sys.modules.get("numpy")
+    return (bool, np.bool_) if np is not None else (bool,)
+
+
 def _coerce(name: str, tp: Any, value: Any) -> Any:
     """Check ``value`` against the annotation ``tp``; return it in canonical form."""
     origin = typing.get_origin(tp)
@@ -399,17 +407,18 @@ def _coerce(name: str, tp: Any, value: Any) -> Any:
             raise ConfigError(f"{name}: must be a list, got {value!r}")
         return tuple(_coerce(f"{name}[{k}]", args[0], v) for k, v in enumerate(value))
     if tp is bool:
-        if not isinstance(value, bool):
+        if not isinstance(value, _bool_types()):
             raise ConfigError(f"{name}: must be true or false, got {value!r}")
-        return value
+        return bool(value)
     if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer() and abs(value) < 2**63:
+        if isinstance(value, _bool_types()) or not isinstance(value, numbers.Integral):
+            if isinstance(value, numbers.Real) and not isinstance(value, _bool_types()) \
+                    and float(value).is_integer() and abs(float(value)) < 2**63:
                 return int(value)
             raise ConfigError(f"{name}: must be an integer, got {value!r}")
-        return value
+        return int(value)
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, _bool_types()) or not isinstance(value, numbers.Real):
             raise ConfigError(f"{name}: must be a number, got {value!r}")
         value = float(value)
         if not math.isfinite(value):
@@ -418,7 +427,7 @@ def _coerce(name: str, tp: Any, value: Any) -> Any:
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{name}: must be a string, got {value!r}")
-        return value
+        return str(value)
     raise TypeError(f"unsupported config type {tp!r}")  # pragma: no cover
 
 

@@ -48,6 +48,9 @@ def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
 
 def config_from_dict(data: dict[str, Any], check_files: bool = True) -> Config:
     """Build and validate a :class:`Config` from nested plain data (as TOML gives)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"config: must be a dict of keys and sections (as a TOML file "
+                          f"gives), got {type(data).__name__}")
     cfg = _build(Config, data, "")
     cfg.validate(check_files)
     return cfg
