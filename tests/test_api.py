@@ -275,3 +275,31 @@ def test_reading_the_metrics_between_steps_changes_no_later_step(backend):
     for c in a.metrics:
         assert list(map(str, a.metrics[c])) == list(map(str, b.metrics[c])), c
     np.testing.assert_array_equal(a.final_state.v, b.final_state.v)
+
+
+def test_a_non_finite_state_is_never_written_as_a_trajectory_frame(backend, tmp_path):
+    """Frames are due more often than the divergence guard runs: a state that has gone
+    non-finite between two guards is reported (diverged), not written."""
+    pytest.importorskip("gsd")
+    cfg = paper("formation.max_steps=300", "consensus.enabled=false", "migration.enabled=false",
+                "output.log_every=100", "output.guard_every=100", "output.trajectory_every=1")
+    out = tmp_path / "r"
+    sim = ts.Simulation(cfg, out_dir=out)
+    sim.step(5)
+    st = sim.state()
+    v = st.v.copy()
+    v[4] = np.nan                                  # (past the API's checks, as a kernel might)
+    sim._r.engine.set_state(st.x, v, st.psi)
+    sim.step(1)
+    res = sim.result
+    assert res is not None and res.status == "diverged" and "non-finite" in res.message
+    tr = ts.read_trajectory(out)
+    assert np.isfinite(tr["x"]).all() and tr["step"][-1] <= 5
+
+
+@pytest.mark.parametrize("threads", [-1, "2", 2.5, True, 10 ** 6])
+def test_the_api_checks_threads_as_the_cli_does(threads):
+    with pytest.raises(ValueError, match="^threads: must be"):
+        ts.run(paper(), threads=threads)
+    with pytest.raises(TypeError, match="^cfg: must be a taichi_swarm.Config"):
+        ts.run({"n": 27})

@@ -37,6 +37,36 @@ def test_configs_are_validated_on_construction_in_one_line(build, field):
     assert field in msg and "\n" not in msg
 
 
+@pytest.mark.parametrize("over,field", [
+    ({"side": "25"}, "side"), ({"side": True}, "side"), ({"density": None}, "density"),
+    ({"height": "1"}, "height"), ({"init_min_separation": True}, "init_min_separation"),
+    ({"n": 2.5}, "n"), ({"seed": True}, "seed"), ({"grid_slack": "0.1"}, "grid_slack"),
+    ({"faults": ({"step": 10, "count": 2},)}, "faults"),
+])
+def test_python_values_of_the_wrong_type_are_named(over, field):
+    with pytest.raises(ConfigError) as exc:
+        Config(**over)
+    assert str(exc.value).startswith(f"{field}:") and "\n" not in str(exc.value)
+
+
+def test_configs_built_in_python_are_canonical(tmp_path, monkeypatch):
+    """Lists, whole floats of integer fields, numpy scalars and a relative init path
+    give the config TOML would: equal, hashable, the same config.toml."""
+    from taichi_swarm.config import FaultConfig, FormationConfig
+
+    monkeypatch.chdir(tmp_path)
+    a = Config(n=np.int64(100), seed=np.int32(3), side=np.float32(50.0),
+               model=ModelConfig(r=[2.0, 4.0]), formation=FormationConfig(max_steps=50.0),
+               faults=[FaultConfig(step=5, ids=[1, 2])], init="start.npz")
+    b = Config(n=100, seed=3, side=50.0, model=ModelConfig(r=(2.0, 4.0)),
+               formation=FormationConfig(max_steps=50),
+               faults=(FaultConfig(step=5, ids=(1, 2)),), init=str(tmp_path / "start.npz"))
+    assert a == b and hash(a) == hash(b) and config_to_toml(a) == config_to_toml(b)
+    assert type(a.n) is int and type(a.formation.max_steps) is int and a.model.r == (2.0, 4.0)
+    assert "max_steps = 50\n" in config_to_toml(a)
+    assert config_from_dict({"n": np.int64(30)}).n == 30
+
+
 def test_toml_round_trip_gives_the_same_config(tmp_path):
     cfg = load_config(PAPER, ["n=100", "seed=3", "model.r=[2.0, 4.5]",
                               'consensus.schedule="concurrent"', "obstacles.discs=[[1, 2, 0.5]]"])
