@@ -49,7 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run directory (default: runs/<config>-<time>-<random suffix>)")
     r.add_argument("--init", default=None, help="start from this state file (.npz)")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config field, e.g. --set n=1000 --set model.k1=3")
+                   help="override a config field, e.g. --set n=1000 --set model.k1=3 (in order: a "
+                        "later --set of a key wins)")
     r.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     r.add_argument("--debug", action="store_true",
                    help="Taichi debug mode (bounds checks); print the traceback of a failure")
@@ -90,11 +91,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load(args: argparse.Namespace):
+    """The config of a run or validate command: the file, its --set overrides in order
+    (a later one of a key wins), --seed and --init (refused if also given as --set:
+    which would win is not what the order says)."""
+    given = {item.split("=", 1)[0].strip(): item for item in args.overrides}
     values = {}
-    if getattr(args, "seed", None) is not None:
-        values["seed"] = args.seed
-    if getattr(args, "init", None):          # a file name is a value, never TOML text
-        values["init"] = str(Path(args.init).absolute())
+    for opt, key in (("seed", "seed"), ("init", "init")):
+        val = getattr(args, opt, None)
+        if val is None:
+            continue
+        if key in given:
+            raise ConfigError(f"--{opt}: also given as --set {given[key]!r}; give it once")
+        if opt == "init":
+            if not val.strip():
+                raise ConfigError(f"--init: must name a state file (.npz), got {val!r}")
+            val = str(Path(val).absolute())     # a file name is a value, never TOML text
+        values[key] = val
     return load_config(args.config, list(args.overrides), values)
 
 
@@ -153,6 +165,10 @@ def _finish(res, quiet: bool, debug: bool = False) -> int:
         return EXIT_FAILED
     if not quiet:
         _print_summary(res)
+    skipped = res.summary.get("faults_not_applied")
+    if skipped:
+        print(f"{PROG}: warning: faults at steps {skipped} not applied: the run ended at step "
+              f"{res.summary.get('steps')}", file=sys.stderr)
     if res.status == "diverged":
         print(f"{PROG}: diverged: {res.message}", file=sys.stderr)
         return EXIT_DIVERGED
@@ -288,8 +304,8 @@ def cmd_video(args: argparse.Namespace) -> int:
 
     from .frames import make_video
 
-    if not (math.isfinite(args.fps) and 0 < args.fps <= 1000):
-        raise ConfigError(f"--fps: must be a number in (0, 1000], got {args.fps}")
+    if not (math.isfinite(args.fps) and 0.01 <= args.fps <= 1000):
+        raise ConfigError(f"--fps: must be a number in [0.01, 1000], got {args.fps}")
     print(make_video(args.run_dir, args.fps, args.out))
     return 0
 

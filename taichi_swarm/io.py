@@ -122,6 +122,11 @@ def finite_array(name: str, make: Callable[[], np.ndarray]) -> Callable[[], np.n
     return checked
 
 
+#: the arrays of a state file (state_initial.npz, state_final.npz): a run starts from x, v
+#: and psi; its own step and ids are not used (the rows become UAVs 0..n-1)
+STATE_FILE_ARRAYS = ("x", "v", "psi", "step", "id", "frozen")
+
+
 def load_state(path: str | Path, n: int | None = None, max_abs: float = 1e300,
                dim: int = 2) -> InitialState:
     """Read a state file; x (n, dim) is required, v and psi default to 0. A run started from
@@ -141,6 +146,14 @@ def load_state(path: str | Path, n: int | None = None, max_abs: float = 1e300,
         raise ValueError(f"{what}: not a readable .npz state file ({type(exc).__name__})") from None
     if "x" not in data:
         raise ValueError(f"{what}: no array 'x' (n, {dim}) in the file")
+    unknown = sorted(set(data) - set(STATE_FILE_ARRAYS))
+    if unknown:
+        raise ValueError(f"{what}: unknown array(s) {', '.join(unknown)} (a state file holds "
+                         f"{', '.join(STATE_FILE_ARRAYS)}; x, v, psi are read)")
+    if "frozen" in data and np.asarray(data["frozen"]).any():
+        raise ValueError(f"{what}: {int(np.count_nonzero(data['frozen']))} UAVs are marked "
+                         "frozen; a run starts with every UAV flying (freeze them with a "
+                         "[[faults]] table of action = 'freeze')")
     for name in ("x", "v", "psi"):
         if name in data and not (np.issubdtype(data[name].dtype, np.floating)
                                  or np.issubdtype(data[name].dtype, np.integer)):

@@ -91,6 +91,12 @@ def load_sweep(path: str | Path, out: str | Path | None = None) -> Sweep:
     for k, vals in grid.items():
         if not isinstance(vals, list) or not vals:
             raise ConfigError(f"sweep.grid.{k}: must be a non-empty list of values")
+        twice = next((v for i, v in enumerate(vals) if v in vals[:i]), None)
+        if twice is not None:        # (two runs of one config)
+            raise ConfigError(f"sweep.grid.{k}: must list each value once, got {twice!r} twice")
+        if k in fixed:
+            raise ConfigError(f"sweep.set.{k}: also a grid key (the grid's values would "
+                              "replace it); give it in one place")
     if "seed" in fixed:          # the seeds list (or the base's seed) would replace it
         raise ConfigError("sweep.set.seed: a sweep's seeds are seeds = [...] (or a grid key "
                           "seed = [...]), not a [set] entry")
@@ -101,6 +107,8 @@ def load_sweep(path: str | Path, out: str | Path | None = None) -> Sweep:
     if not isinstance(seeds, list) or not seeds or not all(
             isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
         raise ConfigError(f"sweep.seeds: must be a non-empty list of integers >= 0, got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"sweep.seeds: must list each seed once, got {seeds!r}")
     tpw = data.get("threads_per_worker", 1)
     if not isinstance(tpw, int) or isinstance(tpw, bool) or not 1 <= tpw <= thread_limit():
         raise ConfigError(f"sweep.threads_per_worker: must be an integer in [1, "
@@ -244,11 +252,25 @@ def _local(tasks: list[dict], workers: int) -> Iterable[dict]:
 
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                              initializer=_ignore_sigint)
+    signalled: list[int] = []
 
-    def on_term(signum: int, frame: Any) -> None:        # SIGTERM: as an interrupt
-        raise KeyboardInterrupt
+    def on_signal(signum: int, frame: Any) -> None:
+        """SIGINT or SIGTERM to the sweep (a terminal's Ctrl-C reaches the workers
+        themselves): each worker is sent SIGINT, which stops its run at the end of its
+        step with a checkpoint (a second signal: at once; a worker between runs ignores
+        it); the first one also stops the sweep: no new run starts."""
+        procs = getattr(ex, "_processes", None) or {}     # (pid -> Process)
+        for proc in list(procs.values()):
+            try:
+                os.kill(proc.pid, signal.SIGINT)
+            except (OSError, AttributeError):
+                pass
+        if not signalled:
+            signalled.append(signum)
+            raise KeyboardInterrupt
 
-    old_term = signal.signal(signal.SIGTERM, on_term)
+    # (installed even where SIGINT came in ignored, as a run installs its own)
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     pending = list(tasks)
     running: set = set()
     try:
@@ -259,9 +281,11 @@ def _local(tasks: list[dict], workers: int) -> Iterable[dict]:
             done, running = wait(running, return_when=FIRST_COMPLETED)
             for f in done:
                 yield f.result()
-    finally:   # on an interrupt no new run starts; a terminal's Ctrl-C reaches the workers too
-        signal.signal(signal.SIGTERM, old_term)
+    finally:   # on an interrupt no new run starts; the running ones write their checkpoints
+        signalled.append(0)                   # (a signal now is passed on, not raised)
         ex.shutdown(wait=True, cancel_futures=True)
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def _dask(tasks: list[dict], workers: int, address: str | None) -> Iterable[dict]:

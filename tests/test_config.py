@@ -229,3 +229,16 @@ def test_values_the_run_cannot_use_are_named_in_a_warning():
                for w in ws), ws
     assert any(w.startswith("output.frame_color_level: 9") for w in ws), ws
     assert not any("unused" in w or "frame_color" in w for w in load_config(PAPER).warnings())
+
+
+def test_file_names_with_control_characters_survive_config_toml():
+    """A run's config.toml is read back on resume: every character of an init path
+    (newlines, escapes, quotes) is written so that TOML reads it back; a name that is
+    not text (undecodable bytes) is refused."""
+    import tomllib
+
+    name = '/tmp/a\nb\x7f\x1b"q\\r\t.npz'
+    cfg = Config(init=name)
+    assert tomllib.loads(config_to_toml(cfg))["init"] == name
+    with pytest.raises(ConfigError, match="^init: must be a file name that is valid UTF-8"):
+        Config(init="/tmp/bad\udcffname.npz")

@@ -174,7 +174,7 @@ def test_n_beyond_the_memory_limit(tmp_path):
 def test_video_fps_and_damaged_files(tmp_path):
     out = tmp_path / "r"
     assert cli("run", PAPER, "--out", out, *SHORT).returncode == 0
-    for fps in ("inf", "nan", "0"):
+    for fps in ("inf", "nan", "0", "1e-7"):
         assert "--fps" in one_line(cli("video", out, "--fps", fps))
     assert not list(out.glob(".*.tmp.mp4"))
     (out / "manifest.json").write_text('{"status": "interr')
@@ -206,12 +206,26 @@ def test_sigint_at_once_and_to_a_sweep(tmp_path):
     sf.write_text(SWEEP.format(base=PAPER, every=10, grid="seed = [0, 1, 2, 3]").replace(
         '"formation.max_steps" = 30',
         '"formation.max_steps" = 20000\n"formation.min_steps" = 20000'))
-    proc = popen("sweep", sf, "--out", tmp_path / "sw", "--workers", 1)
-    time.sleep(8)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130 and "Traceback" not in err, err
-    assert len(err.strip().splitlines()) == 1, err
+    # to the sweep's own process (not the group: the workers hear it from the sweep), also
+    # where SIGINT came in ignored (a background job of a script): the running run stops
+    # with a checkpoint, no other run starts
+    for k, ignored in enumerate((False, True)):
+        out = tmp_path / f"sw{k}"
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "taichi_swarm", "sweep", str(sf), "--out", str(out),
+             "--workers", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            preexec_fn=lambda ign=ignored: signal.signal(
+                signal.SIGINT, signal.SIG_IGN if ign else signal.SIG_DFL))
+        assert wait_for_rows(out / "run0000_seed=0" / "metrics.csv", 50, proc)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 130 and "Traceback" not in err, err
+        assert len(err.strip().splitlines()) == 1, err
+        runs = sorted(p.name for p in out.iterdir() if p.is_dir())
+        assert runs == ["run0000_seed=0"], runs
+        man = json.loads((out / runs[0] / "manifest.json").read_text())
+        assert man["status"] == "interrupted", man["status"]
+        assert (out / runs[0] / "checkpoint.npz").is_file()
 
 
 def test_files_follow_the_umask(tmp_path):
@@ -398,3 +412,54 @@ def test_a_folder_that_only_looks_like_a_run_is_not_one(tmp_path):
     (tmp_path / "manifest.json").write_text('{"name": "a web app"}')
     (tmp_path / "config.toml").write_text("[tool]\n")
     assert cli("run", PAPER, *SHORT, "--out", tmp_path / "r").returncode == 0
+
+
+# -- found by a third attack on the CLI ----------------------------------------------
+
+def _refused(argv, capsys):
+    """The CLI's exit status and its one stderr line for ``argv``, in this process."""
+    from taichi_swarm.cli import main
+
+    code = main([str(a) for a in argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, (code, err)
+    return err[0]
+
+
+def test_conflicting_or_empty_options_are_refused(tmp_path, capsys):
+    out = tmp_path / "never"
+    assert "--seed: also given as --set 'seed=7'" in _refused(
+        ["run", PAPER, "--out", out, "--seed", 3, "--set", "seed=7"], capsys)
+    assert "--init: also given as --set" in _refused(
+        ["run", PAPER, "--out", out, "--init", "a.npz", "--set", 'init="b.npz"'], capsys)
+    for empty in ("", " "):
+        assert "--init: must name a state file" in _refused(
+            ["run", PAPER, "--out", out, "--init", empty], capsys)
+    assert not out.exists()
+
+
+def test_an_init_file_with_arrays_it_does_not_use_is_refused(tmp_path, capsys):
+    x = np.random.default_rng(0).uniform(0, 25, (27, 2))
+    np.savez(tmp_path / "typo.npz", x=x, vel=x, yaw=x[:, 0])
+    np.savez(tmp_path / "frozen.npz", x=x, frozen=np.arange(27) < 3)
+    np.savez(tmp_path / "final.npz", x=x, v=x * 0, psi=x[:, 0], step=np.int64(7),
+             id=np.arange(27), frozen=np.zeros(27, bool))     # a state_final.npz: used
+    line = _refused(["validate", PAPER, "--set", f'init="{tmp_path / "typo.npz"}"'], capsys)
+    assert "unknown array(s) vel, yaw" in line
+    line = _refused(["validate", PAPER, "--set", f'init="{tmp_path / "frozen.npz"}"'], capsys)
+    assert "3 UAVs are marked frozen" in line
+    from taichi_swarm.cli import main
+
+    assert main(["validate", str(PAPER), "--set", f'init="{tmp_path / "final.npz"}"']) == 0
+
+
+@pytest.mark.parametrize("body,field", [
+    ("[grid]\nn = [27, 27]\n", "sweep.grid.n: must list each value once"),
+    ("seeds = [0, 0]\n", "sweep.seeds: must list each seed once"),
+    ("[set]\nn = 50\n[grid]\nn = [27]\n", "sweep.set.n: also a grid key"),
+])
+def test_a_sweep_of_repeated_points_is_refused(tmp_path, capsys, body, field):
+    sf = tmp_path / "s.toml"
+    sf.write_text(f'base = "{PAPER}"\n' + body)
+    assert field in _refused(["sweep", sf, "--out", tmp_path / "sw"], capsys)
+    assert not (tmp_path / "sw").exists()

@@ -12,7 +12,7 @@ from typing import Any
 from .flocking import FlockingConfig
 from .realism import MAX_DELAY_STEPS, RealismConfig
 from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_N0, MAX_STEPS,
-                       MIN_LENGTH, PAPER_N, PAPER_SIDE, ConsensusConfig, FaultConfig, FormationConfig,
+                       MIN_LENGTH, PAPER_N, PAPER_SIDE, ConfigError, ConsensusConfig, FaultConfig, FormationConfig,
                        MigrationConfig, ModelConfig, ObstacleConfig, OutputConfig, _check,
                        _coerce, _to_plain, expected_layers, overlapping_layers,
                        precision_warnings, toml_text)
@@ -210,6 +210,11 @@ class Config:
             _check(self.consensus.schedule == "vicsek", "consensus.schedule",
                    f"'vicsek' with controller = {self.controller!r} (the layered schedules "
                    "need the layer graph)", self.consensus.schedule)
+        try:
+            self.init.encode("utf-8")
+        except UnicodeEncodeError:
+            raise ConfigError(f"init: must be a file name that is valid UTF-8 text (a run's "
+                              f"config.toml holds it), got {self.init!r}") from None
         if self.init and check_files:
             _check(Path(self.init).is_file(), "init", "an existing state file", self.init)
         for sec in SECTIONS:
