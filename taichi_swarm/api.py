@@ -100,7 +100,9 @@ class Simulation:
         return self._r.state_by_id()
 
     def metrics(self) -> dict[str, Any]:
-        """The metrics row of the current state (as in metrics.csv)."""
+        """The metrics row of the current state (as in metrics.csv; at a phase's end the
+        ``phase`` is the one that ends: the row metrics.csv logs for the step names the
+        phase the step's own checks switch to)."""
         self._alive()
         r = self._r
         if r.last_row is not None and r.last_row["step"] == r.engine.step_count:
@@ -113,7 +115,11 @@ class Simulation:
     def set_state(self, x: np.ndarray | None = None, v: np.ndarray | None = None,
                   psi: np.ndarray | None = None) -> None:
         """Replace positions, velocities and/or yaws, given by UAV id as :meth:`state`
-        returns them (rows in ``state().ids`` order). The layer graph is kept."""
+        returns them (rows in ``state().ids`` order), with an init file's checks (finite,
+        within the coordinate bound, outside the obstacles). The layer graph is kept. Under
+        ``[realism]`` the delayed and broadcast views start again from the new state
+        (even for the same values: the run is then not the same bytes). A run that writes
+        checkpoints writes one now, so that a resume starts from the changed state."""
         self._alive()
         cur = self.state()
         new = state_from_arrays({"x": cur.x if x is None else x, "v": cur.v if v is None else v,
@@ -124,6 +130,8 @@ class Simulation:
         check_outside_obstacles(self._r.cfg, new.x, "set_state", cur.ids)
         self._r.engine.set_state(new.x, new.v, new.psi)
         self._r.last_row = None
+        if self._r.out is not None and self._r.cfg.output.checkpoint_every:
+            self._r._checkpoint()     # (none of a state the guard fails: the run diverges)
 
     # -- advancing ------------------------------------------------------------
     def step(self, k: int = 1) -> dict[str, Any] | None:

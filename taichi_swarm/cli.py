@@ -53,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "later --set of a key wins)")
     r.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     r.add_argument("--debug", action="store_true",
-                   help="Taichi debug mode (bounds checks); print the traceback of a failure")
+                   help="Taichi debug mode (bounds checks; its results are not the same "
+                        "bytes); print the traceback of a failure")
     rs = sub.add_parser("resume", help="continue an interrupted run from its checkpoint")
     rs.add_argument("run_dir", help="run directory with a checkpoint.npz")
     rs.add_argument("--threads", type=int, default=None, help="CPU threads (default: the run's)")

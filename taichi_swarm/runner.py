@@ -58,6 +58,8 @@ class Runner:
             raise TypeError(f"cfg: must be a taichi_swarm.Config (ts.load_config, "
                             f"ts.config_from_dict), got {type(cfg).__name__}")
         threads = checked_threads(threads)
+        if out_dir is not None and not str(out_dir).strip():
+            raise ValueError(f"out_dir: must name a directory (None: no files), got {out_dir!r}")
         self.cfg, self.out = cfg, (Path(out_dir) if out_dir is not None else None)
         self.arch, self.threads, self.debug, self.progress = arch, threads, debug, progress
         self.provenance = dict(provenance or {})

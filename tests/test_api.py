@@ -303,3 +303,26 @@ def test_the_api_checks_threads_as_the_cli_does(threads):
         ts.run(paper(), threads=threads)
     with pytest.raises(TypeError, match="^cfg: must be a taichi_swarm.Config"):
         ts.run({"n": 27})
+
+
+def test_a_resume_after_set_state_continues_the_changed_run(backend, tmp_path):
+    """set_state() in a run that writes checkpoints writes one: a run stopped after it
+    and resumed ends where the same run without the stop ends."""
+    cfg = paper("output.checkpoint_every=20")
+    with pytest.raises(ValueError, match="^out_dir: must name a directory"):
+        ts.Simulation(cfg, out_dir=" ")
+    out = tmp_path / "a"
+    sim = ts.Simulation(cfg, out_dir=out)
+    sim.step(25)
+    x = sim.state().x
+    x[7] += [3.0, 0.0]
+    sim.set_state(x=x)
+    sim.step(12)                                   # past the change, short of a checkpoint
+    assert sim.close().status == "stopped"
+    resumed = ts.resume(out)
+    ref = ts.Simulation(cfg)
+    ref.step(25)
+    ref.set_state(x=x)
+    done = ref.run()
+    assert resumed.status == done.status == "completed"
+    np.testing.assert_array_equal(resumed.final_state.x, done.final_state.x)
