@@ -352,18 +352,20 @@ class BenchmarkFailed(Exception):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="taichi_swarm benchmark: time per controller step "
+    from taichi_swarm.cli import real_number, script_parser, thread_count, whole_number
+
+    ap = script_parser(description="taichi_swarm benchmark: time per controller step "
                                  "against n, next to a numpy + cKDTree step")
-    ap.add_argument("--n", nargs="+", type=float, default=[1e4, 1e5, 1e6],
+    ap.add_argument("--n", nargs="+", type=whole_number(1), default=[1e4, 1e5, 1e6],
                     help="swarm sizes, integers in [1, 1e8] (1e6 is read as 1000000; "
                          "default: 1e4 1e5 1e6)")
     ap.add_argument("--arch", default="cpu", choices=list(ARCHES),
                     help="Taichi backend (default: cpu; gpu picks any GPU backend)")
-    ap.add_argument("--threads", type=int, default=0,
+    ap.add_argument("--threads", type=thread_count, default=0,
                     help="CPU threads, >= 0 (0, the default: every core)")
-    ap.add_argument("--log-every", type=int, default=10,
+    ap.add_argument("--log-every", type=whole_number(1), default=10,
                     help="a logged step (metrics) every this many steps, >= 1 (default: 10)")
-    ap.add_argument("--reps", type=int, default=20,
+    ap.add_argument("--reps", type=whole_number(1), default=20,
                     help="timed steps per figure, >= 1 (default: 20; the main figure's "
                          "rounded up to a multiple of --log-every)")
     ap.add_argument("--no-reference", action="store_true",
@@ -372,19 +374,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-greedy", action="store_true",
                     help="skip the greedy nearest-neighbour grouping that the tightness "
                          "column is compared with (n <= 1e5)")
-    ap.add_argument("--N0", nargs="+", type=int, default=[2],
+    ap.add_argument("--N0", nargs="+", type=whole_number(1), default=[2],
                     help=f"N0 values, integers in [1, {MAX_N0}]: groups of N0 + 1 UAVs "
                          "(default: 2)")
     ap.add_argument("--start", nargs="+", default=["paper"], choices=["paper", "dense", "far"],
                     help="starts: the paper's density, --dense-factor times it, or 1%% of "
                          "the UAVs ten swarm sides away (default: paper)")
-    ap.add_argument("--dense-factor", type=float, default=100.0,
+    ap.add_argument("--dense-factor", type=real_number(0, above=True), default=100.0,
                     help="the dense start's density over the paper's, > 0 (default: 100)")
-    ap.add_argument("--dense-warmup", type=int, default=10,
+    ap.add_argument("--dense-warmup", type=whole_number(0), default=10,
                     help="steps before a dense start is timed, >= 0 (default: 10)")
     ap.add_argument("--dim", nargs="+", type=int, default=[2], choices=[2, 3],
                     help="dimensions: 2 (the plane), 3 (space)")
-    ap.add_argument("--grid-slack", type=float, default=0.0,
+    ap.add_argument("--grid-slack", type=real_number(0), default=0.0,
                     help="the config's grid_slack (0, the default: the grid built every step)")
     ap.add_argument("--topology-only", action="store_true",
                     help="time the layer-graph build alone")

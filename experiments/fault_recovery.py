@@ -14,7 +14,6 @@ under ``--out`` are reused, never deleted.
 
 from __future__ import annotations
 
-import argparse
 import csv
 from pathlib import Path
 
@@ -45,11 +44,13 @@ def run(n: int, fraction: float, fault_step: int, steps: int, out: Path, seed: i
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=729)
-    ap.add_argument("--fractions", type=float, nargs="+", default=[0.1, 0.3, 0.5])
-    ap.add_argument("--fault-step", type=int, default=1500)
-    ap.add_argument("--steps", type=int, default=4000)
+    from taichi_swarm.cli import real_number, script_parser, whole_number
+
+    ap = script_parser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=whole_number(2), default=729)
+    ap.add_argument("--fractions", type=real_number(0, above=True), nargs="+", default=[0.1, 0.3, 0.5])
+    ap.add_argument("--fault-step", type=whole_number(1), default=1500)
+    ap.add_argument("--steps", type=whole_number(1), default=4000)
     ap.add_argument("--out", default="runs/faults")
     args = ap.parse_args(argv)
     out = Path(args.out)

@@ -22,7 +22,6 @@ continuous collision law). ``layer_rules.csv`` has one row per run,
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
@@ -102,13 +101,15 @@ def write_tables(out: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, nargs="+", default=[729, 2187, 6561, 19683, 59049])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    from taichi_swarm.cli import script_parser, thread_count, whole_number
+
+    ap = script_parser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=whole_number(1), nargs="+", default=[729, 2187, 6561, 19683, 59049])
+    ap.add_argument("--seeds", type=whole_number(0), nargs="+", default=[0, 1, 2])
     ap.add_argument("--variants", nargs="+", default=["geometric", "separated"],
                     choices=list(VARIANTS))
     ap.add_argument("--starts", nargs="+", default=["paper", "dense"], choices=list(STARTS))
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=thread_count, default=1)
     ap.add_argument("--out", default="runs/layer_rules")
     ap.add_argument("--table-only", action="store_true")
     args = ap.parse_args(argv)

@@ -14,7 +14,6 @@ the paper's spacing) into ``runs/paper_3d``, its figures into ``docs/figures/3d`
 
 from __future__ import annotations
 
-import argparse
 import shutil
 from pathlib import Path
 
@@ -67,8 +66,10 @@ def table(run_dirs: list[Path]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=8, help="number of seeds (0..N-1)")
+    from taichi_swarm.cli import script_parser, whole_number
+
+    ap = script_parser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=whole_number(1), default=8, help="number of seeds (0..N-1)")
     ap.add_argument("--dim", type=int, default=2, choices=[2, 3], help="2: the plane, 3: space")
     ap.add_argument("--out", default=None,
                     help="folder for the run directories (runs/paper, runs/paper_3d)")

@@ -36,7 +36,6 @@ every run.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -243,17 +242,19 @@ def markdown(rows: list[dict], brk: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", nargs="+", type=int, default=[2187])
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    from taichi_swarm.cli import real_number, script_parser, thread_count, whole_number
+
+    ap = script_parser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", nargs="+", type=whole_number(1), default=[2187])
+    ap.add_argument("--seeds", nargs="+", type=whole_number(0), default=[0, 1, 2])
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS),
                     choices=list(CONTROLLERS))
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
-    ap.add_argument("--levels", type=int, default=0,
+    ap.add_argument("--levels", type=whole_number(0), default=0,
                     help="use only this many levels of each condition (0: all), spread over its list")
     ap.add_argument("--out", default="runs/realism")
-    ap.add_argument("--threads", type=int, default=0)
-    ap.add_argument("--budget-s", type=float, default=6 * 3600.0,
+    ap.add_argument("--threads", type=thread_count, default=0)
+    ap.add_argument("--budget-s", type=real_number(0, above=True), default=6 * 3600.0,
                     help="start no new run after this much wall time [s]")
     ap.add_argument("--table-only", action="store_true", help="only read the runs there are")
     ap.add_argument("--markdown", action="store_true", help="print the README tables")

@@ -124,13 +124,15 @@ def bad_arguments(args: argparse.Namespace) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="what taichi-swarm's run loop adds to a step")
+    from taichi_swarm.cli import script_parser, thread_count, whole_number
+
+    ap = script_parser(description="what taichi-swarm's run loop adds to a step")
     ap.add_argument("--n", type=swarm_size, default=1048576,
                     help="swarm size (1e6 is read as 1000000; default 1048576)")
-    ap.add_argument("--steps", type=int, default=400, help="timed steps, >= 1 (default 400)")
-    ap.add_argument("--pairs", type=int, default=4,
+    ap.add_argument("--steps", type=whole_number(1), default=400, help="timed steps, >= 1 (default 400)")
+    ap.add_argument("--pairs", type=whole_number(1), default=4,
                     help="runner/engine pairs of processes, >= 1 (default 4)")
-    ap.add_argument("--threads", type=int, default=2,
+    ap.add_argument("--threads", type=thread_count, default=2,
                     help="CPU threads, >= 0 (0: the Runner's choice; the csv keeps the value given)")
     ap.add_argument("--out", default="runs/run_loop", help="folder for run_loop.csv")
     ap.add_argument("--worker", choices=["runner", "engine"], help=argparse.SUPPRESS)

@@ -29,7 +29,6 @@ settled, and ``scaling.png`` the log-log plot.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
@@ -92,16 +91,18 @@ def fits(rows: list[dict]) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=float, nargs="+", default=DEFAULT_N, help="swarm sizes")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--N0", type=int, default=2, help="neighbours per UAV in its subgroup")
-    ap.add_argument("--max-formation-steps", type=int, default=0,
+    from taichi_swarm.cli import real_number, script_parser, thread_count, whole_number
+
+    ap = script_parser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=whole_number(1), nargs="+", default=DEFAULT_N, help="swarm sizes")
+    ap.add_argument("--seeds", type=whole_number(0), nargs="+", default=[0, 1, 2])
+    ap.add_argument("--N0", type=whole_number(1), default=2, help="neighbours per UAV in its subgroup")
+    ap.add_argument("--max-formation-steps", type=whole_number(0), default=0,
                     help="cap on the formation phase (0: 1.3 closing steps + 1000)")
-    ap.add_argument("--log-every", type=int, default=None, help="steps between metric rows")
-    ap.add_argument("--threads", type=int, default=1, help="CPU threads per run")
+    ap.add_argument("--log-every", type=whole_number(1), default=None, help="steps between metric rows")
+    ap.add_argument("--threads", type=thread_count, default=1, help="CPU threads per run")
     ap.add_argument("--dim", type=int, default=2, choices=[2, 3], help="2: the plane, 3: space")
-    ap.add_argument("--budget-factor", type=float, default=0.0,
+    ap.add_argument("--budget-factor", type=real_number(0), default=0.0,
                     help="formation budget in closing times (0: 1.3, or 12 for groups of four in 3-D)")
     ap.add_argument("--out", default=None,
                     help="folder of the runs and tables (runs/scaling, runs/scaling_3d)")

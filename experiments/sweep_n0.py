@@ -13,7 +13,6 @@ largest error relative to its layer's r.
 
 from __future__ import annotations
 
-import argparse
 import csv
 from pathlib import Path
 
@@ -66,10 +65,12 @@ def plot(csv_path: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from taichi_swarm.cli import script_parser, whole_number
+
+    ap = script_parser(description=__doc__.splitlines()[0])
     ap.add_argument("--executor", default="local")
     ap.add_argument("--address", default=None)
-    ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--workers", type=whole_number(0), default=0)
     ap.add_argument("--out", default=None)
     ap.add_argument("--sweep", default=str(HERE / "sweep_n0.toml"),
                     help="the sweep file (default: experiments/sweep_n0.toml; a smaller grid "

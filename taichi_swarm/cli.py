@@ -8,6 +8,7 @@ Exit status: 0 done, 2 bad input (one line on stderr naming the field),
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 from typing import Callable
@@ -216,15 +217,18 @@ def _print_summary(res) -> None:
         yaws = "yaw spread: no consensus phase"
     print(f"settling step (below from then on): {shape}, at rest: {at(fs['at_rest'])}, {yaws}")
     for f in s.get("faults", []):
-        print(f"fault at step {f['step']}: {f['action']} {f['uavs']} UAVs -> recovered after "
-              f"{f['steps_to_recover']} steps, min distance {f['min_dist_during_recovery']}")
+        rec = f.get("steps_to_recover")
+        md = f.get("min_dist_during_recovery")
+        print(f"fault at step {f['step']}: {f['action']} {f['uavs']} UAVs -> "
+              + (f"recovered after {rec} steps" if rec is not None else "not recovered by the end")
+              + (f", min distance {md:.3g} m" if isinstance(md, (int, float)) else ""))
     errs = ", ".join(f"{k}={v:.3g}" for k, v in fin.items()
                      if (layer_of_column(k) or ("",))[0] == "max" and isinstance(v, float))
     if fin and flat and isinstance(fin.get("deviation_energy"), float):
         errs = (f"deviation_energy={fin['deviation_energy']:.3g}, "
                 f"components={fin['components']}")
     if fin:
-        print(f"final: {errs}, min_dist={fin['min_dist']:.3g} m, "
+        print("final: " + (f"{errs}, " if errs else "") + f"min_dist={fin['min_dist']:.3g} m, "
               f"yaw_spread={fin['yaw_spread_deg']:.3g} deg")
 
 
@@ -367,6 +371,59 @@ def guarded(body: Callable[[], int], debug: bool, prog: str, hint: str) -> int:
 
 #: set to 1 to have an experiment script print a failure's traceback after its line
 SCRIPT_DEBUG_ENV = "TAICHI_SWARM_DEBUG"
+
+
+def script_parser(description: str) -> argparse.ArgumentParser:
+    """An experiment script's argument parser: a bad argument is one line and exit 2, as
+    in the CLI (not argparse's usage text)."""
+    class ScriptParser(argparse.ArgumentParser):
+        def error(self, message: str) -> None:
+            if message.startswith("argument "):       # the option first, as the CLI's
+                message = message[len("argument "):]
+            print(f"{self.prog}: error: {message}", file=sys.stderr)
+            raise SystemExit(2)
+
+    return ScriptParser(description=description)
+
+
+def whole_number(low: int = 0) -> Callable[[str], int]:
+    """An argparse type: a whole number >= ``low`` ('1e6' is read as 1000000)."""
+    def parse(text: str) -> int:
+        try:
+            v = float(text)
+        except ValueError:
+            v = math.nan
+        if not (math.isfinite(v) and v == int(v) and abs(v) < 2**63) or v < low:
+            raise argparse.ArgumentTypeError(f"must be a whole number >= {low}, got {text!r}")
+        return int(v)
+
+    return parse
+
+
+def real_number(low: float = 0.0, above: bool = False) -> Callable[[str], float]:
+    """An argparse type: a finite number >= ``low`` (> ``low`` with ``above``)."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            v = math.nan
+        if not math.isfinite(v) or v < low or (above and v == low):
+            raise argparse.ArgumentTypeError(
+                f"must be a finite number {'>' if above else '>='} {low:g}, got {text!r}")
+        return v
+
+    return parse
+
+
+def thread_count(text: str) -> int:
+    """An argparse type: CPU threads, 0 (automatic) up to the machine's bound."""
+    from .backend import checked_threads
+
+    n = whole_number(0)(text)
+    try:
+        return checked_threads(n, "threads")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[1]) from None
 
 
 def script_main(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:

@@ -69,7 +69,7 @@ def reopen(run_dir: str | Path, arch: str | None, threads: int | None) -> Reopen
     man_path, ck_path = run_dir / "manifest.json", run_dir / CHECKPOINT
     if not man_path.is_file():
         raise ValueError(f"resume: {run_dir} is not a run directory (no manifest.json)")
-    lock = RunLock(run_dir, "resume")
+    lock = RunLock(run_dir, "resume", write_pid=False)     # (its pid once it resumes)
     try:
         man = read_json(man_path, "resume")
         if man.get("status") == "completed":
@@ -97,6 +97,7 @@ def reopen(run_dir: str | Path, arch: str | None, threads: int | None) -> Reopen
 
             m_threads = min(int(m_threads), thread_limit())
         ck = load_checkpoint(ck_path, cfg, run_dir)
+        lock.write_pid()
         return Reopened(run_dir, cfg, man, ck, lock, arch or m_arch,
                         threads if threads is not None else m_threads,
                         file_digest(run_dir / "config.toml"))

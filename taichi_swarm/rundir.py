@@ -28,7 +28,10 @@ LOCK_NAME = ".lock"
 class RunLock:
     """An exclusive lock on a run directory (see the module docstring)."""
 
-    def __init__(self, run_dir: Path, what: str):
+    def __init__(self, run_dir: Path, what: str, write_pid: bool = True):
+        """Lock ``run_dir`` (ConfigError naming ``what`` if a live run holds it); with
+        ``write_pid`` False the holder's pid is written only by :meth:`write_pid` (a
+        command that may still refuse the directory writes nothing into it)."""
         self.path = Path(run_dir) / LOCK_NAME
         not_a_file = ConfigError(f"{what}: {self.path} is not a plain file of its own (a "
                                  "link, a folder or a device); a run's lock must be one: move "
@@ -52,9 +55,14 @@ class RunLock:
             os.close(self._fd)
             self._fd = None
             raise ConfigError(f"{what}: {run_dir} is in use by a running run (pid {holder})")
+        self.created = False          # claim_run_dir: whether it made the directory
+        if write_pid:
+            self.write_pid()
+
+    def write_pid(self) -> None:
+        """Write this process's pid into the lock file it holds."""
         os.ftruncate(self._fd, 0)
         os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
-        self.created = False          # claim_run_dir: whether it made the directory
 
     def release(self) -> None:
         if self._fd is not None:
@@ -74,12 +82,13 @@ def claim_run_dir(run_dir: Path) -> RunLock:
     created = not run_dir.exists()
     make_dir(run_dir, "--out")
     had_lock = (run_dir / LOCK_NAME).exists()
-    lock = RunLock(run_dir, "--out")
+    lock = RunLock(run_dir, "--out", write_pid=False)
     if any(p.name != LOCK_NAME for p in run_dir.iterdir()):
         lock.release()
         if not had_lock:                  # leave the user's directory as it was
             (run_dir / LOCK_NAME).unlink(missing_ok=True)
         raise ConfigError(f"--out: {run_dir} exists and is not empty (choose a new run directory)")
+    lock.write_pid()
     lock.created = created
     return lock
 

@@ -213,7 +213,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
             return {"name": task["name"], "skipped": False, **summary_row(read_json(man_path))}
         from .rundir import RunLock
 
-        lock = RunLock(out, "sweep")           # refuses a directory a live run holds
+        lock = RunLock(out, "sweep", write_pid=False)     # refuses one a live run holds
         k = 0
         while out.with_name(f"{out.name}.stale-{k}").exists():
             k += 1
@@ -379,7 +379,12 @@ def run_sweep(path: str | Path, executor: str = "local", address: str | None = N
     threads = threads_per_worker or sweep.threads_per_worker
     workers = workers or max(1, (os.cpu_count() or 1) // threads)
     for name, _, cfg in sweep.runs:          # a conflict stops the sweep before any run
+        if (sweep.out / name).exists() and not (sweep.out / name).is_dir():
+            raise ConfigError(f"sweep.out: {sweep.out / name} exists and is not a directory "
+                              "(the folder of one of the sweep's runs)")
         existing_run(sweep.out / name, config_from_dict(cfg))
+    if (sweep.out / "sweep.csv").exists() and not (sweep.out / "sweep.csv").is_file():
+        raise ConfigError(f"sweep.out: {sweep.out / 'sweep.csv'} exists and is not a file")
     foreign_rows(sweep.out / "sweep.csv", [name for name, _, _ in sweep.runs])
     from .rundir import enclosing_run, make_dir
 

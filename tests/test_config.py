@@ -29,12 +29,16 @@ SEPARATED_2_4 = [2, 4, 9.43, 20.3, 43.8, 94.3, 203, 438, 944, 2033]
     (lambda: config_from_dict({"formation": {"tol": 1e-3}}), "formation.tol"),
     (lambda: config_from_dict({"model": 3}), "model"),
     (lambda: config_from_dict({"n": 10, "side": 5.0, "density": 1.0}), "density"),
+    (lambda: config_from_dict({"migration": {"speed": 1e300}}), "migration.speed"),
+    (lambda: config_from_dict({"migration": {"duration": 0.001}}), "migration.duration"),
+    (lambda: config_from_dict({"controller": "olfati_saber", "flocking": {"b": 0.0}}),
+     "flocking.b"),
 ])
 def test_configs_are_validated_on_construction_in_one_line(build, field):
     with pytest.raises(ConfigError) as exc:
         build()
     msg = str(exc.value)
-    assert field in msg and "\n" not in msg
+    assert msg.startswith(field) and "\n" not in msg
 
 
 @pytest.mark.parametrize("over,field", [

@@ -218,7 +218,7 @@ def load_benchmark():
 @pytest.mark.parametrize("args, field", [
     (["--n", "1.5"], "--n"), (["--n", "0"], "--n"), (["--n", "nan"], "--n"),
     (["--n", "inf"], "--n"), (["--n", "2e8"], "--n"), (["--N0", "0"], "--N0"),
-    (["--N0", "1025"], "--N0"), (["--arch", "bogus"], "argument --arch"), (["--threads", "-1"], "--threads"), (["--reps", "0"], "--reps"),
+    (["--N0", "1025"], "--N0"), (["--arch", "bogus"], "--arch"), (["--threads", "-1"], "--threads"), (["--reps", "0"], "--reps"),
     (["--log-every", "0"], "--log-every"), (["--dense-factor", "inf"], "--dense-factor"),
     (["--dense-warmup", "-1"], "--dense-warmup"), (["--grid-slack", "2"], "--grid-slack")])
 def test_benchmark_refuses_bad_values_in_one_line(tmp_path, args, field):
@@ -366,3 +366,29 @@ def test_a_script_names_a_failure_in_one_line(tmp_path):
         err = [ln for ln in p.stderr.splitlines() if not ln.startswith("[Taichi]")]
         assert err[-1].startswith("sweep_n0.py: error: sweep: ") and "another config" in err[-1]
         assert ("Traceback" in p.stderr) == (debug == "1")
+
+
+@pytest.mark.parametrize("script,args,field", [
+    ("baselines.py", ["--n", "0"], "--n"), ("baselines.py", ["--threads", "-3"], "--threads"),
+    ("baselines.py", ["--budget-s", "nan"], "--budget-s"),
+    ("paper_figures.py", ["--seeds", "0"], "--seeds"),
+    ("realism.py", ["--levels", "-1"], "--levels"),
+    ("scaling.py", ["--log-every", "0"], "--log-every"),
+    ("scaling.py", ["--budget-factor", "nan"], "--budget-factor"),
+    ("fault_recovery.py", ["--steps", "0"], "--steps"),
+    ("layer_rules.py", ["--seeds", "x"], "--seeds"),
+    ("run_loop.py", ["--pairs", "0"], "--pairs"),
+    ("sweep_n0.py", ["--workers", "-1"], "--workers"),
+])
+def test_every_script_refuses_a_bad_number_in_one_line(capsys, script, args, field):
+    """Found by an attack on the scripts: a zero, negative or NaN count was taken (a
+    default run, a ZeroDivisionError, a C++ message); now one line naming the option."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(script[:-3] + "_script", EXPERIMENTS / script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    with pytest.raises(SystemExit) as exc:
+        mod.main(args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1 and f"error: {field}: must be" in err[0], err

@@ -421,7 +421,8 @@ def _refused(argv, capsys):
     from taichi_swarm.cli import main
 
     code = main([str(a) for a in argv])
-    err = capsys.readouterr().err.strip().splitlines()
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines()
+           if "DeprecationWarning" not in ln and "getdefaultlocale" not in ln]  # (Taichi's own)
     assert code == 2 and len(err) == 1, (code, err)
     return err[0]
 
@@ -463,3 +464,14 @@ def test_a_sweep_of_repeated_points_is_refused(tmp_path, capsys, body, field):
     sf.write_text(f'base = "{PAPER}"\n' + body)
     assert field in _refused(["sweep", sf, "--out", tmp_path / "sw"], capsys)
     assert not (tmp_path / "sw").exists()
+
+
+def test_a_refused_command_writes_nothing_into_a_finished_run(tmp_path, capsys):
+    """run --out and resume refuse a completed run without touching it (its lock file
+    kept its pid, byte for byte)."""
+    out = tmp_path / "r"
+    assert cli("run", PAPER, "--out", out, *SHORT).returncode == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert "not empty" in _refused(["run", PAPER, "--out", out, *SHORT], capsys)
+    assert "already completed" in _refused(["resume", out], capsys)
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before

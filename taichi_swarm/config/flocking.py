@@ -52,6 +52,7 @@ class FlockingConfig:
                self.range_ratio)
         _check(1e-6 <= self.epsilon <= MAX_GAIN, "flocking.epsilon", f"in [1e-6, {MAX_GAIN:g}]",
                self.epsilon)
+        _check(self.b > 0, "flocking.b", f"> 0 (in [1e-6, {MAX_GAIN:g}])", self.b)
         _check(0 < self.a <= self.b, "flocking.a", f"in (0, b = {self.b:g}]", self.a)
         for k in ("h_alpha", "h_beta"):
             _check(0 < getattr(self, k) < 1, f"flocking.{k}", "in (0, 1)", getattr(self, k))

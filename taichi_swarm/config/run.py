@@ -224,6 +224,10 @@ class Config:
         _check(self.formation_max_steps <= MAX_STEPS, "formation.max_steps",
                f"(auto: {self.closing_times} closing times of {self.closing_steps} steps + 1000) at most "
                f"{MAX_STEPS:g}; set it, or a larger model.dt or model.zeta", self.formation_max_steps)
+        _check(not self.migration.enabled or self.migration.duration == 0
+               or self.migration.duration >= 0.5 * self.model.dt, "migration.duration",
+               f"0 or at least half a step of model.dt = {self.model.dt:g} s (it is rounded "
+               "to whole steps)", self.migration.duration)
         _check(not self.migration.enabled or self.migration.duration / self.model.dt
                <= MAX_STEPS, "migration.duration",
                f"<= {MAX_STEPS:g} steps of model.dt = {self.model.dt:g} s "

@@ -17,6 +17,8 @@ PAPER_SIDE = 25.0
 PAPER_N = 27
 MAX_STEPS = 10**9          # any phase's step count
 MAX_COORD = 1e7            # |position| [m]: squared distances stay finite in float32
+MAX_SPEED = 1e4            # migration.speed [m/s]: far beyond any UAV (the divergence
+                           # guard's default speed bound), finite in every force
 MAX_N0 = 1024
 MAX_GAIN = 1e9             # gains and dt: a collision term eta r0 / d_min stays finite
 MIN_LENGTH = 1e-3          # [m] the shortest distance, side or height a config may set
@@ -262,7 +264,8 @@ class MigrationConfig:
     """[s]"""
 
     def validate(self) -> None:
-        _check(self.speed >= 0, "migration.speed", ">= 0", self.speed)
+        _check(0 <= self.speed <= MAX_SPEED, "migration.speed", f"in [0, {MAX_SPEED:g}] m/s",
+               self.speed)
         _check(self.duration >= 0, "migration.duration", ">= 0", self.duration)
 
 
