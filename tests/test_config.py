@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import taichi_swarm as ts
-from taichi_swarm.config import (Config, ConfigError, ModelConfig, config_fields,
+from taichi_swarm.config import (Config, ConfigError, ConsensusConfig, ModelConfig, config_fields,
                                  config_from_dict, config_to_toml, load_config,
                                  overlapping_layers, polygon_circumradius, same_config)
 
@@ -246,3 +246,14 @@ def test_file_names_with_control_characters_survive_config_toml():
     assert tomllib.loads(config_to_toml(cfg))["init"] == name
     with pytest.raises(ConfigError, match="^init: must be a file name that is valid UTF-8"):
         Config(init="/tmp/bad\udcffname.npz")
+
+
+def test_replacing_the_controller_takes_its_own_schedule():
+    flat = Config(controller="olfati_saber")
+    assert flat.consensus.schedule == "vicsek"
+    assert flat.replace(controller="multilayer").consensus.schedule == "sequential"
+    assert Config().replace(controller="olfati_saber").consensus.schedule == "vicsek"
+    chosen = Config(consensus=ConsensusConfig(schedule="concurrent"))
+    assert chosen.replace(seed=3).consensus.schedule == "concurrent"     # a choice is kept
+    with pytest.raises(ConfigError, match="^consensus.schedule"):
+        chosen.replace(controller="olfati_saber")

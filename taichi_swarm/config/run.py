@@ -18,6 +18,11 @@ from .sections import (CLOSING_FACTOR, CONTROLLERS, MAX_COORD, MAX_DISCS, MAX_N0
                        precision_warnings, toml_text)
 
 
+def _auto_schedule(controller: Any) -> str:
+    """What ``consensus.schedule = "auto"`` resolves to for ``controller``."""
+    return "sequential" if controller == "multilayer" else "vicsek"
+
+
 def _canonical_section(name: str, sec: Any) -> Any:
     """``sec`` (a section's dataclass) with its values canonical (:func:`_coerce`)."""
     hints = typing.get_type_hints(type(sec))
@@ -91,8 +96,7 @@ class Config:
         # says what ran)
         if isinstance(self.consensus, ConsensusConfig) and self.consensus.schedule == "auto":
             object.__setattr__(self, "consensus", dataclasses.replace(
-                self.consensus,
-                schedule="sequential" if self.controller == "multilayer" else "vicsek"))
+                self.consensus, schedule=_auto_schedule(self.controller)))
         # built in Python, a config is checked like one read from TOML (the init file's
         # existence is checked where it is read)
         self.validate(check_files=False)
@@ -456,7 +460,12 @@ class Config:
         return out
 
     def replace(self, **changes: Any) -> "Config":
-        """A copy with top-level fields replaced (sections as dataclasses)."""
+        """A copy with top-level fields replaced (sections as dataclasses). A new
+        ``controller`` whose consensus section is not given takes its own schedule where
+        the old one had the old controller's ("auto" resolves again)."""
+        if "controller" in changes and "consensus" not in changes \
+                and self.consensus.schedule == _auto_schedule(self.controller):
+            changes["consensus"] = dataclasses.replace(self.consensus, schedule="auto")
         cfg = dataclasses.replace(self, **changes)
         cfg.validate()
         return cfg

@@ -41,6 +41,8 @@ def toml_text(value: Any) -> str:
     """A value as a config file spells it (true / false for booleans), else its repr."""
     if isinstance(value, bool):
         return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_text(v) for v in value) + "]"
     return repr(value)
 
 
