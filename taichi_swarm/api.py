@@ -18,6 +18,7 @@ once share the process's one Taichi backend (one that needs another is refused:
 
 from __future__ import annotations
 
+import math
 import numbers
 from pathlib import Path
 from typing import Any, Callable
@@ -51,6 +52,7 @@ class Simulation:
         self._r = Runner(cfg, Path(out_dir) if out_dir is not None else None, arch, threads,
                          progress=False, given_state=given)
         self._result: RunResult | None = None
+        self._signal_passed = False
         self._r.setup()
 
     # -- reading --------------------------------------------------------------
@@ -124,10 +126,17 @@ class Simulation:
         cur = self.state()
         new = state_from_arrays({"x": cur.x if x is None else x, "v": cur.v if v is None else v,
                                  "psi": cur.psi if psi is None else psi}, cur.n, "set_state",
-                                self._r.cfg.dim)
+                                self._r.cfg.dim, max_abs=math.inf)
+        from .config import MAX_COORD
         from .initial import check_outside_obstacles
 
-        check_outside_obstacles(self._r.cfg, new.x, "set_state", cur.ids)
+        for name, given, arr in (("x", x, new.x), ("v", v, new.v)):   # what the call gives
+            if given is not None and np.abs(arr).max() > MAX_COORD:
+                raise ValueError(f"set_state: {name} has values beyond {MAX_COORD:.3g} "
+                                 "(the run's float precision)")
+        if x is not None:          # only the UAVs it moves (a scatter may start some inside)
+            moved = np.nonzero(np.any(new.x != cur.x, axis=1))[0]
+            check_outside_obstacles(self._r.cfg, new.x[moved], "set_state", cur.ids[moved])
         self._r.engine.set_state(new.x, new.v, new.psi)
         self._r.last_row = None
         if self._r.out is not None and self._r.cfg.output.checkpoint_every:
@@ -144,7 +153,7 @@ class Simulation:
         if k:
             self._r.drive(until=lambda: self._r.engine.step_count >= target)
         self._close_if_ended()
-        return self._r.last_row if self._result is not None else self.metrics()
+        return self._reached()
 
     def run_phase(self, name: str) -> dict[str, Any] | None:
         """Advance until the phase ``name`` has ended (it must be now or later)."""
@@ -156,45 +165,67 @@ class Simulation:
             raise ValueError(f"run_phase: the run is past {name!r} (now {self.phase!r})")
         self._r.drive(until=lambda: order.index(self._r.ls.phase) > order.index(name))
         self._close_if_ended()
-        return self._r.last_row if self._result is not None else self.metrics()
+        return self._reached()
 
     def run(self, callback: Callable[["Simulation"], Any] | None = None,
             every: int = 1) -> RunResult:
         """Run to the end; ``callback(sim)`` every ``every`` steps, True stops the run."""
         self._alive()
-        if not isinstance(every, int) or every < 1:
-            raise ValueError(f"run: every must be an integer >= 1, got {every!r}")
+        if isinstance(every, bool) or not isinstance(every, numbers.Integral) or every < 1:
+            raise ValueError(f"run: every must be a whole number >= 1, got {every!r}")
         cb = None if callback is None else (lambda _runner: callback(self))
-        self._r.drive(callback=cb, every=every)
-        return raise_signal_of(self.close())
+        self._r.drive(callback=cb, every=int(every))
+        return self.close()
 
     def close(self) -> RunResult:
-        """End the run here (status 'stopped' unless it had ended) and release the backend."""
-        return self._close()
+        """End the run here (status 'stopped' unless it had ended) and release the backend.
+        A signal the run has taken and not yet acted on stops it as in its loop (a
+        checkpoint, 'interrupted'); a signal that stopped the run then goes on to the
+        caller, once (:func:`taichi_swarm.runner.raise_signal_of`)."""
+        res = self._close()
+        if res.interrupted_by and not self._signal_passed:
+            self._signal_passed = True
+            raise_signal_of(res)
+        return res
 
     def __enter__(self) -> "Simulation":
         return self
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if exc is None:
+            self.close()                        # (a signal it took goes on from here)
+            return
         reason = ""
-        if exc is not None and self._result is None and self._r.status == "running":
+        if self._result is None and self._r.status == "running":
             from .outputs import one_line
 
-            reason = f" by {exc_type.__name__}: {one_line(exc)}"     # in the manifest
-        self._close(reason)
+            reason = f" by {one_line(exc)}"                             # in the manifest
+        self._close(reason)                     # (the exception in flight goes on)
 
     # -- internals ------------------------------------------------------------
     def _close(self, reason: str = "") -> RunResult:
         if self._result is None:
+            if self._r.status == "running" and self._r.stop_signal is not None:
+                self._r.drive(until=lambda: True)    # the signal's stop: its checkpoint
             self._result = self._r.finish(reason)
             self._raise_if_callback_failed()
         return self._result
 
     def _close_if_ended(self) -> None:
-        """Close a run that has ended (completed, diverged, failed, interrupted); a signal
-        that stopped it goes on to the caller (:func:`taichi_swarm.runner.raise_signal_of`)."""
-        if self._r.status != "running":
-            raise_signal_of(self.close())
+        """Close a run that has ended (completed, diverged, failed, interrupted), or that
+        has taken a signal it has not acted on yet (at the last of the steps asked for);
+        a signal that stopped it goes on to the caller."""
+        if self._r.status != "running" or self._r.stop_signal is not None:
+            self.close()
+
+    def _reached(self) -> dict[str, Any] | None:
+        """The row of the state reached: the final row once the run has ended; else the
+        current metrics (a signal taken while they are computed stops the run now)."""
+        if self._result is not None:
+            return self._r.last_row
+        row = self.metrics()
+        self._close_if_ended()
+        return row
 
     def _alive(self) -> None:
         if self._result is not None:

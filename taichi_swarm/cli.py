@@ -390,10 +390,15 @@ def whole_number(low: int = 0) -> Callable[[str], int]:
     """An argparse type: a whole number >= ``low`` ('1e6' is read as 1000000)."""
     def parse(text: str) -> int:
         try:
-            v = float(text)
+            v: float | int = int(text.strip())      # exact, however large (a 64-bit seed)
         except ValueError:
-            v = math.nan
-        if not (math.isfinite(v) and v == int(v) and abs(v) < 2**63) or v < low:
+            try:
+                v = float(text)
+            except ValueError:
+                v = math.nan
+            if not (math.isfinite(v) and v == int(v) and abs(v) < 2**53):    # (exact)
+                v = math.nan
+        if v != v or v < low or abs(v) >= 2**63:
             raise argparse.ArgumentTypeError(f"must be a whole number >= {low}, got {text!r}")
         return int(v)
 

@@ -124,7 +124,7 @@ def finite_array(name: str, make: Callable[[], np.ndarray]) -> Callable[[], np.n
 
 #: the arrays of a state file (state_initial.npz, state_final.npz): a run starts from x, v
 #: and psi; its own step and ids are not used (the rows become UAVs 0..n-1)
-STATE_FILE_ARRAYS = ("x", "v", "psi", "step", "id", "frozen")
+STATE_FILE_ARRAYS = ("x", "v", "psi", "step", "id", "frozen")     # (state.STATE_KEYS + EXTRAS)
 
 
 def load_state(path: str | Path, n: int | None = None, max_abs: float = 1e300,

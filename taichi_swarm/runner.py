@@ -30,7 +30,7 @@ from .outputs import PhaseBar, RunOutputs, load_run, manifest_base, one_line, sm
 from .phases import LoopState, PhaseMachine
 from .resuming import reopen, restore
 from .rundir import RunLock, abandon, claim_run_dir
-from .signals import driving, install_signal_handlers, restore_signal_handlers
+from .signals import driving, install_signal_handlers, restore_signal_handlers, stop_only
 from .simulation import Engine
 from .state import RunResult, SwarmState
 
@@ -78,7 +78,6 @@ class Runner:
         self.n_layers0, self.r_layer0, self.start_iso = 0, [], ""
         self._bar: Any = None
         self._old_handlers: Any = None           # the signal registration's token
-        self.hard_interrupt = False
         self._t0 = self._wall0 = 0.0
 
     # -- a new run --------------------------------------------------------------
@@ -190,7 +189,6 @@ class Runner:
             self.status = "interrupted"
             self.message = f"hard interrupt at step {self.engine.step_count}"
             self.stop_signal = self.stop_signal or "KeyboardInterrupt"
-            self.hard_interrupt = True
         except Exception as exc:          # disk full, out of memory, a bug: named, never lost
             import traceback
 
@@ -209,6 +207,12 @@ class Runner:
                 except Exception as exc:
                     self.callback_error = exc
                     raise
+                except (KeyboardInterrupt, SystemExit) as exc:
+                    passed = passed_on_signal(exc)
+                    if passed is None or self.stop_signal is not None:
+                        raise
+                    self.stop_signal = passed     # a run the callback stepped took the
+                    continue                      # signal and passed it on: stop here too
                 if stop is True or stop is np.True_:
                     self.status = "stopped"
                     self.message = f"stopped by the callback at step {self.engine.step_count}"
@@ -352,9 +356,24 @@ class Runner:
         return man
 
     def _on_signal(self, signum: int, frame: Any) -> None:
+        passed_on = stop_only(signum)            # a sweep's interrupt: never "at once"
+        if passed_on is not None:
+            self.stop_signal = self.stop_signal or passed_on
+            return
         if self.stop_signal is not None:                   # a second signal: stop now
             raise KeyboardInterrupt
         self.stop_signal = signal.Signals(signum).name
+
+
+def passed_on_signal(exc: BaseException) -> str | None:
+    """The signal :func:`raise_signal_of` (or Python's own Ctrl-C) raised ``exc`` for:
+    'SIGINT' for a KeyboardInterrupt, 'SIGTERM' / 'SIGHUP' for their SystemExit codes;
+    None for any other SystemExit (a script's own exit)."""
+    if isinstance(exc, KeyboardInterrupt):
+        return "SIGINT"
+    if isinstance(exc, SystemExit) and exc.code in (128 + signal.SIGTERM, 128 + signal.SIGHUP):
+        return signal.Signals(exc.code - 128).name
+    return None
 
 
 def raise_signal_of(res: RunResult) -> RunResult:

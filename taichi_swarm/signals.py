@@ -22,6 +22,7 @@ SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 _registered: list[Any] = []     # the open runs' handlers (weak for bound methods), oldest first
 _driving: list[Any] = []        # those whose loop is running, outermost first
 _saved: dict[int, Any] = {}     # the handlers the relay replaced
+_stop_only: dict[int, str] = {}  # signals that only ask a run to stop (a sweep's workers)
 _installed = False
 
 
@@ -37,10 +38,32 @@ def _live(refs: list[Any]) -> Any:
     return None
 
 
+def stop_only(signum: int) -> str | None:
+    """The signal a run records for ``signum`` if it is one that only asks a run to stop
+    (:func:`stop_only_signals`), else None."""
+    return _stop_only.get(signum)
+
+
+def stop_only_signals(names: dict[int, str]) -> None:
+    """Make the signals of ``names`` (signal -> the name a run records) ask a run to stop
+    at the end of its step as that signal would, but never at once, however many come:
+    a sweep passes its interrupt on to its workers so, and a worker that a terminal's
+    Ctrl-C has reached too still counts one interrupt. Between runs they are ignored."""
+    _stop_only.update(names)
+    for s in names:
+        try:
+            if signal.getsignal(s) is not _relay:
+                signal.signal(s, signal.SIG_IGN)
+        except ValueError:                     # not in the main thread
+            pass
+
+
 def _relay(signum: int, frame: Any) -> None:
     h = _live(_driving) or _live(_registered)
     if h is not None:
         return h(signum, frame)
+    if signum in _stop_only:                   # (no run to stop)
+        return None
     prev = _saved.get(signum)
     if callable(prev):
         return prev(signum, frame)
@@ -53,21 +76,26 @@ def _relay(signum: int, frame: Any) -> None:
 
 def install_signal_handlers(handler: Any) -> Any:
     """Register ``handler`` (called as ``handler(signum, frame)``) for SIGINT, SIGTERM
-    and SIGHUP; returns the token :func:`restore_signal_handlers` takes. Outside the
-    main thread, where Python cannot set handlers, the relay is installed by the first
+    and SIGHUP (and the :func:`stop_only_signals`); returns the token
+    :func:`restore_signal_handlers` takes. The relay is put back where something else
+    replaced it since (that handler is the one restored at the end). Outside the main
+    thread, where Python cannot set handlers, the relay is installed by the first
     registration made in the main thread."""
     global _installed
     ref = _weak(handler)
     _registered.append(ref)
     if not _installed:
-        try:
-            old = {s: signal.signal(s, _relay) for s in SIGNALS}
-        except ValueError:                   # not in the main thread
-            pass
-        else:
-            _saved.clear()
-            _saved.update(old)
-            _installed = True
+        _saved.clear()
+    try:
+        for s in SIGNALS + tuple(_stop_only):
+            cur = signal.getsignal(s)
+            if cur is not _relay:            # (never the relay as its own predecessor)
+                signal.signal(s, _relay)
+                _saved[s] = cur if cur is not None else signal.SIG_DFL
+    except ValueError:                       # not in the main thread
+        pass
+    else:
+        _installed = True
     return ref
 
 

@@ -53,6 +53,9 @@ def check_state_arrays(x: np.ndarray, v: np.ndarray, psi: np.ndarray, what: str,
 
 
 STATE_KEYS = ("x", "v", "psi")
+#: what else a state file (and a dict of its arrays) may hold: its step and ids are not
+#: used (the rows become UAVs 0..n-1), and no UAV of a start may be frozen
+STATE_FILE_EXTRAS = ("step", "id", "frozen")
 
 
 def state_from_arrays(data: "SwarmState | dict", n: int, what: str = "init",
@@ -66,13 +69,19 @@ def state_from_arrays(data: "SwarmState | dict", n: int, what: str = "init",
 
         max_abs = MAX_COORD
     if isinstance(data, SwarmState):
-        data = {"x": data.x, "v": data.v, "psi": data.psi}
+        data = {"x": data.x, "v": data.v, "psi": data.psi,
+                **({"frozen": data.frozen} if data.frozen is not None else {})}
     if not isinstance(data, dict) or "x" not in data:
         raise ValueError(f"{what}: must be a SwarmState or a dict with an array 'x' (n, {dim})")
-    unknown = [k for k in data if k not in STATE_KEYS]
+    unknown = [k for k in data if k not in STATE_KEYS + STATE_FILE_EXTRAS]
     if unknown:
         raise ValueError(f"{what}: unknown key(s) {', '.join(map(repr, unknown))}; "
-                         f"allowed: {', '.join(STATE_KEYS)}")
+                         f"allowed: {', '.join(STATE_KEYS + STATE_FILE_EXTRAS)} "
+                         f"({', '.join(STATE_KEYS)} are used)")
+    if data.get("frozen") is not None and np.asarray(data["frozen"]).any():
+        raise ValueError(f"{what}: {int(np.count_nonzero(data['frozen']))} UAVs are marked "
+                         "frozen; a run starts with every UAV flying (freeze them with a "
+                         "[[faults]] table of action = 'freeze')")
     arrays = {}
     for name in ("x", "v", "psi"):
         if name in data and data[name] is not None:

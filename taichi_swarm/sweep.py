@@ -237,12 +237,22 @@ def _write_csv(path: Path, sweep: Sweep, rows: dict[str, dict[str, Any]]) -> Non
     atomic_write_text(path, buf.getvalue())
 
 
+#: the signals a local sweep passes its SIGINT / SIGTERM on as, to its workers: they only
+#: ask a run to stop (:func:`taichi_swarm.signals.stop_only_signals`), so that a worker a
+#: terminal's Ctrl-C has reached too still counts one interrupt, not two ("at once")
+PASSED_ON = {"SIGINT": "SIGUSR1", "SIGTERM": "SIGUSR2"}
+
+
 def _ignore_sigint() -> None:
     """Pool workers ignore SIGINT between runs (a run installs its own handler and
-    stops cleanly, resumable); the parent decides what an interrupt means."""
+    stops cleanly, resumable); the parent decides what an interrupt means, and passes
+    it on as :data:`PASSED_ON`'s signals."""
     import signal
 
+    from .signals import stop_only_signals
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    stop_only_signals({getattr(signal, v): k for k, v in PASSED_ON.items()})
 
 
 def _local(tasks: list[dict], workers: int) -> Iterable[dict]:
@@ -255,19 +265,22 @@ def _local(tasks: list[dict], workers: int) -> Iterable[dict]:
     signalled: list[int] = []
 
     def on_signal(signum: int, frame: Any) -> None:
-        """SIGINT or SIGTERM to the sweep (a terminal's Ctrl-C reaches the workers
-        themselves): each worker is sent SIGINT, which stops its run at the end of its
-        step with a checkpoint (a second signal: at once; a worker between runs ignores
-        it); the first one also stops the sweep: no new run starts."""
+        """The first SIGINT or SIGTERM to the sweep stops it (no new run starts) and is
+        passed on to every worker (:data:`PASSED_ON`): its run stops at the end of its
+        step with a checkpoint, also where the signal reached the worker itself (a
+        terminal's Ctrl-C); a worker between runs ignores it. Later ones change nothing
+        (the running runs are stopping)."""
+        if signalled:
+            return
+        signalled.append(signum)
+        passed = getattr(signal, PASSED_ON[signal.Signals(signum).name])
         procs = getattr(ex, "_processes", None) or {}     # (pid -> Process)
         for proc in list(procs.values()):
             try:
-                os.kill(proc.pid, signal.SIGINT)
+                os.kill(proc.pid, passed)
             except (OSError, AttributeError):
                 pass
-        if not signalled:
-            signalled.append(signum)
-            raise KeyboardInterrupt
+        raise KeyboardInterrupt
 
     # (installed even where SIGINT came in ignored, as a run installs its own)
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -370,6 +383,8 @@ def run_sweep(path: str | Path, executor: str = "local", address: str | None = N
     """Run (or resume) a sweep; returns the path of its sweep.csv."""
     from .backend import checked_threads
 
+    if threads_per_worker == 0 and not isinstance(threads_per_worker, bool):
+        threads_per_worker = None                  # (0: the sweep file's value)
     checked_threads(threads_per_worker, "threads_per_worker", low=1, none_ok=True)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
         raise ValueError(f"workers: must be a whole number >= 0 (0 = one per "

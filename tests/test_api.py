@@ -154,6 +154,22 @@ def test_init_from_arrays(backend):
                 sim.step(bad)
         sim.step(np.int64(2))
         assert sim.step_count == 2
+    # UAVs a scatter started inside a disc: a change of v or psi, or a move of others,
+    # is not refused for them (only the UAVs a call moves are checked)
+    inside = cfg.replace(obstacles=dataclasses.replace(cfg.obstacles,
+                                                      discs=((x[3, 0], x[3, 1], 0.5),)))
+    with ts.Simulation(inside, init={"x": x + [100.0, 0.0]}) as sim:
+        sim._r.engine.set_state(x, np.zeros_like(x), np.zeros(27))  # (UAV 3 in the disc)
+        sim.set_state(psi=np.full(27, 0.5))
+        moved = sim.state().x
+        moved[7] += [1.0, 0.0]
+        sim.set_state(x=moved)
+    # a run's state file as a dict of its arrays (step, id, frozen: not used)
+    final = {"x": x, "v": np.zeros_like(x), "psi": np.zeros(27), "step": np.int64(9),
+             "id": np.arange(27), "frozen": np.zeros(27, bool)}
+    ts.Simulation(cfg, init=final).close()
+    with pytest.raises(ValueError, match="2 UAVs are marked frozen"):
+        ts.Simulation(cfg, init={**final, "frozen": np.arange(27) < 2})
     with pytest.raises(ts.ConfigError, match="init"):
         ts.Config(init=x)                            # arrays go to Simulation(init=...)
 
@@ -242,6 +258,39 @@ for sig, name in ((signal.SIGINT, "a"), (signal.SIGTERM, "b")):
     print(man["status"], (out / name / "checkpoint.npz").is_file(), s2.result.interrupted_by)
 res = ts.resume(out / "a")
 print("resumed", res.status)
+
+def status(name):
+    man = json.loads((out / name / "manifest.json").read_text())
+    return man["status"], (out / name / "checkpoint.npz").is_file()
+
+# nested: a run stepped from another's callback takes the signal; both stop gracefully
+outer = ts.Simulation(cfg, out_dir=out / "outer")
+def step_inner(s):
+    if s.step_count == 20:
+        ts.Simulation(cfg.replace(seed=3), out_dir=out / "inner").run(callback=kill_at(5, signal.SIGINT))
+try:
+    outer.run(callback=step_inner)
+    print("not raised")
+except KeyboardInterrupt:
+    print("nested", status("outer"), status("inner"))
+# a signal between steps: the block's end stops the run and passes the signal on
+try:
+    with ts.Simulation(cfg, out_dir=out / "between") as sim:
+        sim.step(3)
+        os.kill(os.getpid(), signal.SIGTERM)
+    print("not raised")
+except SystemExit as exc:
+    print("between", exc.code, status("between"))
+# a handler set by someone else while a run is open: the next run takes its signals again
+s1 = ts.Simulation(cfg)
+signal.signal(signal.SIGINT, signal.default_int_handler)
+try:
+    ts.Simulation(cfg, out_dir=out / "replaced").run(callback=kill_at(10, signal.SIGINT))
+    print("not raised")
+except KeyboardInterrupt:
+    print("replaced", status("replaced"))
+s1.close()
+print("handler", signal.getsignal(signal.SIGINT) is signal.default_int_handler)
 '''
 
 
@@ -257,7 +306,11 @@ def test_signals_reach_the_run_then_the_script_whatever_order_runs_close(tmp_pat
         "restored True True",
         "KeyboardInterrupt interrupted", "interrupted True SIGINT",
         "SystemExit 143", "interrupted True SIGTERM",
-        "resumed completed"], p.stdout + p.stderr
+        "resumed completed",
+        "nested ('interrupted', True) ('interrupted', True)",
+        "between 143 ('interrupted', True)",
+        "replaced ('interrupted', True)",
+        "handler True"], p.stdout + p.stderr
 
 
 def test_reading_the_metrics_between_steps_changes_no_later_step(backend):

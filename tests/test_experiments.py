@@ -392,3 +392,14 @@ def test_every_script_refuses_a_bad_number_in_one_line(capsys, script, args, fie
         mod.main(args)
     err = capsys.readouterr().err.strip().splitlines()
     assert exc.value.code == 2 and len(err) == 1 and f"error: {field}: must be" in err[0], err
+
+
+def test_whole_numbers_are_read_exactly():
+    from taichi_swarm.cli import whole_number
+
+    parse = whole_number(0)
+    assert parse("12345678901234567") == 12345678901234567          # (not through a float)
+    assert parse(str(2 ** 63 - 1)) == 2 ** 63 - 1 and parse("1e6") == 1_000_000
+    for bad in (str(2 ** 63), "1.5", "nan", "-1", "1e30", "x"):
+        with pytest.raises(Exception, match="must be a whole number"):
+            parse(bad)

@@ -209,15 +209,20 @@ def test_sigint_at_once_and_to_a_sweep(tmp_path):
     # to the sweep's own process (not the group: the workers hear it from the sweep), also
     # where SIGINT came in ignored (a background job of a script): the running run stops
     # with a checkpoint, no other run starts
-    for k, ignored in enumerate((False, True)):
+    # and to the whole group, as a terminal's Ctrl-C: the worker hears it twice (from the
+    # terminal and from the sweep), and still stops once, with a checkpoint
+    for k, (ignored, group) in enumerate(((False, False), (True, False), (False, True))):
         out = tmp_path / f"sw{k}"
         proc = subprocess.Popen(
             [sys.executable, "-m", "taichi_swarm", "sweep", str(sf), "--out", str(out),
              "--workers", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            preexec_fn=lambda ign=ignored: signal.signal(
+            start_new_session=group, preexec_fn=lambda ign=ignored: signal.signal(
                 signal.SIGINT, signal.SIG_IGN if ign else signal.SIG_DFL))
         assert wait_for_rows(out / "run0000_seed=0" / "metrics.csv", 50, proc)
-        proc.send_signal(signal.SIGINT)
+        if group:
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
         assert proc.returncode == 130 and "Traceback" not in err, err
         assert len(err.strip().splitlines()) == 1, err

@@ -50,7 +50,8 @@ def test_injected_nan_is_caught_within_guard_interval(backend, tmp_path, monkeyp
 
 
 def test_huge_dt_is_caught(backend):
-    res = ts.run(small_config(model__dt=50.0, output__log_every=1000, output__guard_every=5))
+    res = ts.run(small_config(model__dt=50.0, output__log_every=1000, output__guard_every=5,
+                              migration__enabled=False))    # (20 s: not one step of 50 s)
     assert res.status == "diverged"
     assert int(res.message.split()[1].rstrip(":")) <= 5
 

@@ -229,9 +229,10 @@ class Config:
                f"(auto: {self.closing_times} closing times of {self.closing_steps} steps + 1000) at most "
                f"{MAX_STEPS:g}; set it, or a larger model.dt or model.zeta", self.formation_max_steps)
         _check(not self.migration.enabled or self.migration.duration == 0
-               or self.migration.duration >= 0.5 * self.model.dt, "migration.duration",
-               f"0 or at least half a step of model.dt = {self.model.dt:g} s (it is rounded "
-               "to whole steps)", self.migration.duration)
+               or self.migration.duration / self.model.dt >= 1
+               or round(self.migration.duration / self.model.dt) >= 1, "migration.duration",
+               f"0 or at least one step of model.dt = {self.model.dt:g} s once rounded to "
+               "whole steps", self.migration.duration)
         _check(not self.migration.enabled or self.migration.duration / self.model.dt
                <= MAX_STEPS, "migration.duration",
                f"<= {MAX_STEPS:g} steps of model.dt = {self.model.dt:g} s "
