@@ -69,6 +69,12 @@ def test_configs_built_in_python_are_canonical(tmp_path, monkeypatch):
     assert type(a.n) is int and type(a.formation.max_steps) is int and a.model.r == (2.0, 4.0)
     assert "max_steps = 50\n" in config_to_toml(a)
     assert config_from_dict({"n": np.int64(30)}).n == 30
+    from pathlib import Path
+
+    assert Config(model=ModelConfig(r=np.array([2.0, 4.0]))).model.r == (2.0, 4.0)
+    assert Config(init=Path("start.npz")).init == str(tmp_path / "start.npz")
+    with pytest.raises(ConfigError, match="^model.k1: must be a finite number, got an integer"):
+        Config(model=ModelConfig(k1=10 ** 400))
 
 
 def test_toml_round_trip_gives_the_same_config(tmp_path):

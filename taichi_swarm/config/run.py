@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,6 +121,8 @@ class Config:
                 object.__setattr__(self, f.name, tuple(_canonical_section(f"faults[{k}]", x)
                                                        for k, x in enumerate(val)))
             else:
+                if f.name == "init" and isinstance(val, os.PathLike):
+                    val = os.fspath(val)
                 if f.name == "init" and not isinstance(val, str):
                     continue                      # refused below, with what to do instead
                 val = _coerce(f.name, tp, val)

@@ -408,8 +408,11 @@ def _coerce(name: str, tp: Any, value: Any) -> Any:
     origin = typing.get_origin(tp)
     if origin is tuple:
         args = typing.get_args(tp)
+        np = sys.modules.get("numpy")
+        if np is not None and isinstance(value, np.ndarray):
+            value = value.tolist()                 # (a numpy array: its values)
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{name}: must be a list, got {value!r}")
+            raise ConfigError(f"{name}: must be a list, got {toml_text(value)[:60]}")
         return tuple(_coerce(f"{name}[{k}]", args[0], v) for k, v in enumerate(value))
     if tp is bool:
         if not isinstance(value, _bool_types()):
@@ -425,7 +428,11 @@ def _coerce(name: str, tp: Any, value: Any) -> Any:
     if tp is float:
         if isinstance(value, _bool_types()) or not isinstance(value, numbers.Real):
             raise ConfigError(f"{name}: must be a number, got {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:                      # (an integer beyond any float)
+            raise ConfigError(f"{name}: must be a finite number, got an integer of "
+                              f"{len(str(abs(int(value))))} digits") from None
         if not math.isfinite(value):
             raise ConfigError(f"{name}: must be a finite number, got {value!r}")
         return value
