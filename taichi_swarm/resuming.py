@@ -97,6 +97,13 @@ def reopen(run_dir: str | Path, arch: str | None, threads: int | None) -> Reopen
 
             m_threads = min(int(m_threads), thread_limit())
         ck = load_checkpoint(ck_path, cfg, run_dir)
+        frames_written = int(ck.get("trajectory_frames", 0))
+        if frames_written and not (run_dir / "trajectory.gsd").is_file():
+            raise ValueError(f"resume: {run_dir}: trajectory.gsd is missing (the run had "
+                             f"written {frames_written} frames into it); put it back")
+        if cfg.output.frame_every and not (run_dir / "frames").is_dir():
+            raise ValueError(f"resume: {run_dir}: frames/ is missing (the run draws a frame "
+                             f"every {cfg.output.frame_every} steps); put it back")
         lock.write_pid()
         return Reopened(run_dir, cfg, man, ck, lock, arch or m_arch,
                         threads if threads is not None else m_threads,

@@ -379,3 +379,26 @@ def test_a_resume_after_set_state_continues_the_changed_run(backend, tmp_path):
     done = ref.run()
     assert resumed.status == done.status == "completed"
     np.testing.assert_array_equal(resumed.final_state.x, done.final_state.x)
+
+
+@pytest.mark.slow     # 10 s (the frame writer's kernels)
+def test_resume_refuses_a_run_whose_frames_or_trajectory_were_moved_away(backend, tmp_path):
+    """Deleted CSVs were refused, deleted frame outputs were started again from the
+    checkpoint (the earlier frames silently gone); now both are refused."""
+    pytest.importorskip("gsd")
+    import shutil
+
+    out = tmp_path / "r"
+    sim = ts.Simulation(paper("output.checkpoint_every=20", "output.trajectory_every=5",
+                              "output.frame_every=10", "output.frame_size=160"), out_dir=out)
+    sim.step(25)
+    assert sim.close().status == "stopped"
+    (out / "trajectory.gsd").rename(tmp_path / "t.gsd")
+    with pytest.raises(ValueError, match="trajectory.gsd is missing"):
+        ts.resume(out)
+    (tmp_path / "t.gsd").rename(out / "trajectory.gsd")
+    shutil.move(out / "frames", tmp_path / "frames")
+    with pytest.raises(ValueError, match="frames/ is missing"):
+        ts.resume(out)
+    shutil.move(tmp_path / "frames", out / "frames")
+    assert ts.resume(out).status == "completed"
