@@ -285,17 +285,39 @@ def _fmt(v: Any) -> str:
 
 
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """A CSV log as columns: numeric columns as float64 arrays, others as str arrays."""
+    """A CSV log as columns: numeric columns as float64 arrays, others (``phase``) as str
+    arrays. A last row cut short (a run stopped while writing it) is left out; ValueError
+    (one line naming the file and line) for a short or long row before it, or a cell that
+    is not a number in a column of numbers (a damaged file)."""
     with open(path, newline="") as fh:
         rows = list(csv.reader(fh))
     if not rows:
         return {}
-    head, body = rows[0], [r for r in rows[1:] if len(r) == len(rows[0])]
+    head = rows[0]
+    body = rows[1:]
+    if body and len(body[-1]) < len(head):
+        body = body[:-1]                           # (being written, or cut when stopped)
+    for k, r in enumerate(body):
+        if len(r) != len(head):
+            raise ValueError(f"{path}: line {k + 2} has {len(r)} fields, the header "
+                             f"{len(head)} (a damaged file)")
     out: dict[str, np.ndarray] = {}
     for j, name in enumerate(head):
         col = [r[j] for r in body]
         try:       # numbers; an empty cell (a removed UAV's yaw) is NaN
             out[name] = np.asarray([c if c != "" else "nan" for c in col], dtype=np.float64)
         except ValueError:
+            bad = [k for k, c in enumerate(col) if c != "" and not _is_number(c)]
+            if len(bad) < len(col) - col.count("") and body:     # numbers but for a few
+                raise ValueError(f"{path}: line {bad[0] + 2}: {name} = {col[bad[0]][:40]!r} is "
+                                 "not a number (a damaged file)") from None
             out[name] = np.asarray(col, dtype=str)
     return out
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

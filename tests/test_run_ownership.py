@@ -480,3 +480,21 @@ def test_a_refused_command_writes_nothing_into_a_finished_run(tmp_path, capsys):
     assert "not empty" in _refused(["run", PAPER, "--out", out, *SHORT], capsys)
     assert "already completed" in _refused(["resume", out], capsys)
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
+def test_plot_refuses_a_damaged_metrics_csv(tmp_path, capsys):
+    """A short row before the last, or a word in a column of numbers, was dropped or
+    read as text; a cut last row (a run stopped while writing it) is still left out."""
+    out = tmp_path / "r"
+    assert cli("run", PAPER, "--out", out, *SHORT).returncode == 0
+    good = (out / "metrics.csv").read_text()
+    from taichi_swarm.io import read_csv
+
+    (out / "metrics.csv").write_text(good + "1,2,3")          # cut while being written
+    assert len(read_csv(out / "metrics.csv")["step"]) == good.count("\n") - 1
+    (out / "metrics.csv").write_text(good + "1,2,3\n" + good.splitlines()[-1] + "\n")
+    assert "has 3 fields, the header" in _refused(["plot", out], capsys)
+    lines = good.splitlines()
+    lines[3] = "x" + lines[3][lines[3].index(","):]
+    (out / "metrics.csv").write_text("\n".join(lines) + "\n")
+    assert "line 4: step = 'x' is not a number" in _refused(["plot", out], capsys)
