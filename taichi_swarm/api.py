@@ -117,8 +117,9 @@ class Simulation:
     def set_state(self, x: np.ndarray | None = None, v: np.ndarray | None = None,
                   psi: np.ndarray | None = None) -> None:
         """Replace positions, velocities and/or yaws, given by UAV id as :meth:`state`
-        returns them (rows in ``state().ids`` order), with an init file's checks (finite,
-        within the coordinate bound, outside the obstacles). The layer graph is kept. Under
+        returns them (rows in ``state().ids`` order), checked: finite, the arrays given
+        within the coordinate bound, the UAVs it moves outside the obstacles (UAVs a
+        scatter started inside a disc may stay there). The layer graph is kept. Under
         ``[realism]`` the delayed and broadcast views start again from the new state
         (even for the same values: the run is then not the same bytes). A run that writes
         checkpoints writes one now, so that a resume starts from the changed state."""
@@ -200,7 +201,8 @@ class Simulation:
             from .outputs import one_line
 
             reason = f" by {one_line(exc)}"                             # in the manifest
-        self._close(reason)                     # (the exception in flight goes on)
+        self._signal_passed = True    # (the exception in flight goes on, in a signal's stead)
+        self._close(reason)
 
     # -- internals ------------------------------------------------------------
     def _close(self, reason: str = "") -> RunResult:
@@ -235,6 +237,7 @@ class Simulation:
         err = self._r.callback_error
         if err is not None:
             self._r.callback_error = None
+            self._signal_passed = True        # (the callback's error goes on instead)
             if self._result is None:
                 self._result = self._r.finish()
             raise err

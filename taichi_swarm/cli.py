@@ -389,18 +389,17 @@ def script_parser(description: str) -> argparse.ArgumentParser:
 def whole_number(low: int = 0) -> Callable[[str], int]:
     """An argparse type: a whole number >= ``low`` ('1e6' is read as 1000000)."""
     def parse(text: str) -> int:
-        try:
-            v: float | int = int(text.strip())      # exact, however large (a 64-bit seed)
-        except ValueError:
-            try:
-                v = float(text)
-            except ValueError:
-                v = math.nan
-            if not (math.isfinite(v) and v == int(v) and abs(v) < 2**53):    # (exact)
-                v = math.nan
-        if v != v or v < low or abs(v) >= 2**63:
+        import decimal
+
+        try:                                   # exact, however large (a 64-bit seed, 1e18)
+            d = decimal.Decimal(text.strip())
+            v = int(d) if d.is_finite() and d == d.to_integral_value() \
+                and abs(d) < 2**63 else None
+        except (decimal.InvalidOperation, ValueError):
+            v = None
+        if v is None or v < low:
             raise argparse.ArgumentTypeError(f"must be a whole number >= {low}, got {text!r}")
-        return int(v)
+        return v
 
     return parse
 

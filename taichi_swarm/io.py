@@ -286,17 +286,19 @@ def _fmt(v: Any) -> str:
 
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
     """A CSV log as columns: numeric columns as float64 arrays, others (``phase``) as str
-    arrays. A last row cut short (a run stopped while writing it) is left out; ValueError
+    arrays. A last row without its line end (a run stopped while writing it; the logs
+    write whole lines) is left out; ValueError
     (one line naming the file and line) for a short or long row before it, or a cell that
     is not a number in a column of numbers (a damaged file)."""
     with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
+        text = fh.read()
+    rows = list(csv.reader(io.StringIO(text)))
     if not rows:
         return {}
     head = rows[0]
     body = rows[1:]
-    if body and len(body[-1]) < len(head):
-        body = body[:-1]                           # (being written, or cut when stopped)
+    if body and not text.endswith("\n"):
+        body = body[:-1]          # a row without its line end: being written, or cut short
     for k, r in enumerate(body):
         if len(r) != len(head):
             raise ValueError(f"{path}: line {k + 2} has {len(r)} fields, the header "

@@ -78,6 +78,7 @@ class Runner:
         self.n_layers0, self.r_layer0, self.start_iso = 0, [], ""
         self._bar: Any = None
         self._old_handlers: Any = None           # the signal registration's token
+        self._finishing = False
         self._t0 = self._wall0 = 0.0
 
     # -- a new run --------------------------------------------------------------
@@ -201,18 +202,18 @@ class Runner:
         while self.status == "running":
             if not self._iterate():
                 break
-            if callback is not None and self.engine.step_count % every == 0:
+            if callback is not None and self.engine.step_count % every == 0 \
+                    and self.stop_signal is None:       # (a run that took one is stopping)
                 try:
                     stop = callback(self)
                 except Exception as exc:
                     self.callback_error = exc
                     raise
-                except (KeyboardInterrupt, SystemExit) as exc:
-                    passed = passed_on_signal(exc)
-                    if passed is None or self.stop_signal is not None:
-                        raise
-                    self.stop_signal = passed     # a run the callback stepped took the
-                    continue                      # signal and passed it on: stop here too
+                except (PassedOnInterrupt, PassedOnExit) as exc:
+                    # a run the callback stepped took the signal and passed it on: this
+                    # run stops at its next step too (its own second signal stops it at once)
+                    self.stop_signal = self.stop_signal or passed_on_signal(exc)
+                    continue
                 if stop is True or stop is np.True_:
                     self.status = "stopped"
                     self.message = f"stopped by the callback at step {self.engine.step_count}"
@@ -310,26 +311,29 @@ class Runner:
         status, message = self.status, self.message
         if status == "running":                     # ended from outside (the API's close)
             status, message = "stopped", f"closed at step {eng.step_count}{reason}"
-        restore_signal_handlers(self._old_handlers)
-        if self._bar is not None:
-            self._bar.close()
-            self._bar = None
-        close_err = self.outputs.close()            # the logs first: nothing written is lost
-        wall = self._wall0 + time.perf_counter() - self._t0
-        final_state = self.state_by_id()
-        summary = self.machine.summary(self.last_row, eng.step_count)
-        skipped = [f.step for f in cfg.faults[ls.faults_applied:]]
-        if skipped and status == "completed":
-            summary["faults_not_applied"] = skipped
-            message = (message + "; " if message else "") + (
-                f"faults at steps {skipped} not applied: the run ended at step {eng.step_count}")
-        status, message = self.outputs.finish(eng, status, message, close_err, lambda st, msg: self._manifest(
-            st, {"end": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                 "wall_time_s": round(wall, 3), "steps": eng.step_count, "start_state": ls.start,
-                 "message": msg, "resumed_at": ls.resumed_at, "summary": summary}),
-            state=final_state)
-        if self.lock is not None:
-            self.lock.release()
+        self._finishing = True          # a signal now is recorded, never raised mid-write
+        try:
+            if self._bar is not None:
+                self._bar.close()
+                self._bar = None
+            close_err = self.outputs.close()            # the logs first: nothing written is lost
+            wall = self._wall0 + time.perf_counter() - self._t0
+            final_state = self.state_by_id()
+            summary = self.machine.summary(self.last_row, eng.step_count)
+            skipped = [f.step for f in cfg.faults[ls.faults_applied:]]
+            if skipped and status == "completed":
+                summary["faults_not_applied"] = skipped
+                message = (message + "; " if message else "") + (
+                    f"faults at steps {skipped} not applied: the run ended at step {eng.step_count}")
+            status, message = self.outputs.finish(eng, status, message, close_err, lambda st, msg: self._manifest(
+                st, {"end": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                     "wall_time_s": round(wall, 3), "steps": eng.step_count, "start_state": ls.start,
+                     "message": msg, "resumed_at": ls.resumed_at, "summary": summary}),
+                state=final_state)
+            if self.lock is not None:
+                self.lock.release()
+        finally:
+            restore_signal_handlers(self._old_handlers)
         ids = eng.ids.copy()
         eng.release()
         self.status = status
@@ -357,23 +361,27 @@ class Runner:
 
     def _on_signal(self, signum: int, frame: Any) -> None:
         passed_on = stop_only(signum)            # a sweep's interrupt: never "at once"
-        if passed_on is not None:
-            self.stop_signal = self.stop_signal or passed_on
+        if passed_on is not None or self._finishing:    # (or its files being closed)
+            self.stop_signal = self.stop_signal or passed_on or signal.Signals(signum).name
             return
         if self.stop_signal is not None:                   # a second signal: stop now
             raise KeyboardInterrupt
         self.stop_signal = signal.Signals(signum).name
 
 
-def passed_on_signal(exc: BaseException) -> str | None:
-    """The signal :func:`raise_signal_of` (or Python's own Ctrl-C) raised ``exc`` for:
-    'SIGINT' for a KeyboardInterrupt, 'SIGTERM' / 'SIGHUP' for their SystemExit codes;
-    None for any other SystemExit (a script's own exit)."""
-    if isinstance(exc, KeyboardInterrupt):
-        return "SIGINT"
-    if isinstance(exc, SystemExit) and exc.code in (128 + signal.SIGTERM, 128 + signal.SIGHUP):
+class PassedOnInterrupt(KeyboardInterrupt):
+    """A SIGINT a run took and, once stopped, passes on to its caller."""
+
+
+class PassedOnExit(SystemExit):
+    """A SIGTERM or SIGHUP a run took and, once stopped, passes on (code 128 + signal)."""
+
+
+def passed_on_signal(exc: BaseException) -> str:
+    """The signal :func:`raise_signal_of` raised ``exc`` for."""
+    if isinstance(exc, PassedOnExit):
         return signal.Signals(exc.code - 128).name
-    return None
+    return "SIGINT"
 
 
 def raise_signal_of(res: RunResult) -> RunResult:
@@ -386,8 +394,8 @@ def raise_signal_of(res: RunResult) -> RunResult:
         return res
     where = f" ({res.run_dir})" if res.run_dir is not None else ""
     if sig in ("SIGINT", "KeyboardInterrupt"):
-        raise KeyboardInterrupt(f"{res.status}: {res.message}{where}")
-    raise SystemExit(128 + int(signal.Signals[sig]))
+        raise PassedOnInterrupt(f"{res.status}: {res.message}{where}")
+    raise PassedOnExit(128 + int(signal.Signals[sig]))
 
 
 def run(cfg: Config, out_dir: str | Path | None = None, *, arch: str = "cpu", threads: int = 0,

@@ -5,8 +5,8 @@ Several runs may be open in one process (the steppable API), opened and closed i
 order. One relay is installed for the three signals while any run is registered, and
 the handlers found before the first one are put back when the last one leaves. A
 signal goes to the run whose loop is running (the innermost, if loops nest through a
-callback), else to the run opened last that is still open, else to the handler the
-relay replaced (a run a script dropped without closing it is held weakly: once
+callback), else to every run still open (each stops at its next step or its close),
+else to the handler the relay replaced (a run a script dropped without closing it is held weakly: once
 collected, it no longer takes signals).
 """
 
@@ -59,9 +59,20 @@ def stop_only_signals(names: dict[int, str]) -> None:
 
 
 def _relay(signum: int, frame: Any) -> None:
-    h = _live(_driving) or _live(_registered)
+    h = _live(_driving)
     if h is not None:
         return h(signum, frame)
+    runs = [h for h in (r() for r in _registered) if h is not None]
+    if runs:                  # none is stepping: every open run stops at its next step
+        stop_now = None       # (or at its close); a second signal stops them at once
+        for h in runs:
+            try:
+                h(signum, frame)
+            except KeyboardInterrupt as exc:
+                stop_now = exc
+        if stop_now is not None:
+            raise stop_now
+        return None
     if signum in _stop_only:                   # (no run to stop)
         return None
     prev = _saved.get(signum)
@@ -81,9 +92,17 @@ def install_signal_handlers(handler: Any) -> Any:
     replaced it since (that handler is the one restored at the end). Outside the main
     thread, where Python cannot set handlers, the relay is installed by the first
     registration made in the main thread."""
-    global _installed
     ref = _weak(handler)
     _registered.append(ref)
+    _ensure_relay()
+    return ref
+
+
+def _ensure_relay() -> None:
+    """Install the relay where it is not the handler (first: save what it replaces; later,
+    where something replaced it meanwhile: the first saved handler stays the one to put
+    back). Nothing outside the main thread."""
+    global _installed
     if not _installed:
         _saved.clear()
     try:
@@ -91,12 +110,11 @@ def install_signal_handlers(handler: Any) -> Any:
             cur = signal.getsignal(s)
             if cur is not _relay:            # (never the relay as its own predecessor)
                 signal.signal(s, _relay)
-                _saved[s] = cur if cur is not None else signal.SIG_DFL
+                _saved.setdefault(s, cur if cur is not None else signal.SIG_DFL)
     except ValueError:                       # not in the main thread
         pass
     else:
         _installed = True
-    return ref
 
 
 def restore_signal_handlers(token: Any) -> None:
@@ -124,6 +142,8 @@ class driving:
 
     def __enter__(self) -> "driving":
         _driving.append(self.token)
+        if _installed:
+            _ensure_relay()                  # (put back if replaced since the run opened)
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -61,7 +61,8 @@ STATE_FILE_EXTRAS = ("step", "id", "frozen")
 def state_from_arrays(data: "SwarmState | dict", n: int, what: str = "init",
                       dim: int = 2, max_abs: float | None = None) -> SwarmState:
     """A SwarmState from a SwarmState or a dict of arrays (x (n, dim) required; v, psi
-    default 0), checked: only the keys x, v, psi; real numbers, shapes, finite, n rows,
+    default 0), checked: only the keys x, v, psi and a state file's step, id, frozen
+    (unused; no UAV frozen); real numbers, shapes, finite, n rows,
     and |x|, |v| at most ``max_abs`` (default: the config's bound on coordinates, that of
     an init file)."""
     if max_abs is None:

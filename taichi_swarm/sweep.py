@@ -260,6 +260,10 @@ def _local(tasks: list[dict], workers: int) -> Iterable[dict]:
     import signal
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
+    passed_on = [getattr(signal, v) for v in PASSED_ON.values()]
+    # the workers inherit these ignored from their start on (one still starting up is not
+    # ended by them); in a worker a run's relay takes them
+    old = {s: signal.signal(s, signal.SIG_IGN) for s in passed_on}
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                              initializer=_ignore_sigint)
     signalled: list[int] = []
@@ -268,10 +272,11 @@ def _local(tasks: list[dict], workers: int) -> Iterable[dict]:
         """The first SIGINT or SIGTERM to the sweep stops it (no new run starts) and is
         passed on to every worker (:data:`PASSED_ON`): its run stops at the end of its
         step with a checkpoint, also where the signal reached the worker itself (a
-        terminal's Ctrl-C); a worker between runs ignores it. Later ones change nothing
-        (the running runs are stopping)."""
-        if signalled:
-            return
+        terminal's Ctrl-C); a worker between runs ignores it. Each later one is passed
+        on again (a worker that was starting a run stops it then; passed on, a signal
+        never stops a run at once: a terminal's second Ctrl-C, which reaches the workers
+        themselves, does)."""
+        first = not signalled
         signalled.append(signum)
         passed = getattr(signal, PASSED_ON[signal.Signals(signum).name])
         procs = getattr(ex, "_processes", None) or {}     # (pid -> Process)
@@ -280,10 +285,11 @@ def _local(tasks: list[dict], workers: int) -> Iterable[dict]:
                 os.kill(proc.pid, passed)
             except (OSError, AttributeError):
                 pass
-        raise KeyboardInterrupt
+        if first:
+            raise KeyboardInterrupt
 
     # (installed even where SIGINT came in ignored, as a run installs its own)
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    old.update({s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)})
     pending = list(tasks)
     running: set = set()
     try:
@@ -296,7 +302,7 @@ def _local(tasks: list[dict], workers: int) -> Iterable[dict]:
                 yield f.result()
     finally:   # on an interrupt no new run starts; the running ones write their checkpoints
         signalled.append(0)                   # (a signal now is passed on, not raised)
-        ex.shutdown(wait=True, cancel_futures=True)
+        ex.shutdown(wait=True, cancel_futures=True)     # (the stopping runs checkpoint)
         for s, h in old.items():
             signal.signal(s, h)
 

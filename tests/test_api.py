@@ -291,6 +291,26 @@ except KeyboardInterrupt:
     print("replaced", status("replaced"))
 s1.close()
 print("handler", signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+# two open, a signal between steps: both stop, each passes it on once
+a = ts.Simulation(cfg, out_dir=out / "two_a")
+b = ts.Simulation(cfg, out_dir=out / "two_b")
+a.step(2); b.step(2)
+os.kill(os.getpid(), signal.SIGINT)
+for sim in (a, b):
+    try:
+        sim.run()
+        print("not raised")
+    except KeyboardInterrupt:
+        pass
+print("two", status("two_a"), status("two_b"), a.close().status)
+# a with block whose body raised after a signal: the body's error goes on, nothing later
+try:
+    with ts.Simulation(cfg, out_dir=out / "body") as sim:
+        sim.step(2)
+        os.kill(os.getpid(), signal.SIGTERM)
+        raise ValueError("the body's own")
+except ValueError:
+    print("body", status("body"), sim.close().status)
 '''
 
 
@@ -310,7 +330,9 @@ def test_signals_reach_the_run_then_the_script_whatever_order_runs_close(tmp_pat
         "nested ('interrupted', True) ('interrupted', True)",
         "between 143 ('interrupted', True)",
         "replaced ('interrupted', True)",
-        "handler True"], p.stdout + p.stderr
+        "handler True",
+        "two ('interrupted', True) ('interrupted', True) interrupted",
+        "body ('interrupted', True) interrupted"], p.stdout + p.stderr
 
 
 def test_reading_the_metrics_between_steps_changes_no_later_step(backend):

@@ -400,6 +400,7 @@ def test_whole_numbers_are_read_exactly():
     parse = whole_number(0)
     assert parse("12345678901234567") == 12345678901234567          # (not through a float)
     assert parse(str(2 ** 63 - 1)) == 2 ** 63 - 1 and parse("1e6") == 1_000_000
+    assert parse("1e18") == 10 ** 18 and parse("1.5e3") == 1500
     for bad in (str(2 ** 63), "1.5", "nan", "-1", "1e30", "x"):
         with pytest.raises(Exception, match="must be a whole number"):
             parse(bad)
