@@ -6,8 +6,8 @@ order. One relay is installed for the three signals while any run is registered,
 the handlers found before the first one are put back when the last one leaves. A
 signal goes to the run whose loop is running (the innermost, if loops nest through a
 callback), else to every run still open (each stops at its next step or its close),
-else to the handler the relay replaced (a run a script dropped without closing it is held weakly: once
-collected, it no longer takes signals).
+else to the handler the relay replaced (a run a script dropped without closing it is
+held weakly: once collected, it no longer takes signals).
 """
 
 from __future__ import annotations
