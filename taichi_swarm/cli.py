@@ -114,15 +114,12 @@ def _load(args: argparse.Namespace):
 
 def check_threads(threads: int | None, name: str = "--threads", low: int = 0) -> None:
     """ConfigError unless ``threads`` is in [low, :func:`backend.thread_limit`]."""
-    from .backend import THREAD_LIMIT_NOTE, thread_limit
+    from .backend import checked_threads
 
-    if threads is None:
-        return
-    limit = thread_limit()
-    if not low <= threads <= limit:
-        auto = "0 = automatic; " if low == 0 else ""
-        raise ConfigError(f"{name}: must be in [{low}, {limit}] ({auto}{THREAD_LIMIT_NOTE}), "
-                          f"got {threads}")
+    try:
+        checked_threads(threads, name, low, none_ok=True)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -20,7 +20,7 @@ from typing import Any, BinaryIO, Callable, Iterable, Iterator
 
 import numpy as np
 
-from .state import InitialState, check_state_arrays
+from .state import InitialState, state_from_arrays
 
 STATE_KEYS = ("x", "v", "psi", "step")
 
@@ -122,11 +122,6 @@ def finite_array(name: str, make: Callable[[], np.ndarray]) -> Callable[[], np.n
     return checked
 
 
-#: the arrays of a state file (state_initial.npz, state_final.npz): a run starts from x, v
-#: and psi; its own step and ids are not used (the rows become UAVs 0..n-1)
-STATE_FILE_ARRAYS = ("x", "v", "psi", "step", "id", "frozen")     # (state.STATE_KEYS + EXTRAS)
-
-
 def load_state(path: str | Path, n: int | None = None, max_abs: float = 1e300,
                dim: int = 2) -> InitialState:
     """Read a state file; x (n, dim) is required, v and psi default to 0. A run started from
@@ -146,30 +141,13 @@ def load_state(path: str | Path, n: int | None = None, max_abs: float = 1e300,
         raise ValueError(f"{what}: not a readable .npz state file ({type(exc).__name__})") from None
     if "x" not in data:
         raise ValueError(f"{what}: no array 'x' (n, {dim}) in the file")
-    unknown = sorted(set(data) - set(STATE_FILE_ARRAYS))
-    if unknown:
-        raise ValueError(f"{what}: unknown array(s) {', '.join(unknown)} (a state file holds "
-                         f"{', '.join(STATE_FILE_ARRAYS)}; x, v, psi are read)")
-    if "frozen" in data and np.asarray(data["frozen"]).any():
-        raise ValueError(f"{what}: {int(np.count_nonzero(data['frozen']))} UAVs are marked "
-                         "frozen; a run starts with every UAV flying (freeze them with a "
-                         "[[faults]] table of action = 'freeze')")
-    for name in ("x", "v", "psi"):
-        if name in data and not (np.issubdtype(data[name].dtype, np.floating)
-                                 or np.issubdtype(data[name].dtype, np.integer)):
-            raise ValueError(f"{what}: {name} must be an array of real numbers, "
-                             f"got dtype {data[name].dtype}")
-    x = data["x"].astype(np.float64)
-    v = data.get("v", np.zeros_like(x)).astype(np.float64)
-    psi = data.get("psi", np.zeros(x.shape[0] if x.ndim else 0)).astype(np.float64)
-    check_state_arrays(x, v, psi, what, dim)
-    if n is not None and x.shape[0] != n:
-        raise ValueError(f"{what}: file has {x.shape[0]} UAVs but n = {n} (set n = {x.shape[0]})")
-    for name, arr in (("x", x), ("v", v)):
-        if np.abs(arr).max() > max_abs:
-            raise ValueError(f"{what}: {name} has values beyond {max_abs:.3g} "
-                             f"(the run's float precision)")
-    return InitialState(x, v, psi, 0)
+    rows = data["x"].shape[0] if data["x"].ndim else 0
+    # the checks of any given state: the arrays it may hold, none frozen, real finite
+    # numbers of the right shapes, within max_abs; then its size
+    st = state_from_arrays(data, rows, what, dim, max_abs)
+    if n is not None and rows != n:
+        raise ValueError(f"{what}: file has {rows} UAVs but n = {n} (set n = {rows})")
+    return st
 
 
 def read_json(path: Path, what: str = "") -> Any:

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from .checkpoint import FILE_NAME as CHECKPOINT, file_digest, load_checkpoint
-from .config import Config, ConfigError, load_config
+from .config import Config, load_config
 from .io import read_json
 from .metrics import PROXIMITY_COLUMNS, columns
 from .phases import LoopState
@@ -82,8 +82,6 @@ def reopen(run_dir: str | Path, arch: str | None, threads: int | None) -> Reopen
             raise ValueError(f"resume: {run_dir} has no {CHECKPOINT} to resume from")
         # the state comes from the checkpoint: the init file need not exist any more
         cfg = load_config(run_dir / "config.toml", check_files=False)
-        if threads is not None and threads < 0:
-            raise ConfigError(f"--threads: must be >= 0, got {threads}")
         from .backend import ARCHES
 
         m_arch, m_threads = man.get("arch", "cpu"), man.get("threads", 0)

@@ -89,7 +89,7 @@ def install_signal_handlers(handler: Any) -> Any:
     """Register ``handler`` (called as ``handler(signum, frame)``) for SIGINT, SIGTERM
     and SIGHUP (and the :func:`stop_only_signals`); returns the token
     :func:`restore_signal_handlers` takes. The relay is put back where something else
-    replaced it since (that handler is the one restored at the end). Outside the main
+    replaced it since (the handler saved first stays the one restored). Outside the main
     thread, where Python cannot set handlers, the relay is installed by the first
     registration made in the main thread."""
     ref = _weak(handler)

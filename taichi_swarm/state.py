@@ -76,9 +76,9 @@ def state_from_arrays(data: "SwarmState | dict", n: int, what: str = "init",
         raise ValueError(f"{what}: must be a SwarmState or a dict with an array 'x' (n, {dim})")
     unknown = [k for k in data if k not in STATE_KEYS + STATE_FILE_EXTRAS]
     if unknown:
-        raise ValueError(f"{what}: unknown key(s) {', '.join(map(repr, unknown))}; "
-                         f"allowed: {', '.join(STATE_KEYS + STATE_FILE_EXTRAS)} "
-                         f"({', '.join(STATE_KEYS)} are used)")
+        raise ValueError(f"{what}: unknown array(s) {', '.join(map(str, unknown))} (a state "
+                         f"holds {', '.join(STATE_KEYS + STATE_FILE_EXTRAS)}; "
+                         f"{', '.join(STATE_KEYS)} are used)")
     if data.get("frozen") is not None and np.asarray(data["frozen"]).any():
         raise ValueError(f"{what}: {int(np.count_nonzero(data['frozen']))} UAVs are marked "
                          "frozen; a run starts with every UAV flying (freeze them with a "

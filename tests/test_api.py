@@ -136,7 +136,7 @@ def test_init_from_arrays(backend):
         ts.Simulation(cfg, init={"x": x + 1e9})
     with pytest.raises(ValueError, match="init: v has values beyond 1e"):
         ts.Simulation(cfg, init={"x": x, "v": np.full_like(x, 1e30)})
-    with pytest.raises(ValueError, match="unknown key.*'vel'.*allowed: x, v, psi"):
+    with pytest.raises(ValueError, match=r"unknown array\(s\) vel \(a state holds x, v, psi"):
         ts.Simulation(cfg, init={"x": x, "vel": x})
     disc = cfg.replace(obstacles=dataclasses.replace(cfg.obstacles,
                                                     discs=((x[3, 0], x[3, 1], 0.5),)))

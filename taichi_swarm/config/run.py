@@ -27,10 +27,9 @@ def _auto_schedule(controller: Any) -> str:
 def _canonical_section(name: str, sec: Any) -> Any:
     """``sec`` (a section's dataclass) with its values canonical (:func:`_coerce`)."""
     hints = typing.get_type_hints(type(sec))
-    canon = {f.name: _coerce(f"{name}.{f.name}", hints[f.name], getattr(sec, f.name))
-             for f in dataclasses.fields(sec)}
-    same = all(canon[k] is getattr(sec, k) for k in canon)
-    return sec if same else dataclasses.replace(sec, **canon)
+    return dataclasses.replace(sec, **{
+        f.name: _coerce(f"{name}.{f.name}", hints[f.name], getattr(sec, f.name))
+        for f in dataclasses.fields(sec)})
 
 
 SECTIONS = ("model", "formation", "consensus", "flocking", "migration", "obstacles", "output",
@@ -231,9 +230,9 @@ class Config:
         _check(self.formation_max_steps <= MAX_STEPS, "formation.max_steps",
                f"(auto: {self.closing_times} closing times of {self.closing_steps} steps + 1000) at most "
                f"{MAX_STEPS:g}; set it, or a larger model.dt or model.zeta", self.formation_max_steps)
+        # migration runs for round(duration / dt) steps: at least one unless 0
         _check(not self.migration.enabled or self.migration.duration == 0
-               or self.migration.duration / self.model.dt >= 1
-               or round(self.migration.duration / self.model.dt) >= 1, "migration.duration",
+               or self.migration.duration / self.model.dt > 0.5, "migration.duration",
                f"0 or at least one step of model.dt = {self.model.dt:g} s once rounded to "
                "whole steps", self.migration.duration)
         _check(not self.migration.enabled or self.migration.duration / self.model.dt
